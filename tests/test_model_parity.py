@@ -1,7 +1,12 @@
 """Parity with the official De6D classes on case_a: end to end and layer by layer.
 
 Every tensor of case_a's intermediates.npz is compared: index tensors must be identical, floats
-within 1e-4 relative (the max abs / rel error of each is printed; run with ``-s`` to see them). One
+within 1e-4 relative to the value plus an absolute floor derived from the reduction length (DESIGN
+§12): float32 dot products of length n summed in another order (another CPU's SIMD width, another
+BLAS blocking) differ by at most about n·u·Σ|a·b| (u = 2⁻²⁴), and along the network the lengths of
+the layers traversed add up. So each tensor's floor is ``depth · u · scale`` with ``depth`` the sum of
+the reduction lengths from the compared input to that tensor (:func:`reduction_depths`) and
+``scale`` the tensor's largest magnitude. The max abs / rel error of each is printed (``-s``). One
 full forward is shared by the module (a few seconds with the C++ ops, tens of seconds with the numpy
 references).
 """
@@ -21,6 +26,53 @@ from det6d_rt.model.box_coder import decode_boxes  # noqa: E402
 from det6d_rt.model.postprocess import post_process  # noqa: E402
 
 RTOL = 1e-4
+U32 = 2.0 ** -24  # float32 unit roundoff
+
+
+def reduction_depths(cfg, start: str = "input") -> dict:
+    """Tensor-name prefix → summed reduction length from `start` ("input", "sa1", "sa2", "head":
+    the layer fed the reference tensors) to that tensor, longest path (max over scales)."""
+    order = [f"sa{i}" for i in range(cfg.num_layers)] + ["head"]
+    start = "sa0" if start == "input" else start
+    depth, d = {}, 0
+    chans = cfg.channels()
+    for i in range(cfg.num_layers):
+        name = f"sa{i}"
+        if order.index(name) < order.index(start):
+            continue
+        d_pre = d + max(sum(s.widths[:-1]) for s in cfg.scales(i))
+        depth[f"{name}_features_pre_agg"] = d_pre
+        d_feat = d_pre + (chans[i].pre_agg if cfg.has_aggregation(i) else 0)
+        depth[f"{name}_features"] = d_feat
+        depth[f"{name}_conf_logits"] = d_feat + sum(chans[i].confidence[:-1])
+        depth[f"sa{i + 1}_sample"] = depth[f"{name}_conf_logits"]  # S-FPS weights of the next
+        depth[f"{name}_xyz"] = 0  # a gather of input points: exact
+        d = d_feat
+    depth["vote_candidate_xyz"] = 0
+    hc = cfg.head_channels()
+    d_vote = d + sum(hc["vote"][:-1])
+    depth["vote_"] = d_vote
+    d_sa = max(d, d_vote) + max(sum(s.widths[:-1]) for s in cfg.head_scales())
+    depth["head_sa_features"] = d_sa
+    d_fc = d_sa + sum(hc["shared_fc"][:-1])
+    depth["head_shared_fc_features"] = d_fc
+    d_out = d_fc + max(sum(hc["cls"][:-1]), sum(hc["reg"][:-1]))
+    for k in ("head_cls", "head_reg", "head_box", "final_"):
+        depth[k] = d_out
+    return depth
+
+
+# decode / post-processing alone: a few elementwise ops (exp, sin, cos, adds), each a few ulps
+ELEMENTWISE = {"": 8}
+
+
+def _depth_of(name: str, depths: dict) -> int:
+    hits = [v for k, v in depths.items() if name.startswith(k)]
+    if name in depths:
+        return depths[name]
+    # sa{i}_xyz and the index tensors carry no reduction of their own: depth of what picked them
+    return max(hits) if hits else max([0] + [
+        v for k, v in depths.items() if k.startswith(name.split("_")[0] + "_")])
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +89,7 @@ def ours(case):
     return intermediates(model, ref["input_points"])
 
 
-def _compare(actual: dict, ref: dict, names) -> None:
+def _compare(actual: dict, ref: dict, names, depths: dict) -> None:
     lines = []
     for k in names:
         a, e = actual[k], ref[k]
@@ -49,10 +101,11 @@ def _compare(actual: dict, ref: dict, names) -> None:
         rel = d / np.maximum(np.abs(e.astype(np.float64)), 1e-30)
         da, dr = (d.max(), rel.max()) if d.size else (0.0, 0.0)
         lines.append(f"{k:32s} max abs {da:.3g}  max rel {dr:.3g}")
-        # relative to the value, with an absolute floor of 1e-4 relative to the tensor's scale
-        # (values ~0)
+        # relative to the value, with the absolute floor of the reduction length (values ~0)
         scale = float(np.abs(e).max()) if e.size else 0.0
-        assert_close(a, e, rtol=RTOL, atol=RTOL * 1e-2 * scale, name=k)
+        depth = _depth_of(k, depths)
+        lines[-1] += f"  (depth {depth}, floor {depth * U32 * scale:.3g})"
+        assert_close(a, e, rtol=RTOL, atol=depth * U32 * scale, name=k)
     print("\n" + "\n".join(lines))
 
 
@@ -65,10 +118,10 @@ def test_checkpoint_layout(case):
 
 
 def test_end_to_end(case, ours):
-    _, _, ref = case
+    model, _, ref = case
     missing = sorted(set(ref) - set(ours))
     assert not missing, f"tensors not produced: {missing}"
-    _compare(ours, ref, sorted(ref))
+    _compare(ours, ref, sorted(ref), reduction_depths(model.config))
 
 
 def test_layer_by_layer_backbone(case):
@@ -85,7 +138,8 @@ def test_layer_by_layer_backbone(case):
         pts = torch.from_numpy(ref["input_points"])
         sa[0](pts[None, :, :3].contiguous(), pts[None, :, 3:].permute(0, 2, 1).contiguous(), None,
               rec=rec, name="sa0", force=force)
-        _compare(rec, ref, ["sa0_xyz", "sa0_features_pre_agg", "sa0_features", "sa0_conf_logits"])
+        _compare(rec, ref, ["sa0_xyz", "sa0_features_pre_agg", "sa0_features", "sa0_conf_logits"],
+                 reduction_depths(model.config))
         for i in (1, 2):
             rec = {}
             sa[i](
@@ -93,7 +147,7 @@ def test_layer_by_layer_backbone(case):
                 name=f"sa{i}")
             names = sorted(k for k in ref if k.startswith(f"sa{i}_"))
             assert set(names) <= set(rec), sorted(set(names) - set(rec))
-            _compare(rec, ref, names)
+            _compare(rec, ref, names, reduction_depths(model.config, start=f"sa{i}"))
 
 
 def test_layer_by_layer_head(case):
@@ -103,16 +157,16 @@ def test_layer_by_layer_head(case):
         model.point_head(
             torch.from_numpy(ref["sa2_xyz"]), torch.from_numpy(ref["sa2_features"]), rec=rec)
         names = sorted(k for k in ref if k.startswith(("vote_", "head_")))
-        _compare(rec, ref, names)
+        _compare(rec, ref, names, reduction_depths(model.config, start="head"))
         # decode alone, from the reference codes and vote points
         boxes = decode_boxes(torch.from_numpy(ref["head_reg_codes"]),
                              torch.from_numpy(ref["vote_xyz"][0]), model.config.coder)
-    _compare({"head_box_preds": boxes.numpy()}, ref, ["head_box_preds"])
+    _compare({"head_box_preds": boxes.numpy()}, ref, ["head_box_preds"], ELEMENTWISE)
     # post-processing alone, from the reference scores and boxes, at SCORE_THRESH 0.1 and 0
     res = post_process(ref["head_cls_scores"], ref["head_box_preds"], model.config)
     assert_same_indices(res["indices"], ref["final_point_indices"], name="final_point_indices")
     finals = {f"final_{k}": res[k] for k in ("boxes", "scores", "labels")}
-    _compare(finals, ref, ["final_boxes", "final_scores", "final_labels"])
+    _compare(finals, ref, ["final_boxes", "final_scores", "final_labels"], ELEMENTWISE)
     import dataclasses
 
     cfg = model.config
@@ -145,7 +199,7 @@ def test_predict_from_raw_scan(case, ours, kitti_dir):
     assert det["boxes"].shape == (40, 9)
     _compare(
         {"final_" + k: v for k, v in det.items()}, ref,
-        ["final_boxes", "final_scores", "final_labels"])
+        ["final_boxes", "final_scores", "final_labels"], reduction_depths(model.config))
 
 
 def test_config_is_the_reconstructed_one(case_a_dir):
