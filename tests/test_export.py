@@ -177,7 +177,7 @@ def test_cli_without_torch_says_which_extra(tmp_path):
     )
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [
-        "det6d-export: torch is not installed: pip install det6d-rt[export]"
+        "det6d-export: torch is not installed: pip install \".[export]\" (from a det6d_rt checkout)"
     ]
 
 

@@ -47,46 +47,56 @@ def _import_torch():
         import torch  # noqa: F401
     except ImportError as e:  # pragma: no cover - exercised in a subprocess test
         raise SystemExit(
-            "det6d-export needs PyTorch to read checkpoints: pip install det6d-rt[export]"
+            'det6d-export needs PyTorch to read checkpoints: pip install ".[export]" (from a '
+            "det6d_rt checkout)"
         ) from e
     return torch
 
 
 def load_checkpoint(path) -> Checkpoint:
-    """Load `path` with torch (weights only) and return its tensors as numpy arrays."""
+    """Load `path` with torch (weights only) and return its tensors as numpy arrays.
+
+    The file is read by :func:`det6d_rt.model.checkpoint.read_checkpoint`, the one reader of
+    checkpoints (so the exporter and the PyTorch model accept and refuse the same files, e.g. a
+    ``model_state`` that is not a dict of tensors), then every tensor becomes a numpy array
+    (floating point ones in float64).
+    """
     torch = _import_torch()
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
-    try:
-        obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises many types for corrupt / foreign files
+    from det6d_rt.model.checkpoint import read_checkpoint
+
+    state, extra = read_checkpoint(path)  # CheckpointError (a ValueError) names the file
+    config = extra.get("det6d_config", extra.get("config"))  # save_checkpoint: det6d_config
+    if config is not None and not isinstance(config, (dict, str)):
         raise ValueError(
-            f"{path}: cannot read as a PyTorch checkpoint ({type(e).__name__}: {e})"
-        ) from e
-    config = None
-    meta: Dict[str, Any] = {}
-    if isinstance(obj, dict) and "model_state" in obj:
-        state = obj["model_state"]
-        config = obj.get(
-            "det6d_config", obj.get("config")
-        )  # det6d_rt.model.save_checkpoint writes det6d_config
-        for k in ("epoch", "it", "version", "schema"):
-            if k in obj and isinstance(obj[k], (int, float, str)):
-                meta[k] = obj[k]
-    elif isinstance(obj, dict) and obj and all(hasattr(v, "shape") for v in obj.values()):
-        state = obj
-    else:
-        raise ValueError(
-            f"{path}: field 'model_state' is missing (not an OpenPCDet / det6d_rt checkpoint)"
+            f"{path}: field 'det6d_config' must be a config dict, got {type(config).__name__}"
         )
+    meta: Dict[str, Any] = {
+        k: extra[k]
+        for k in ("epoch", "it", "version", "schema")
+        if k in extra and isinstance(extra[k], (int, float, str))
+    }
     out = {}
     for k, v in state.items():
-        if hasattr(v, "detach"):
-            out[k] = (
-                v.detach().cpu().to(torch.float64).numpy() if v.is_floating_point() else v.numpy()
-            )
+        v = v.detach().cpu()
+        out[k] = v.to(torch.float64).numpy() if v.is_floating_point() else v.numpy()
     return Checkpoint(path=path, state=out, config=config, meta=meta)
+
+
+def _check_finite(state: Dict[str, np.ndarray], key: str) -> np.ndarray:
+    v = state[key]
+    if v.dtype.kind == "f":
+        bad = ~np.isfinite(v)
+        if bad.any():
+            at = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(
+                f"checkpoint tensor '{key}': expected finite values, got {int(bad.sum())} NaN/Inf "
+                f"of {v.size} (first at {at}: {v[at]}); the training diverged or the file is "
+                "corrupt — nothing was exported"
+            )
+    return v
 
 
 def fold_sequential(state: Dict[str, np.ndarray], prefix: str, *, relu_last: bool) -> List[Layer]:
@@ -95,7 +105,8 @@ def fold_sequential(state: Dict[str, np.ndarray], prefix: str, *, relu_last: boo
     Convs are the entries ``{prefix}.{i}.weight`` with ndim >= 2 (Conv1d/2d 1×1 or Linear); a
     BatchNorm at ``{prefix}.{i+1}`` (has ``running_mean``) is folded with eps 1e-5:
     ``s = gamma / sqrt(var + eps); W' = s·W; b' = s·(b − mean) + beta``. ReLU follows every layer
-    but the last, and the last too when `relu_last`.
+    but the last, and the last too when `relu_last`. Refuses (ValueError naming the tensor)
+    NaN / Inf weights, a negative running variance, and folded values that overflow float32.
     """
     pat = re.compile(re.escape(prefix) + r"\.(\d+)\.weight$")
     idx = sorted(int(m.group(1)) for k in state if (m := pat.match(k)))
@@ -109,13 +120,35 @@ def fold_sequential(state: Dict[str, np.ndarray], prefix: str, *, relu_last: boo
             raise ValueError(
                 f"'{prefix}.{i}.weight': expected a 1x1 conv or linear weight, got {w.shape}"
             )
+        _check_finite(state, f"{prefix}.{i}.weight")
         w = w.reshape(w.shape[0], w.shape[1])
-        b = state.get(f"{prefix}.{i}.bias", np.zeros(w.shape[0]))
+        b = (
+            _check_finite(state, f"{prefix}.{i}.bias")
+            if f"{prefix}.{i}.bias" in state
+            else np.zeros(w.shape[0])
+        )
         bn = f"{prefix}.{i + 1}"
         if f"{bn}.running_mean" in state:
-            s = state[f"{bn}.weight"] / np.sqrt(state[f"{bn}.running_var"] + BN_EPS)
+            for t in ("weight", "bias", "running_mean", "running_var"):
+                _check_finite(state, f"{bn}.{t}")
+            var = state[f"{bn}.running_var"]
+            if (var < 0).any():
+                j = int(np.flatnonzero(var < 0)[0])
+                raise ValueError(
+                    f"checkpoint tensor '{bn}.running_var': expected a variance >= 0, got "
+                    f"{var[j]} at index {j} ({int((var < 0).sum())} negative); nothing was exported"
+                )
+            s = state[f"{bn}.weight"] / np.sqrt(var + BN_EPS)
             w = w * s[:, None]
             b = s * (b - state[f"{bn}.running_mean"]) + state[f"{bn}.bias"]
+        with np.errstate(over="ignore"):
+            w32, b32 = w.astype(np.float32), b.astype(np.float32)
+        if not (np.isfinite(w32).all() and np.isfinite(b32).all()):
+            raise ValueError(
+                f"'{prefix}.{i}' folded with its BatchNorm gives weights that are not finite in "
+                f"float32 (max |w| {np.abs(w).max():.3g}, max |b| {np.abs(b).max():.3g}); nothing "
+                "was exported"
+            )
         last = n == len(convs) - 1
         layers.append(
             Layer(

@@ -1,4 +1,10 @@
-"""``det6d-export CHECKPOINT [--config YAML] [-o OUT] [--opset N] [--no-verify]``."""
+"""``det6d-export CHECKPOINT [--config YAML] [-o OUT] [--opset N] [--no-verify]``.
+
+Exit status: 0 the artifact is in place (verified, or --no-verify); 1 the checkpoint / config
+cannot be exported (bad file, widths, non-finite weights: nothing written); 2 usage error or a
+missing package; 3 verification failed or could not run (nothing written). One line on stderr for
+each error, no traceback.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +19,9 @@ def _parser() -> argparse.ArgumentParser:
         prog="det6d-export",
         description="Export a Det6D / SASA / 3DSSD checkpoint (.pth) to a det6d_rt artifact "
         "(BN-folded ONNX graphs + manifest.json) and verify it against the PyTorch model.",
+        epilog="Exit status: 0 artifact written (and verified unless --no-verify); 1 the "
+        "checkpoint or config cannot be exported; 2 usage error or missing package; 3 "
+        "verification failed. On 1 and 3 nothing is written to OUT.",
     )
     p.add_argument(
         "checkpoint",
@@ -64,18 +73,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+INSTALL_HINT = 'pip install ".[export]" (from a det6d_rt checkout)'
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
     try:
         import torch  # noqa: F401
         import onnx  # noqa: F401
     except ImportError as e:
-        print(
-            f"det6d-export: {e.name} is not installed: pip install det6d-rt[export]",
-            file=sys.stderr,
-        )
+        print(f"det6d-export: {e.name} is not installed: {INSTALL_HINT}", file=sys.stderr)
         return 2
-    from .exporter import DEFAULT_OPSET, export_artifact
+    from .exporter import DEFAULT_OPSET, VerificationFailed, check_out_dir, export_artifact
 
     log = (lambda s: None) if args.quiet else (lambda s: print(s, flush=True))
     if (args.checkpoint is None) == (args.random_weights is None):
@@ -83,48 +92,63 @@ def main(argv: Optional[List[str]] = None) -> int:
             "det6d-export: give a CHECKPOINT or --random-weights SEED (not both)", file=sys.stderr
         )
         return 2
-    if args.random_weights is not None:
-        from .random_checkpoint import write_random_checkpoint
-
-        out_dir = (
-            args.out
-            if args.out is not None
-            else Path(f"det6d_random_seed{args.random_weights}.det6d")
-        )
-        out_dir.parent.mkdir(parents=True, exist_ok=True)
-        args.checkpoint = out_dir.with_suffix(".pth")
-        args.out = out_dir
-        write_random_checkpoint(args.checkpoint, args.config, seed=args.random_weights)
-        log(
-            f"wrote a RANDOM-weight checkpoint {args.checkpoint} (seed {args.random_weights}); "
-            "its detections are meaningless until a trained model replaces it"
-        )
     opset = args.opset if args.opset is not None else DEFAULT_OPSET
     if not 13 <= opset <= 21:
         print(f"det6d-export: --opset: expected 13..21, got {opset}", file=sys.stderr)
         return 2
+    if args.verify_points is not None and not args.verify_points.is_file():
+        print(f"det6d-export: --verify-points: {args.verify_points}: not found", file=sys.stderr)
+        return 2
     try:
-        out = export_artifact(
+        if args.random_weights is not None:
+            from .random_checkpoint import write_random_checkpoint
+
+            out_dir = (
+                args.out
+                if args.out is not None
+                else Path(f"det6d_random_seed{args.random_weights}.det6d")
+            )
+            check_out_dir(out_dir)
+            out_dir.parent.mkdir(parents=True, exist_ok=True)
+            args.checkpoint = out_dir.with_suffix(".pth")
+            args.out = out_dir
+            write_random_checkpoint(args.checkpoint, args.config, seed=args.random_weights)
+            log(
+                f"wrote a RANDOM-weight checkpoint {args.checkpoint} (seed {args.random_weights}); "
+                "its detections are meaningless until a trained model replaces it"
+            )
+        verify = None
+        if not args.no_verify:
+            from .verify import verify_artifact
+
+            def verify(folder: Path) -> bool:
+                ok = verify_artifact(
+                    folder, args.checkpoint, args.config, points_path=args.verify_points, log=log
+                )
+                if args.int8_head and not ok:
+                    log("(--int8-head: differences above the fp32 tolerances are expected; kept)")
+                    return True
+                return ok
+
+        export_artifact(
             args.checkpoint,
             args.config,
             args.out,
             opset,
             log=log,
             precision="int8-head" if args.int8_head else "fp32",
+            verify=verify,
         )
-    except (FileNotFoundError, ValueError, KeyError) as e:
+    except VerificationFailed as e:
         print(f"det6d-export: {e}", file=sys.stderr)
+        return 3
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"det6d-export: {msg}", file=sys.stderr)
         return 1
     if args.no_verify:
         log("verification skipped (--no-verify)")
-        return 0
-    from .verify import verify_artifact
-
-    ok = verify_artifact(out, args.checkpoint, args.config, points_path=args.verify_points, log=log)
-    if args.int8_head:
-        log("(--int8-head: differences above the fp32 tolerances are expected; exit status 0)")
-        return 0
-    return 0 if ok else 3
+    return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -82,6 +85,13 @@ def fold_all(ckpt: Checkpoint, cfg: Dict[str, Any], plan: Dict[str, Any]) -> Dic
     folded["shared"] = fold_sequential(st, f"{_PH}.shared_fc_layer", relu_last=True)
     folded["cls"] = fold_sequential(st, f"{_PH}.cls_layers", relu_last=False)
     folded["reg"] = fold_sequential(st, f"{_PH}.reg_layers", relu_last=False)
+    # the outputs the decoder reads: one logit per class, the box code's columns
+    from det6d_rt import config as cfgmod
+
+    widths = cfgmod.from_dict(cfg).head_channels()
+    for key, prefix in (("cls", "cls_layers"), ("reg", "reg_layers")):
+        ls = folded[key]
+        _check_widths(f"{_PH}.{prefix}", ls, ls[0].weight.shape[1], list(widths[key][1:]))
     return folded
 
 
@@ -201,6 +211,46 @@ def padded_flops(plan: Dict[str, Any], folded: Dict[str, Any]) -> Dict[str, floa
     return {"padded_mlp_flops": total}
 
 
+class VerificationFailed(RuntimeError):
+    """Verification of a freshly written artifact failed (or could not run); nothing was kept."""
+
+
+def _is_artifact_or_empty(path: Path) -> bool:
+    if not path.is_dir():
+        return False
+    entries = list(path.iterdir())
+    if not entries:
+        return True
+    from det6d_rt.runtime.artifact import FORMAT
+
+    try:
+        man = json.loads((path / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(man, dict) and man.get("format") == FORMAT
+
+
+def check_out_dir(out: Path) -> None:
+    """`out` may be replaced: absent, an empty folder or an earlier artifact (ValueError if not)."""
+    if out.exists() and not _is_artifact_or_empty(out):
+        raise ValueError(
+            f"{out}: exists and is not a det6d_rt artifact (no {MANIFEST} of format "
+            f"{FORMAT!r}); choose another output folder with -o (nothing is overwritten)"
+        )
+
+
+def _move_into_place(tmp: Path, out: Path) -> None:
+    """Replace `out` by `tmp` (same parent folder, so both renames stay on one file system)."""
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.rmdir(old)
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def export_artifact(
     checkpoint,
     config: Optional[Path] = None,
@@ -208,18 +258,25 @@ def export_artifact(
     opset: int = DEFAULT_OPSET,
     log: Callable[[str], None] = print,
     precision: str = "fp32",
+    verify: Optional[Callable[[Path], bool]] = None,
 ) -> Path:
     """Write the artifact; return its directory.
 
     precision: ``"fp32"`` (default, exact up to float summation order) or ``"int8-head"`` (opt-in:
     the head SA MLPs — half of the FLOPs — dynamically quantised to int8 with per-channel weights by
     onnxruntime.quantization; sampling and grouping are unaffected, boxes / scores move by ~1e-2).
+
+    Nothing half-made is ever left at `out`: the weights are checked (finite, variances >= 0, no
+    float32 overflow after folding) before anything is written; the files go to a temporary folder
+    beside `out`, `verify(folder)` (when given) runs on it, and only when it returns True is the
+    folder moved to `out` (replacing an earlier artifact there). A False or an exception from
+    `verify` removes the folder and raises :class:`VerificationFailed`.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
-    import det6d_rt
-
     checkpoint = Path(checkpoint)
+    out = Path(out) if out is not None else checkpoint.with_name(checkpoint.stem + ".det6d")
+    check_out_dir(out)
     log(f"[1/4] reading {checkpoint}")
     ckpt = load_checkpoint(checkpoint)
     cfg, cfg_source = load_config(config, ckpt)
@@ -234,11 +291,37 @@ def export_artifact(
         f"{sum(1 for k in ckpt.state if k.endswith('running_mean'))}"
         " convs"
     )
-    folded = fold_all(ckpt, cfg, plan)
+    folded = fold_all(ckpt, cfg, plan)  # refuses non-finite weights / negative variances
     log(f"[3/4] building ONNX graphs (opset {opset})")
     models = build_graphs(folded, plan, opset, precision)
-    out = Path(out) if out is not None else checkpoint.with_name(checkpoint.stem + ".det6d")
-    out.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        _write(tmp, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log)
+        if verify is not None:
+            try:
+                ok = verify(tmp)
+            except Exception as e:  # any failure inside verification means: do not ship it
+                raise VerificationFailed(
+                    f"verification could not run ({type(e).__name__}: {e}); nothing was written "
+                    f"to {out}"
+                ) from e
+            if not ok:
+                raise VerificationFailed(
+                    f"verification failed (differences above tolerance, see above); nothing was "
+                    f"written to {out}"
+                )
+        _move_into_place(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    log(f"      artifact in place: {out}")
+    return out
+
+
+def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log):
+    import det6d_rt
+
     graphs: Dict[str, Any] = {}
     for name, (role, model) in models.items():
         file = f"{name}.onnx"
@@ -300,7 +383,6 @@ def export_artifact(
     manifest["mlp_weights"] = weights
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
     log(f"[4/4] wrote {len(graphs)} graphs + {WEIGHTS_FILE} + {MANIFEST} to {out}")
-    return out
 
 
 def _jsonable(obj):

@@ -76,13 +76,19 @@ def read_checkpoint(
         state, meta = obj["model_state"], {k: v for k, v in obj.items() if k != "model_state"}
         if not isinstance(state, dict):
             raise CheckpointError(
-                f"{p}: 'model_state' is a {type(state).__name__}, expected a state dict")
+                f"{p}: field 'model_state' is a {type(state).__name__}, expected a state dict "
+                "(parameter name -> tensor)")
+        bad = [k for k, v in state.items() if not torch.is_tensor(v)]
+        if bad:
+            raise CheckpointError(
+                f"{p}: field 'model_state' entry {bad[0]!r} is a {type(state[bad[0]]).__name__}, "
+                "expected a tensor")
     else:
         state, meta = obj, {}
-    bad = [k for k, v in state.items() if not torch.is_tensor(v)]
-    if bad:
-        raise CheckpointError(f"{p}: no 'model_state' and entry {bad[0]!r} is not a tensor "
-                              f"(expected an OpenPCDet checkpoint or a bare state dict)")
+        bad = [k for k, v in state.items() if not torch.is_tensor(v)]
+        if bad:
+            raise CheckpointError(f"{p}: no 'model_state' and entry {bad[0]!r} is not a tensor "
+                                  f"(expected an OpenPCDet checkpoint or a bare state dict)")
     if not state:
         raise CheckpointError(f"{p}: the state dict is empty")
     return state, meta
@@ -184,9 +190,13 @@ def load_model(checkpoint_path: Union[str, os.PathLike], config=None, *,
 
 def save_checkpoint(
     model: Det6DModel, path: Union[str, os.PathLike], *, epoch: int = 0, it: int = 0,
-    optimizer_state: Optional[dict] = None,
+    optimizer_state: Optional[dict] = None, extra: Optional[Dict[str, Any]] = None,
 ) -> Path:
-    """Write our format: the OpenPCDet dict plus the resolved config, its hash and our version."""
+    """Write our format: the OpenPCDet dict plus the resolved config, its hash and our version.
+
+    `extra` adds top-level entries (the trainer's scheduler / RNG state); they cannot replace the
+    entries above. The file is written to a temporary name and renamed into place.
+    """
     from .._ext import __version__
 
     cfg = model.config
@@ -201,6 +211,10 @@ def save_checkpoint(
         "det6d_config": cfg.to_dict(),
         "det6d_config_hash": cfg.hash(),
     }
+    for k, v in (extra or {}).items():
+        if k in obj:
+            raise ValueError(f"extra: key {k!r} is reserved for the checkpoint format")
+        obj[k] = v
     out = Path(path)
     tmp = out.with_name(out.name + ".tmp")
     torch.save(obj, tmp)

@@ -11,9 +11,17 @@ An artifact is one directory::
 * ``schema_version`` (int, must equal :data:`SCHEMA_VERSION`), ``format`` (= :data:`FORMAT`),
   ``package_version`` (det6d_rt version that wrote it), ``created`` (UTC ISO time);
 * ``source``: checkpoint file name and sha256, and where the config came from;
-* ``config``: the resolved model config (OpenPCDet vocabulary) — informational, not read back;
+* ``config``: the resolved model config (OpenPCDet vocabulary), parsed and validated by
+  :mod:`det6d_rt.config` (the same typed code the PyTorch model and the exporter use) on load;
 * ``pipeline``: the plan the runtime executes (sampling, radii, group sizes, graph names, decode and
-  post-processing parameters) — the only part of the config the runtime reads;
+  post-processing parameters). It must equal :func:`plan_from_config` of ``config``: the reader
+  derives it again and refuses any difference, naming the field. So a pipeline field cannot hold a
+  value the config code would refuse (an inverted ``point_cloud_range``, ``weight_gamma`` −1, a NaN
+  ``score_thresh``, an unknown sampler, no class names) nor one that disagrees with the config the
+  graphs were built from (``angle_bin_num`` 13 for a 12-bin head). Deriving rather than trusting
+  was chosen over a checksum of the pipeline plus a separate schema: a checksum catches corruption
+  but not an edited-and-rehashed or wrongly written plan, and a second schema would restate every
+  rule of the config code;
 * ``graphs``: ``{name: {file, role, inputs: [names], outputs: [names], sha256}}``;
 * ``mlp_weights`` (optional; artifacts without it run every MLP in onnxruntime): ``{file, sha256,
   mlps: {graph: [layers per scale]}, center_terms: [graph]}`` — an ``.npz`` with the per-neighbour
@@ -24,15 +32,19 @@ An artifact is one directory::
   ``"<graph>.s<s>.wx"`` (3, C1) = W_xᵀ, from which the runtime forms the per-centre terms ``c·W_x``
   for the sampled centres (graphs of such artifacts emit ``point_terms`` only, no ``xyz_terms``).
 
-Every problem is reported as :class:`ArtifactError` naming the file and the field.
+Every problem is reported as :class:`ArtifactError` naming the file and the field. A ``.pth`` given
+instead of an artifact is recognised and answered with the ``det6d-export`` command to run.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, List, Optional, Tuple
+
+import numpy as np
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -42,6 +54,9 @@ __all__ = [
     "ArtifactError",
     "sha256_file",
     "load_manifest",
+    "load_mlp_weights",
+    "plan_from_config",
+    "check_graph_widths",
 ]
 
 SCHEMA_VERSION = 1
@@ -93,12 +108,222 @@ def _check_file(directory, file, digest, where, kind, manifest_path, verify_chec
             )
 
 
+def plan_from_config(cfg) -> Dict[str, Any]:
+    """The pipeline plan of a :class:`det6d_rt.config.Det6DConfig` (validated): what ``det6d-export``
+    writes as the manifest's ``pipeline`` and what the runtime executes, in plain JSON types."""
+    layers: List[Dict[str, Any]] = []
+    for i in range(cfg.num_layers):
+        layers.append(
+            {
+                "samplers": [
+                    {"method": s.method, "start": s.start, "end": s.stop, "num": s.count}
+                    for s in cfg.samplers(i)
+                ],
+                "scales": [
+                    {"r_in": float(s.r_in), "r_out": float(s.r_out), "nsample": int(s.k)}
+                    for s in cfg.scales(i)
+                ],
+                "confidence": bool(cfg.has_confidence(i)),
+                "graphs": {
+                    "pre": "sa0_pre" if i == 0 else None,
+                    "mlp": f"sa{i}_mlp",
+                    "post": f"sa{i}_post",
+                },
+            }
+        )
+    head = cfg.head
+    coder = cfg.coder
+    post = cfg.post
+    nms = post.nms_config
+    gamma = float(cfg.sa.weight_gamma)
+    return {
+        "num_points": int(cfg.num_points),
+        "point_cloud_range": [float(v) for v in cfg.point_cloud_range],
+        "feature_channels": int(cfg.data_config.num_point_features) - 3,
+        "class_names": [str(c) for c in cfg.class_names],
+        "weight_gamma": gamma,
+        "ffps_gamma": gamma,  # F-FPS feature weight (as det6d_rt.model)
+        "sa_layers": layers,
+        "vote": {
+            "sample_range": [int(v) for v in head.sample_range],
+            "max_translation": [float(v) for v in head.vote_config.max_translation_range],
+        },
+        "head_sa": {
+            "scales": [
+                {"r_in": 0.0, "r_out": float(s.r_out), "nsample": int(s.k)}
+                for s in cfg.head_scales()
+            ],
+            "graphs": {"pre": "head_pre", "mlp": "head_mlp", "post": "head_post"},
+        },
+        "box_coder": {
+            "name": str(coder.name),
+            "angle_bin_num": int(coder.angle_bin_num),
+            "use_mean_size": bool(coder.use_mean_size),
+            "ground_aware": bool(coder.ground_aware),
+            "threshold_deg": float(coder.threshold),
+            "factor_deg": float(coder.factor),
+            "minus": bool(coder.minus),
+        },
+        "post_processing": {
+            "score_thresh": float(post.score_thresh),
+            "nms_type": str(nms.nms_type),
+            "nms_thresh": float(nms.nms_thresh),
+            "nms_pre_maxsize": int(nms.nms_pre_maxsize),
+            "nms_post_maxsize": int(nms.nms_post_maxsize),
+            "multi_classes_nms": bool(nms.multi_classes_nms),
+        },
+    }
+
+
+def _same(a, b) -> bool:
+    """JSON values equal with their kinds: true is not 1, 1 equals 1.0, NaN equals nothing."""
+    if isinstance(a, bool) or isinstance(b, bool):
+        return isinstance(a, bool) and isinstance(b, bool) and a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return math.isfinite(a) and a == b
+    return type(a) is type(b) and a == b
+
+
+def _first_difference(got, want, where: str) -> Optional[Tuple[str, str]]:
+    """(field, what) of the first place where `got` (the manifest) departs from `want`."""
+    if isinstance(want, dict):
+        if not isinstance(got, dict):
+            return where, f"must be a mapping, got {type(got).__name__}"
+        for k in want:
+            if k not in got:
+                return f"{where}.{k}", "is missing"
+        for k in got:
+            if k not in want:
+                return f"{where}.{k}", f"is not a field of this schema (known: {', '.join(want)})"
+        for k in want:
+            d = _first_difference(got[k], want[k], f"{where}.{k}")
+            if d:
+                return d
+        return None
+    if isinstance(want, list):
+        if not isinstance(got, list):
+            return where, f"must be a list, got {type(got).__name__}"
+        if len(got) != len(want):
+            return where, f"has {len(got)} entries, the config gives {len(want)}"
+        for i, (g, w) in enumerate(zip(got, want)):
+            d = _first_difference(g, w, f"{where}[{i}]")
+            if d:
+                return d
+        return None
+    if not _same(got, want):
+        return where, f"is {got!r}, the manifest's config gives {want!r}"
+    return None
+
+
+_CHECKPOINT_SUFFIXES = (".pth", ".pt", ".ckpt", ".tar")
+
+
+def _looks_like_checkpoint(path: Path) -> bool:
+    """A torch file: zip serialisation ('PK'), legacy pickle (protocol byte 0x80), or its suffix."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError:
+        return False
+    if head.startswith(b"PK\x03\x04") or head[:1] == b"\x80":
+        return True
+    return path.suffix.lower() in _CHECKPOINT_SUFFIXES and not head.lstrip().startswith(b"{")
+
+
+def _config_error(manifest_path: Path, e: Exception) -> "ArtifactError":
+    """ConfigError 'PATH: message' → ArtifactError naming field 'config.PATH'."""
+    path, sep, msg = str(e).partition(": ")
+    if not sep or " " in path:
+        path, msg = "", str(e)
+    field = f"config.{path}" if path else "config"
+    return ArtifactError(f"{manifest_path}: field '{field}': {msg}")
+
+
+def _check_pipeline(manifest: Dict[str, Any], manifest_path: Path) -> None:
+    from .. import config as cfgmod
+
+    raw = _require(manifest, "config", dict, "", manifest_path)
+    try:
+        cfg = cfgmod.from_dict(raw)
+    except (cfgmod.ConfigError, ValueError, TypeError) as e:
+        raise _config_error(manifest_path, e) from None
+    want = plan_from_config(cfg)
+    diff = _first_difference(manifest["pipeline"], want, "pipeline")
+    if diff:
+        field, what = diff
+        raise ArtifactError(
+            f"{manifest_path}: field '{field}' {what}; the pipeline must be the plan det6d-export "
+            "derives from field 'config' (re-export instead of editing the manifest)"
+        )
+
+
+def load_mlp_weights(manifest: Dict[str, Any]) -> Dict[str, np.ndarray]:
+    """The arrays of the manifest's ``mlp_weights`` file (``{}`` when the artifact has none),
+    checked: a readable ``.npz`` without pickles, every array float32 (or castable float),
+    1- or 2-D and finite. Errors name the file and the array."""
+    mw = manifest.get("mlp_weights")
+    if mw is None:
+        return {}
+    file = Path(manifest["_dir"]) / mw["file"]
+    try:
+        with np.load(file, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile / numpy raise several types for a broken file
+        raise ArtifactError(f"{file}: cannot read the MLP weights ({type(e).__name__}: {e})") from e
+    for k, v in arrays.items():
+        if v.dtype.kind != "f" or v.ndim not in (1, 2):
+            raise ArtifactError(
+                f"{file}: array '{k}': expected a 1-D or 2-D float32 array, got dtype {v.dtype} "
+                f"shape {v.shape}"
+            )
+        bad = ~np.isfinite(v)
+        if bad.any():
+            at = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ArtifactError(
+                f"{file}: array '{k}': expected finite values, got {int(bad.sum())} NaN/Inf "
+                f"(first at {at}: {v[at]}); the file is corrupt or the model diverged"
+            )
+    return arrays
+
+
+def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any]) -> None:
+    """The head's static output widths against the config: ``cls_logits`` has one column per class
+    and ``reg_codes`` the box code's ``code_size`` (what the decoder reads). `sessions` maps graph
+    names to objects with ``get_outputs()`` (onnxruntime sessions)."""
+    from .. import config as cfgmod
+
+    cfg = cfgmod.from_dict(manifest["config"])
+    graph = manifest["pipeline"]["head_sa"]["graphs"]["post"]
+    want = {"cls_logits": cfg.num_class, "reg_codes": cfg.coder.code_size}
+    why = {
+        "cls_logits": f"{cfg.num_class} class(es) in field 'config.CLASS_NAMES'",
+        "reg_codes": (
+            f"code_size {cfg.coder.code_size} of field "
+            "'config.MODEL.POINT_HEAD.TARGET_CONFIG.BOX_CODER_CONFIG' (angle_bin_num "
+            f"{cfg.coder.angle_bin_num}, pitch rule {cfg.coder.pitch!r})"
+        ),
+    }
+    sess = sessions.get(graph)
+    if sess is None:
+        return
+    file = Path(manifest["_dir"]) / manifest["graphs"][graph]["file"]
+    for o in sess.get_outputs():
+        if o.name in want and len(o.shape) == 2 and isinstance(o.shape[1], int):
+            if o.shape[1] != want[o.name]:
+                raise ArtifactError(
+                    f"{file}: output '{o.name}' of graph '{graph}' has {o.shape[1]} columns, "
+                    f"expected {want[o.name]} ({why[o.name]})"
+                )
+
+
 def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
     """Read and validate ``<artifact>/manifest.json``; return it with ``_dir`` set to the folder.
 
     `artifact` may be the directory or the manifest file itself. Checks the schema version, the
-    presence and types of the fields the runtime reads, that every graph file exists, and (by
-    default) its sha256.
+    presence and types of the fields the runtime reads, that every graph file exists, (by default)
+    its sha256, the ``config`` with :mod:`det6d_rt.config`, that ``pipeline`` is the plan derived
+    from it (:func:`plan_from_config`), and that the MLP weights are finite
+    (:func:`load_mlp_weights`).
     """
     path = Path(artifact)
     if not path.exists():
@@ -107,12 +332,21 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
         directory, manifest_path = path, path / MANIFEST
     else:
         directory, manifest_path = path.parent, path
+        if _looks_like_checkpoint(path):
+            raise ArtifactError(
+                f"{path}: this is a PyTorch checkpoint, not a det6d_rt artifact; export it first: "
+                f"det6d-export {path} (writes {path.with_suffix('.det6d')}/, which Detector reads)"
+            )
     if not manifest_path.is_file():
         raise ArtifactError(f"{manifest_path}: artifact manifest not found")
     try:
         manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ArtifactError(f"{manifest_path}: not valid JSON ({e})") from e
+    except RecursionError:
+        raise ArtifactError(
+            f"{manifest_path}: not a det6d_rt manifest (JSON nested too deeply to read)"
+        ) from None
     if not isinstance(manifest, dict):
         raise ArtifactError(
             f"{manifest_path}: expected a JSON object, got {type(manifest).__name__}"
@@ -160,6 +394,8 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                     f"{manifest_path}: field '{where}mlps.{g}' must be a list of layer counts"
                 )
         _check_file(directory, file, digest, where, "weights", manifest_path, verify_checksums)
+    _check_pipeline(manifest, manifest_path)
     manifest["_dir"] = str(directory)
     manifest["_path"] = str(manifest_path)
+    load_mlp_weights(manifest)  # finite float arrays (~25 ms for the default model)
     return manifest
