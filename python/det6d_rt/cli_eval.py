@@ -92,20 +92,46 @@ def main_eval(argv: Optional[List[str]] = None) -> int:
     from .eval import evaluate, format_table, full_pose_iou_available, to_json
     from .eval.io import fill_missing_bboxes, load_eval_inputs, missing_bbox, png_shape
 
+    if a.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            p.error('--plot needs matplotlib: pip install ".[viz]" (from a det6d_rt checkout)')
     try:
         ids, gts, dts = load_eval_inputs(a.gt, a.pred, a.split)
     except (ValueError, FileNotFoundError) as e:
         p.error(str(e))
+    gt_files = [str(Path(a.gt) / f"{i}.txt") for i in ids]
+    dt_files = [str(Path(a.pred) / f"{i}.txt") for i in ids]
     if a.calib:
         from .data.calib import Calibration
         from .eval.io import normalize_anno
 
         cdir = Path(a.calib)
+        outside, first = 0, None
         for n, (i, d) in enumerate(zip(ids, dts)):
             if len(d["name"]) and missing_bbox(d).any():
-                calib = Calibration.from_file(cdir / f"{i}.txt")
+                cfile = cdir / f"{i}.txt"
+                try:
+                    calib = Calibration.from_file(cfile)
+                except (OSError, ValueError) as e:
+                    p.error(f"--calib: {cfile}: cannot read the calibration ({e})")
                 shape = png_shape(cdir.parent / "image_2" / f"{i}.png")
-                dts[n] = fill_missing_bboxes(normalize_anno(d, f"{a.pred}/{i}.txt"), calib, shape)
+                d = fill_missing_bboxes(normalize_anno(d, dt_files[n]), calib, shape)
+                # Still no 2D box: the box projects outside image 2. The KITTI evaluation ignores
+                # detections below its minimum 2D height, so leaving them out is what it would do.
+                miss = missing_bbox(d)
+                if miss.any():
+                    outside += int(miss.sum())
+                    first = first or dt_files[n]
+                    d = {k: np.asarray(v)[~miss] for k, v in d.items()}
+                dts[n] = d
+        if outside:
+            print(
+                f"note: {outside} detection(s) project outside image 2 (e.g. in {first}): not "
+                "evaluated (KITTI evaluates the camera field of view only)",
+                file=sys.stderr,
+            )
     metrics = ["bbox", "bev", "3d"]
     if not a.no_9dof:
         if full_pose_iou_available():
@@ -121,6 +147,7 @@ def main_eval(argv: Optional[List[str]] = None) -> int:
             classes=classes,
             metrics=metrics,
             progress=_Progress(not a.quiet and len(ids) >= 200),
+            sources=(gt_files, dt_files),
         )
     except ValueError as e:
         p.error(str(e))

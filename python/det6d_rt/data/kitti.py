@@ -44,6 +44,8 @@ __all__ = [
     "anno_to_lidar_boxes",
     "lidar_boxes_to_anno",
     "image_bbox",
+    "in_image",
+    "result_lines",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -82,19 +84,47 @@ def empty_anno(n: int = 0) -> Dict[str, np.ndarray]:
     }
 
 
+def _check_row(v, name: str, where: str) -> None:
+    """Values of one parsed line: finite, an integer occlusion level, sizes >= 0 (DontCare rows
+    carry the KITTI placeholders -1 / -1000 / -10 and are only checked for finiteness)."""
+    fields = ("truncated", "occluded", "alpha", "bbox left", "bbox top", "bbox right",
+              "bbox bottom", "height", "width", "length", "x", "y", "z", "rotation_y")
+    extra = {1: ("score",), 2: ("pitch", "roll"), 3: ("score", "pitch", "roll")}.get(len(v) - 14, ())
+    for key, x in zip(fields + extra, v):
+        if not np.isfinite(x):
+            raise ValueError(f"{where}: field '{key}': expected a finite number, got {x}")
+    occ = v[1]
+    if occ != int(occ) or not -1 <= occ <= 3:
+        raise ValueError(
+            f"{where}: field 'occluded': expected an integer level -1..3 (0 visible .. 3 unknown, "
+            f"-1 for detections), got {occ:g}")
+    if not -1 <= v[0] <= 1:
+        raise ValueError(
+            f"{where}: field 'truncated': expected 0..1 (or -1 for detections), got {v[0]:g}")
+    if name != "DontCare":
+        for key, x in zip(("height", "width", "length"), v[7:10]):
+            if x < 0:
+                raise ValueError(f"{where}: field '{key}': expected a size >= 0 m, got {x:g}")
+
+
 def parse_label_lines(lines: Sequence[str], source: str = "<label>") -> Dict[str, np.ndarray]:
-    rows = [ln.split() for ln in lines if ln.strip()]
-    anno = empty_anno(len(rows))
-    if not rows:
+    """Anno of label / result lines. Errors name `source`, the line and the field: wrong field
+    count, non-numeric or non-finite values, a fractional or out-of-range ``occluded``,
+    ``truncated`` outside [-1, 1], negative sizes (except on DontCare rows)."""
+    numbered = [(i + 1, ln.split()) for i, ln in enumerate(lines) if ln.strip()]
+    anno = empty_anno(len(numbered))
+    if not numbered:
         return anno
     names = []
-    for i, r in enumerate(rows):
+    for i, (line_no, r) in enumerate(numbered):
+        where = f"{source}: line {line_no}"
         if len(r) not in (15, 16, 17, 18):
-            raise ValueError(f"{source}: line {i + 1}: expected 15-18 fields, got {len(r)}")
+            raise ValueError(f"{where}: expected 15-18 fields, got {len(r)}")
         try:
             v = [float(x) for x in r[1:]]
         except ValueError as e:
-            raise ValueError(f"{source}: line {i + 1}: non-numeric field ({e})") from e
+            raise ValueError(f"{where}: non-numeric field ({e})") from e
+        _check_row(v, r[0], where)
         names.append(r[0])
         anno["truncated"][i] = v[0]
         anno["occluded"][i] = int(v[1])
@@ -115,8 +145,15 @@ def parse_label_lines(lines: Sequence[str], source: str = "<label>") -> Dict[str
 
 
 def read_label(path: PathLike) -> Dict[str, np.ndarray]:
-    with open(path) as f:
-        return parse_label_lines(f.readlines(), source=os.fspath(path))
+    """Anno of a label / result file (see :func:`parse_label_lines`; errors name the file)."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            lines = f.readlines()
+    except UnicodeDecodeError as e:
+        raise ValueError(
+            f"{os.fspath(path)}: not a KITTI text file (byte {e.start} is not UTF-8 text: "
+            f"{e.object[e.start:e.start + 1]!r})") from None
+    return parse_label_lines(lines, source=os.fspath(path))
 
 
 def format_label_lines(anno: Dict[str, np.ndarray], *, with_score: bool = False, with_pose: Optional[bool] = None) -> list:
@@ -206,3 +243,46 @@ def lidar_boxes_to_anno(
     if scores is not None:
         anno["score"] = np.asarray(scores, dtype=np.float64).reshape(n)
     return anno
+
+
+def in_image(boxes: np.ndarray, calib, image_shape: Sequence[int]) -> np.ndarray:
+    """(N,) bool: LiDAR boxes (N, 7 | 9) that KITTI can evaluate in image 2 of `image_shape`
+    (height, width): at least one corner in front of the camera and a projected 2D box that keeps a
+    positive width and height after clipping to the image (a box entirely outside the image clips
+    to a zero-width box, which the KITTI difficulty filters cannot use)."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    if boxes.shape[0] == 0:
+        return np.zeros(0, dtype=bool)
+    _, depth = calib.lidar_to_img(boxes_to_corners(boxes).reshape(-1, 3))
+    front = (depth.reshape(-1, 8) > 0).any(axis=1)
+    bb = image_bbox(boxes, calib, image_shape)
+    with np.errstate(invalid="ignore"):
+        return front & (bb[:, 2] > bb[:, 0]) & (bb[:, 3] > bb[:, 1])
+
+
+def result_lines(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    names,
+    calib,
+    image_shape: Optional[Sequence[int]] = None,
+) -> list:
+    """KITTI result lines of detections: LiDAR boxes (N, 7 | 9), scores (N,), class names.
+
+    ``type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y score pitch roll`` with
+    truncated / occluded -1 (unknown), rotation_y and alpha wrapped to [-pi, pi) (KITTI's range),
+    and the 2D box of the projected corners. With `image_shape` (height, width) the 2D boxes are
+    clipped to the image and boxes outside it (:func:`in_image`) are left out: KITTI evaluates the
+    camera field of view only, and their clipped 2D box would have zero width.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64)
+    n = boxes.shape[0]
+    if n == 0:
+        return []
+    anno = lidar_boxes_to_anno(boxes, calib, names, scores, image_shape)
+    anno["truncated"][:] = -1
+    anno["occluded"][:] = -1
+    if image_shape is not None:
+        keep = in_image(boxes, calib, image_shape)
+        anno = {k: v[keep] for k, v in anno.items()}
+    return format_label_lines(anno, with_score=True, with_pose=True)

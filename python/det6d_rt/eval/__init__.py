@@ -72,6 +72,7 @@ def evaluate(
     metrics: Union[str, Sequence[str]] = "auto",
     r3dm: bool = True,
     progress: Optional[Callable[[str, int, int], None]] = None,
+    sources: Optional[Sequence[Sequence[str]]] = None,
 ) -> dict:
     """KITTI AP (official semantics), R3DM and the 9-DoF AP of detections `dt` against ground truth
     `gt`.
@@ -85,6 +86,8 @@ def evaluate(
     metrics : subset of ("bbox", "bev", "3d", "9dof"); "auto" = all four, "9dof" only when
         :func:`full_pose_iou_available`. "bbox" includes AOS when the detections carry alphas.
     r3dm : also the centre-distance metrics (AP_cd, ATS, ASS, AOS, RODS).
+    sources : optional (gt names, dt names), one per frame (e.g. the label / result file paths):
+        what error messages call the frames; default ``gt[<frame>]`` / ``dt[<frame>]``.
 
     Returns
     -------
@@ -95,8 +98,33 @@ def evaluate(
     for c in classes:
         if c not in CLASS_NAMES:
             raise ValueError(f"classes: expected names from {CLASS_NAMES}, got {c!r}")
-    gts = [normalize_anno(a, f"gt[{i}]") for i, a in zip(ids, gts)]
-    dts = [normalize_anno(a, f"dt[{i}]") for i, a in zip(ids, dts)]
+    if sources is not None:
+        gt_names, dt_names = (list(map(str, s)) for s in sources)
+        if len(gt_names) != len(ids) or len(dt_names) != len(ids):
+            raise ValueError(
+                f"sources: expected two lists of {len(ids)} names, got {len(gt_names)} and "
+                f"{len(dt_names)}"
+            )
+    else:
+        gt_names, dt_names = [f"gt[{i}]" for i in ids], [f"dt[{i}]" for i in ids]
+    gts = [normalize_anno(a, w) for w, a in zip(gt_names, gts)]
+    dts = [normalize_anno(a, w) for w, a in zip(dt_names, dts)]
+    for w, g in zip(gt_names, gts):
+        care = g["name"] != "DontCare"
+        for key in ("location", "dimensions", "rotation_y", "pitch", "roll", "bbox"):
+            v = np.asarray(g[key], dtype=np.float64)
+            bad = ~np.isfinite(v).all(axis=tuple(range(1, v.ndim)))
+            if bad.any():
+                raise ValueError(
+                    f"{w}: {key}: expected finite values, got non-finite in row(s) "
+                    f"{np.flatnonzero(bad)[:5].tolist()}"
+                )
+        neg = care & (g["dimensions"] < 0).any(axis=1)
+        if neg.any():
+            raise ValueError(
+                f"{w}: dimensions: expected sizes >= 0, got negative in row(s) "
+                f"{np.flatnonzero(neg)[:5].tolist()}"
+            )
     for a in gts + dts:
         a["_name_lower"] = np.char.lower(a["name"])
     if metrics == "auto":
@@ -105,19 +133,25 @@ def evaluate(
     for m in metrics:
         if m not in ("bbox", "bev", "3d", "9dof"):
             raise ValueError(f"metrics: expected a subset of bbox, bev, 3d, 9dof, got {m!r}")
-    for i, d in zip(ids, dts):
+    for w, d in zip(dt_names, dts):
         for key in ("score", "location", "dimensions", "rotation_y", "pitch", "roll"):
             arr = np.isfinite(np.asarray(d[key], dtype=np.float64))
             bad = ~arr.all(axis=tuple(range(1, arr.ndim)))
             if bad.any():
                 raise ValueError(
-                    f"dt[{i}]: {key}: expected finite values, got non-finite in row(s) "
+                    f"{w}: {key}: expected finite values, got non-finite in row(s) "
                     f"{np.flatnonzero(bad)[:5].tolist()}"
                 )
+        neg = (d["dimensions"] < 0).any(axis=1)
+        if neg.any():
+            raise ValueError(
+                f"{w}: dimensions: expected sizes >= 0, got negative in row(s) "
+                f"{np.flatnonzero(neg)[:5].tolist()}"
+            )
         miss = missing_bbox(d)
         if metrics and miss.any():
             raise ValueError(
-                f"dt[{i}]: {int(miss.sum())} detection(s) without a 2D box; the difficulty filters "
+                f"{w}: {int(miss.sum())} detection(s) without a 2D box; the difficulty filters "
                 "need one (project them with the calibration: "
                 "det6d_rt.eval.io.fill_missing_bboxes / det6d-eval --calib)"
             )
@@ -199,7 +233,7 @@ def format_table(result: dict, recall: str = "R40") -> str:
     if extra:
         lines.append("")
         lines.append(
-            f"{'class':<11}{'IoU':>5} | {'measure':<8}"
+            f"{'class':<11}{'IoU':>5} | {'measure':<9}"
             f" {'easy':>6} {'mod':>6} {'hard':>6} {'all':>6}"
         )
         for c, cls in enumerate(result["classes"]):
@@ -212,7 +246,7 @@ def format_table(result: dict, recall: str = "R40") -> str:
                     for k in range(2):
                         lines.append(
                             f"{cls:<11}{res['min_overlaps'][k, c]:>5.2f} | "
-                            f"{name + ('' if k == 0 else ' (l)'):<8}"
+                            f"{name + ('' if k == 0 else ' (l)'):<9}"
                             + "".join(f" {v:>6.2f}" for v in ap[c, :, k])
                         )
     lines.append(

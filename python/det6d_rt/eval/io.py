@@ -29,7 +29,13 @@ PathLike = Union[str, os.PathLike]
 
 def read_split(path: PathLike) -> List[str]:
     """Frame ids of an ImageSets-style file (one id per line; blank lines skipped)."""
-    return [ln.strip() for ln in Path(path).read_text().splitlines() if ln.strip()]
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{os.fspath(path)}: split file not found") from None
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{os.fspath(path)}: not a text split file (byte {e.start})") from None
+    return [ln.strip() for ln in text.splitlines() if ln.strip()]
 
 
 def load_label_dir(folder: PathLike, ids: Optional[Sequence[str]] = None) -> Dict[str, dict]:
@@ -53,9 +59,12 @@ def load_eval_inputs(
 
     Frames are the split's ids (every one must have a ground-truth file) or, without a split, every
     ground-truth file. A frame without a prediction file has no detections. A prediction file for a
-    frame that has no ground truth is an error (it usually means mismatched folders).
+    frame that has no ground truth is an error (it usually means mismatched folders), and so is an
+    empty set of frames (an AP over nothing would read as 0). File errors name the file and line.
     """
     gt_dir, pred_dir = Path(gt_dir), Path(pred_dir)
+    if not gt_dir.is_dir():
+        raise FileNotFoundError(f"{gt_dir}: not a folder")
     if not pred_dir.is_dir():
         raise FileNotFoundError(f"{pred_dir}: not a folder")
     pred_ids = sorted(f.stem for f in pred_dir.glob("*.txt"))
@@ -76,6 +85,10 @@ def load_eval_inputs(
             f"{pred_dir}: predictions for {len(orphan)} frame(s) without ground truth, "
             f"e.g. {orphan[:3]}"
         )
+    if not ids:
+        where = f"{split}: the split lists no frame ids" if split is not None else (
+            f"{gt_dir}: no ground-truth *.txt files")
+        raise ValueError(f"{where}; nothing to evaluate")
     dt = load_label_dir(pred_dir, ids)
     return ids, [gt[i] for i in ids], [dt.get(i, empty_anno(0)) for i in ids]
 
