@@ -205,4 +205,12 @@ def test_predict_from_raw_scan(case, ours, kitti_dir):
 def test_config_is_the_reconstructed_one(case_a_dir):
     ours = C.default_config("det6d_car")
     reconstructed = C.from_yaml(case_a_dir / "det6d_car_reconstructed.yaml")
-    assert reconstructed.model == ours.model and reconstructed.data_config == ours.data_config
+    # The training-only augmentation section is ours (the reconstruction has none): it does not
+    # change the network or its input pipeline at inference.
+    import dataclasses
+
+    def inference(dc):
+        return dataclasses.replace(dc, data_augmentor=None)
+
+    assert reconstructed.model == ours.model
+    assert inference(reconstructed.data_config) == inference(ours.data_config)
