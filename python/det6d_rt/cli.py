@@ -5,12 +5,15 @@ a trained model replaces it in a later release) once into a cache folder, then r
 detector on the built-in scan and prints the detections and the latency per stage. Exporting needs the
 ``export`` extra (torch, onnx); running the artifact afterwards needs neither.
 ``det6d-rt demo --ops`` times the SA1 point ops alone (no torch, no model).
+``det6d-rt info`` prints the versions, the CPU, the SIMD paths the C++ kernels take and the threads.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
+import platform
 import sys
 import time
 from pathlib import Path
@@ -65,16 +68,35 @@ def _cache_dir() -> Path:
     return Path(base) / "det6d_rt"
 
 
+def _demo_key() -> str:
+    """Content hash of what the demo artifact is made of: the sources of the exporter, the model
+    the random weights are drawn for, the runtime's manifest contract and the config code, plus
+    the shipped default config. A commit that changes any of them gets a fresh export instead of a
+    stale cached one (the package version alone does not change between commits)."""
+    import det6d_export
+
+    here = Path(__file__).resolve().parent
+    files = sorted(Path(det6d_export.__file__).resolve().parent.glob("*.py"))
+    files += sorted((here / "model").glob("*.py"))
+    files += [here / "runtime" / "artifact.py", here / "config.py", here / "box_coder.py"]
+    files += [here / "configs" / "det6d_car.yaml"]
+    h = hashlib.sha256(__version__.encode())
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def demo_detector(artifact: Optional[Path], threads: Optional[int], repeats: int) -> int:
     """Export the bundled random-weight model if needed, then detect on the built-in scan."""
     if artifact is None:
-        artifact = _cache_dir() / f"demo_det6d_car_seed0_v{__version__}.det6d"
+        try:
+            from det6d_export.cli import main as export_main
+        except ImportError as e:  # the export package ships in the wheel; torch / onnx may not
+            print(f"det6d-rt demo: cannot export the demo model ({e})", file=sys.stderr)
+            return 2
+        artifact = _cache_dir() / f"demo_det6d_car_seed0_{_demo_key()}.det6d"
         if not (artifact / "manifest.json").is_file():
-            try:
-                from det6d_export.cli import main as export_main
-            except ImportError as e:  # the export package ships in the wheel; torch / onnx may not
-                print(f"det6d-rt demo: cannot export the demo model ({e})", file=sys.stderr)
-                return 2
             print(f"exporting the bundled demo model (random weights, seed 0) to {artifact} ...")
             code = export_main(["--random-weights", "0", "-o", str(artifact), "--no-verify", "--quiet"])
             if code != 0:
@@ -87,8 +109,78 @@ def demo_detector(artifact: Optional[Path], threads: Optional[int], repeats: int
     return run_main(args)
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="det6d-rt", description=__doc__)
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "Hardware", "Model")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def _cpu_flags() -> set:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def info() -> None:
+    """Versions, CPU, the kernels' SIMD paths and the thread settings, one fact per line."""
+    from . import _ext
+
+    try:
+        import onnxruntime as ort
+
+        ort_v = f"{ort.__version__} ({', '.join(ort.get_available_providers())})"
+    except ImportError:
+        ort_v = 'not installed (pip install ".")'
+    flags = _cpu_flags()
+    isa = [n for n, f in (("AVX-512F", "avx512f"), ("AVX2", "avx2"), ("FMA", "fma"),
+                          ("NEON", "asimd")) if f in flags]
+    lanes = {16: "AVX-512", 8: "AVX2", 4: "SSE2 / NEON", 1: "scalar"}
+    w = _ext._fps_vector_width()  # measured from the extension: the FPS kernels' own choice
+
+    def level(env: str, avx2_name: str) -> str:
+        # the other kernels pick AVX-512 > AVX2 > portable from the CPU flags, capped by `env`
+        cap = os.environ.get(env, "")
+        if cap == "scalar" or "avx2" not in flags:
+            return "portable"
+        return "AVX-512" if "avx512f" in flags and cap != "avx2" else avx2_name
+
+    mlp = level("DET6D_MLP_ISA", "AVX2 + FMA") if _ext.mlp_max_has_fast_path() else "portable"
+    bq = level("DET6D_BQ_ISA", "AVX2")
+    try:
+        affinity = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover - non-Linux
+        affinity = os.cpu_count() or 1
+    caps = [f"{k}={os.environ[k]}" for k in ("DET6D_MLP_ISA", "DET6D_BQ_ISA",
+                                             "DET6D_FPS_VECTOR_WIDTH") if k in os.environ]
+    rows = [
+        ("det6d_rt", f"{__version__} ({Path(__file__).resolve().parent})"),
+        ("python", f"{platform.python_version()} ({sys.executable})"),
+        ("numpy", np.__version__),
+        ("onnxruntime", ort_v),
+        ("cpu", f"{_cpu_model()} ({platform.machine()}; {' '.join(isa) or 'no AVX2 / AVX-512'})"),
+        ("simd", f"FPS {w} lanes ({lanes.get(w, '?')}); ball query {bq}; fused MLP {mlp}"
+                 + (f"; capped by {' '.join(caps)}" if caps else "")),
+        ("threads", f"{_ext.hardware_threads()} hardware, {affinity} usable by this process, "
+                    f"C++ ops now {_ext.get_num_threads()} (Detector(num_threads=...) sets it)"),
+    ]
+    for k, v in rows:
+        print(f"{k:<12} {v}")
+
+
+def _main(argv: Optional[List[str]] = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="det6d-rt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser("demo", help="run the detector on the built-in scan and print timings")
     p_demo.add_argument("--artifact", type=Path, default=None,
@@ -96,18 +188,25 @@ def main(argv: Optional[List[str]] = None) -> int:
     p_demo.add_argument("--threads", type=int, default=None, help="thread budget (default: all cores)")
     p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (median is printed)")
     p_demo.add_argument("--ops", action="store_true", help="time the SA1 point ops only (no model)")
-    sub.add_parser("info", help="print versions and thread settings")
+    sub.add_parser(
+        "info", help="print versions (numpy, onnxruntime), CPU model, SIMD paths and threads")
     args = parser.parse_args(argv)
     if args.command == "demo":
         if args.ops:
             return demo_ops(args.threads or 2)
         return demo_detector(args.artifact, args.threads, args.repeats)
     if args.command == "info":
-        from . import _ext
-
-        print(f"det6d_rt {__version__}; hardware threads {_ext.hardware_threads()}; numpy {np.__version__}")
+        info()
         return 0
     return 2
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    """The ``det6d-rt`` console script (a pipe closed early, ``det6d-rt demo | head``, ends it
+    quietly with status 1 instead of a BrokenPipeError traceback)."""
+    from .runtime.__main__ import quiet_broken_pipe
+
+    return quiet_broken_pipe(_main, argv)
 
 
 if __name__ == "__main__":

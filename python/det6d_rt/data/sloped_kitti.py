@@ -241,6 +241,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     )
     p.add_argument("--preview", help="write a side-view PNG of the first frame here")
     a = p.parse_args(argv)
+    if a.preview:  # checked before the data set is written, not after
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            p.error('--preview needs matplotlib, which is not installed: pip install ".[viz]" '
+                    "(from a det6d_rt checkout)")
 
     try:
         src_dir = resolve_split_dir(Path(a.src))
@@ -265,12 +271,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     variants = [(Path(a.out), _range(a.angle, "--angle"))]
     if a.angles:
         variants = [(Path(a.out) / f"angle_{float(v):g}", float(v)) for v in a.angles.split(",")]
-    for out, ang in variants:
+    first_written: List[str] = []
+    for n, (out, ang) in enumerate(variants):
         written = build_sloped(Path(a.src), out, angle_deg=ang, **common)
         print(f"{out}: {len(written)} frames")
-    if a.preview and variants:
+        if n == 0:
+            first_written = list(written)
+    if a.preview and first_written:
         out, _ = variants[0]
-        f = written[0]
+        f = first_written[0]
         calib = Calibration.from_file(src_dir / "calib" / f"{f}.txt")
         before = read_label(src_dir / "label_2" / f"{f}.txt")
         after = read_label(out / "label_2" / f"{f}.txt")

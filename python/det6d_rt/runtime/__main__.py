@@ -9,6 +9,7 @@ when the artifact's weights are random.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -16,21 +17,67 @@ from pathlib import Path
 import numpy as np
 
 
+def quiet_broken_pipe(fn, argv) -> int:
+    """Run ``fn(argv)``; when stdout is a pipe closed early (``... | head``) exit with status 1
+    and no BrokenPipeError traceback, as other Unix tools do."""
+    try:
+        code = fn(argv)
+        sys.stdout.flush()
+        return code
+    except BrokenPipeError:
+        # Python flushes stdout again at exit; point it at devnull so that flush cannot fail too.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 1
+
+
 def main(argv=None) -> int:
+    return quiet_broken_pipe(_main, argv)
+
+
+def _main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m det6d_rt.runtime", description=__doc__.splitlines()[0]
+        prog="python -m det6d_rt.runtime",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("artifact", type=Path)
-    ap.add_argument("scan", type=Path, nargs="?", default=None)
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--top", type=int, default=10, help="detections to print")
+    ap.add_argument(
+        "artifact", type=Path, help="artifact directory written by det6d-export (or its manifest)"
+    )
+    ap.add_argument(
+        "scan",
+        type=Path,
+        nargs="?",
+        default=None,
+        help="KITTI velodyne .bin (float32 x y z intensity) or (N, 4) .npy; default: the built-in "
+        "synthetic scene",
+    )
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="thread budget of onnxruntime and the C++ ops (default: the CPUs this process may "
+        "use)",
+    )
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=10,
+        help="timed runs after one warm-up; the median latency is printed (default %(default)s)",
+    )
+    ap.add_argument(
+        "--top", type=int, default=10, help="detections to print (default %(default)s)"
+    )
     args = ap.parse_args(argv)
+    if args.threads is not None and args.threads < 1:
+        ap.error(f"--threads: expected >= 1, got {args.threads}")
+    if args.repeats < 1:
+        ap.error(f"--repeats: expected >= 1, got {args.repeats}")
     from . import ArtifactError, Detector
 
     try:
         det = Detector(args.artifact, num_threads=args.threads)
-    except ArtifactError as e:
+    except (ArtifactError, ValueError) as e:  # ArtifactError names the file and the field
         print(f"error: {e}", file=sys.stderr)
         return 1
     if args.scan is None:
@@ -41,11 +88,16 @@ def main(argv=None) -> int:
         print(f"error: {args.scan}: scan not found", file=sys.stderr)
         return 1
     else:
-        pts = (
-            np.load(args.scan)
-            if args.scan.suffix == ".npy"
-            else np.fromfile(args.scan, dtype=np.float32).reshape(-1, 4)
-        )
+        try:
+            if args.scan.suffix == ".npy":
+                pts = np.load(args.scan, allow_pickle=False)
+            else:
+                from ..data.kitti import read_velodyne
+
+                pts = read_velodyne(args.scan)
+        except (ValueError, TypeError, OSError) as e:
+            print(f"error: {args.scan}: {e}", file=sys.stderr)
+            return 1
         name = args.scan.name
     src = det.manifest.get("source", {})
     if src.get("random_weights"):
@@ -54,7 +106,11 @@ def main(argv=None) -> int:
             "below "
             "are meaningless until a trained model replaces it."
         )
-    det.run(pts)  # warm-up
+    try:
+        det.run(pts)  # warm-up; also where a malformed scan is refused
+    except (ValueError, TypeError) as e:
+        print(f"error: {name}: {e}", file=sys.stderr)
+        return 1
     walls, res = [], None
     for _ in range(max(1, args.repeats)):
         t0 = time.perf_counter()

@@ -8,7 +8,21 @@ import time
 from pathlib import Path
 from typing import Optional, Sequence
 
-__all__ = ["main", "generate"]
+__all__ = ["main", "generate", "missing_package"]
+
+_EXTRAS = {"open3d": "sim", "matplotlib": "viz"}
+
+
+def missing_package(name: str, why: str) -> Optional[str]:
+    """None when `name` imports, else the one line telling which extra installs it (checked before
+    any work, so a missing package never ends a long run with a traceback)."""
+    try:
+        __import__(name)
+        return None
+    except ImportError as e:  # also OSError-like failures surface as ImportError (missing .so)
+        detail = "" if type(e) is ModuleNotFoundError else f" ({e})"
+        return (f"{why} needs {name}, which is not installed{detail}: "
+                f'pip install ".[{_EXTRAS.get(name, name)}]" (from a det6d_rt checkout)')
 
 
 def _progress(i: int, n: int, t0: float, stream=sys.stderr) -> None:
@@ -55,10 +69,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         description="Write a simulated KITTI-layout LiDAR data set with true 9-DoF labels.")
     ap.add_argument("out",
                     help="output folder (KITTI layout: velodyne/, label_2/, calib/, scenes/)")
-    ap.add_argument("--frames", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--terrain", choices=["flat", "slopes", "mixed", "overpass"], default="mixed")
-    ap.add_argument("--beams", type=int, choices=[64, 32, 16], default=64)
+    ap.add_argument("--frames", type=int, default=10,
+                    help="number of frames (scans) to write (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="seed of the random worlds: same seed and frame index, same frame "
+                         "(default %(default)s)")
+    ap.add_argument("--terrain", choices=["flat", "slopes", "mixed", "overpass"], default="mixed",
+                    help="ground of the worlds (default %(default)s)")
+    ap.add_argument("--beams", type=int, choices=[64, 32, 16], default=64,
+                    help="LiDAR rows (HDL-64E-like; default %(default)s)")
     ap.add_argument("--start", type=int, default=0, help="index of the first frame")
     ap.add_argument("--label-all", action="store_true",
                     help="label objects outside the camera's view too (truncated = 1)")
@@ -73,6 +92,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         ap.error(f"--frames: expected >= 0, got {a.frames}")
     if a.start < 0:
         ap.error(f"--start: expected >= 0, got {a.start}")
+    for name, why in (("open3d", "det6d-sim (ray casting)"),) + (
+            (("matplotlib", "det6d-sim --preview"),) if a.preview else ()):
+        msg = missing_package(name, why)
+        if msg:
+            print(f"det6d-sim: {msg}", file=sys.stderr)
+            return 2
     generate(a.out, a.frames, a.seed, a.terrain, a.beams, a.preview, a.label_all, a.start,
              a.threads, progress=not a.quiet, motion=a.motion)
     return 0
