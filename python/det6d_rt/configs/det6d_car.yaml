@@ -14,6 +14,37 @@ DATA_CONFIG:
     POINT_CLOUD_RANGE: [0, -40, -3, 70.4, 40, 1]
     FOV_POINTS_ONLY: True
 
+    # Training augmentation, run in this order (DESIGN §11; keys: det6d_rt.train.augmentor).  GT sampling has
+    # SASA's values; each object is placed on the ground plane fitted to the scan under it, with that plane's
+    # pitch and roll (the official code pastes flat).  DB_INFO_PATH is the JSON index det6d-gt-db writes,
+    # relative to the data folder.  Slope-Aug: De6D never published its values (guess: official mode with
+    # SlopedKITTI's ranges on half of the frames).  Flip / rotation / scaling: OpenPCDet kitti_dataset.yaml
+    # values (no ENABLE_PROB: each flip axis with p = 0.5, rotation and scaling always).
+    DATA_AUGMENTOR:
+        DISABLE_AUG_LIST: ['placeholder']
+        AUG_CONFIG_LIST:
+            -   NAME: gt_sampling
+                USE_ROAD_PLANE: True
+                DB_INFO_PATH: [gt_database_train/db_infos.json]
+                PREPARE: {filter_by_min_points: ['Car:5'], filter_by_difficulty: [-1]}
+                SAMPLE_GROUPS: ['Car:15']
+                NUM_POINT_FEATURES: 4
+                DATABASE_WITH_FAKELIDAR: False
+                REMOVE_EXTRA_WIDTH: [0.0, 0.0, 0.0]
+                LIMIT_WHOLE_SCENE: False
+            -   NAME: slope_augmentation
+                MODE: official
+                PROB: 0.5                 # guess
+                DISTANCE: [14.0, 30.0]    # guess (m)
+                ANGLE_DEG: [10.0, 20.0]   # guess
+                SMOOTH: False             # the De6D code's default
+            -   NAME: random_world_flip
+                ALONG_AXIS_LIST: ['x']
+            -   NAME: random_world_rotation
+                WORLD_ROT_ANGLE: [-0.78539816, 0.78539816]
+            -   NAME: random_world_scaling
+                WORLD_SCALE_RANGE: [0.95, 1.05]
+
     POINT_FEATURE_ENCODING: {
         encoding_type: absolute_coordinates_encoding,
         used_feature_list: ['x', 'y', 'z', 'intensity'],
