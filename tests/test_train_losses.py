@@ -518,20 +518,20 @@ def test_plain_3dssd_has_no_sasa_terms(rng):
     assert L.LossConfig.from_config(cfg).sasa is None
     out["sa_conf_logits"] = [None, None, None]
     targets["sa_labels"] = [None, None, None]
-    loss, terms = L.compute_losses(out, targets, cfg)
+    _, terms = L.compute_losses(out, targets, cfg)
     assert not any("sasa" in k or "pitch" in k for k in terms)
     want = _np_losses(cfg, code, out, targets)
     assert terms["loss"] == pytest.approx(want["loss"], rel=2e-5)
 
 
 def test_losses_no_positive_and_overflowing_background(rng):
-    cfg, code, out, targets = _loss_case("ground_aware", rng)
+    cfg, _, out, targets = _loss_case("ground_aware", rng)
     with torch.no_grad():
         out["reg_codes"][~(targets["cls_labels"] > 0), 3:6] = 200.0  # exp → inf in float32
     loss, terms = L.compute_losses(out, targets, cfg)
     loss.backward()
     assert math.isfinite(terms["loss"]) and torch.isfinite(out["reg_codes"].grad).all()
-    cfg, code, out, targets = _loss_case("ground_aware", rng)
+    cfg, _, out, targets = _loss_case("ground_aware", rng)
     targets["cls_labels"] = torch.zeros_like(targets["cls_labels"])
     loss, terms = L.compute_losses(out, targets, cfg)
     loss.backward()
@@ -603,7 +603,7 @@ def test_loss_config_errors_name_the_key_path():
 
 
 def test_loss_weights_default_to_one_and_scale_terms(rng):
-    cfg, code, out, targets = _loss_case("ground_aware", rng)
+    cfg, _, out, targets = _loss_case("ground_aware", rng)
     _, t1 = L.compute_losses(out, targets, cfg)
     lc = cfg.head.loss_config.value()
     lc["LOSS_WEIGHTS"].pop("point_pitch_cls_weight")  # 3.0 in the case → default 1.0

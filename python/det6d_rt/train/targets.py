@@ -101,15 +101,36 @@ def points_in_boxes(points: torch.Tensor, boxes: torch.Tensor,
     ``extra_width`` (3,) is added to (dx, dy, dz) first (the official ``enlarge_box3d``: half on
     each side).
     """
-    p = points.detach().to(torch.float64)
+    return _points_in_boxes(points, boxes, [extra_width])[0]
+
+
+def _points_in_boxes(points: torch.Tensor, boxes: torch.Tensor,
+                     extra_widths: Sequence[Optional[Sequence[float]]]) -> List[torch.Tensor]:
+    # One (N, G) mask per growth. Only the (point, box) pairs within the bounding sphere of the
+    # largest grown box are rotated into the box frame: exact (the sphere holds the box) and ~10×
+    # less work than rotating every point into every box for an SA layer of 4096 points.
+    p = points.detach().to(torch.float64)[:, :3]
     b = _boxes9(boxes.detach().to(torch.float64))
-    if b.shape[0] == 0 or p.shape[0] == 0:
-        return torch.zeros(p.shape[0], b.shape[0], dtype=torch.bool, device=points.device)
-    half = b[:, 3:6] / 2
-    if extra_width is not None:
-        half = half + torch.as_tensor(extra_width, dtype=torch.float64, device=b.device) / 2
-    local = points_to_box_frame(p, b)
-    return (local.abs() <= half[None] + _TOL).all(dim=2)
+    n, g = p.shape[0], b.shape[0]
+    masks = [torch.zeros(n, g, dtype=torch.bool, device=p.device) for _ in extra_widths]
+    if n == 0 or g == 0:
+        return masks
+    halves = []
+    for e in extra_widths:
+        h = b[:, 3:6] / 2
+        if e is not None:
+            h = h + torch.as_tensor(e, dtype=torch.float64, device=p.device) / 2
+        halves.append(h)
+    reach = torch.stack([torch.linalg.vector_norm(h, dim=1) for h in halves]).amax(dim=0)
+    dist = torch.cdist(p, b[:, 0:3], compute_mode="use_mm_for_euclid_dist")
+    pi, gi = torch.nonzero(dist <= reach[None] + 1e-6, as_tuple=True)  # slack ≫ cdist rounding
+    if pi.numel() == 0:
+        return masks
+    local = torch.einsum("kj,kjl->kl", p[pi] - b[gi, 0:3], rotation_matrices(b)[gi]).abs()
+    for mask, h in zip(masks, halves):
+        ok = (local <= h[gi] + _TOL).all(dim=1)
+        mask[pi[ok], gi[ok]] = True
+    return masks
 
 
 def first_box(mask: torch.Tensor) -> torch.Tensor:
@@ -276,9 +297,9 @@ def assign_targets(out: Dict[str, Any], gt_boxes: Sequence[torch.Tensor],
             for b, (boxes9, _) in enumerate(frames):
                 flat = boxes9.clone()
                 flat[:, 7:9] = 0.0  # the official SASA test: 7-DoF boxes
-                in_box = points_in_boxes(xyz[b], flat).any(dim=1)
                 if sasa.set_ignore_flag:
-                    in_big = points_in_boxes(xyz[b], flat, sasa.extra_width).any(dim=1)
+                    m_box, m_big = _points_in_boxes(xyz[b], flat, [None, sasa.extra_width])
+                    in_box, in_big = m_box.any(dim=1), m_big.any(dim=1)
                     lab[b, in_big & ~in_box] = -1
                     lab[b, in_box] = 1
                 else:
