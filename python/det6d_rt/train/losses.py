@@ -159,8 +159,8 @@ class LossConfig:
     beta: float = 1.0 / 9.0
     centerness_min: float = 0.0
     centerness_max: float = 1.0
-    axis_aligned_iou: bool = True
-    corner: bool = True
+    axis_aligned_iou: bool = False  # the official .get(..., False) defaults
+    corner: bool = False
     weights: LossWeights = LossWeights()
     sasa: Optional[SASALossConfig] = None
 
