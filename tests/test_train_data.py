@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from det6d_rt.boxes import boxes_to_corners, rotation_matrices
 from det6d_rt.config import ConfigError, default_config, from_dict
 from det6d_rt.data import augment as aug
@@ -52,15 +51,26 @@ def car_boxes(rng, n, z_bottom=G, x=(6, 44), y=(-14, 14)):
     for k in pick:
         cx, cy = cells[k]
         dims = [rng.uniform(3.6, 4.4), rng.uniform(1.6, 1.9), rng.uniform(1.4, 1.6)]
-        out.append([cx + rng.uniform(-1, 1), cy + rng.uniform(-1, 1), z_bottom + dims[2] / 2, *dims,
-                    rng.uniform(-np.pi, np.pi), 0.0, 0.0])
+        out.append(
+            [
+                cx + rng.uniform(-1, 1),
+                cy + rng.uniform(-1, 1),
+                z_bottom + dims[2] / 2,
+                *dims,
+                rng.uniform(-np.pi, np.pi),
+                0.0,
+                0.0,
+            ]
+        )
     return np.array(out)
 
 
 def write_frame(root: Path, fid: str, points, boxes, names=None, with_pose=True):
     write_velodyne(root / "velodyne" / f"{fid}.bin", np.asarray(points, dtype=np.float32))
     names = ["Car"] * len(boxes) if names is None else names
-    anno = lidar_boxes_to_anno(np.asarray(boxes).reshape(-1, 9), CALIB, names, image_shape=(375, 1242))
+    anno = lidar_boxes_to_anno(
+        np.asarray(boxes).reshape(-1, 9), CALIB, names, image_shape=(375, 1242)
+    )
     write_label(root / "label_2" / f"{fid}.txt", anno, with_pose=with_pose)
     (root / "calib").mkdir(parents=True, exist_ok=True)
     (root / "calib" / f"{fid}.txt").write_text(CALIB.to_text())
@@ -77,7 +87,9 @@ def source_folder(root: Path, rng, frames=3, cars=8):
     for k in range(frames):
         fid = f"{k:06d}"
         boxes = car_boxes(rng, cars)
-        pts = [flat_ground(rng, SOURCE_GROUND_TAG)] + [box_points(b, 300, rng, OBJECT_TAG) for b in boxes]
+        pts = [flat_ground(rng, SOURCE_GROUND_TAG)] + [
+            box_points(b, 300, rng, OBJECT_TAG) for b in boxes
+        ]
         write_frame(root, fid, np.concatenate(pts), boxes)
         ids.append(fid)
     write_split(root, ids)
@@ -91,7 +103,10 @@ def tilt_normal(ry, rx):
 def config_dict(steps, num_train=16384, fov=False):
     d = default_config().to_dict()
     d["DATA_CONFIG"]["FOV_POINTS_ONLY"] = fov
-    d["DATA_CONFIG"]["DATA_AUGMENTOR"] = {"DISABLE_AUG_LIST": ["placeholder"], "AUG_CONFIG_LIST": steps}
+    d["DATA_CONFIG"]["DATA_AUGMENTOR"] = {
+        "DISABLE_AUG_LIST": ["placeholder"],
+        "AUG_CONFIG_LIST": steps,
+    }
     for p in d["DATA_CONFIG"]["DATA_PROCESSOR"]:
         if p["NAME"] == "sample_points":
             p["NUM_POINTS"]["train"] = num_train
@@ -99,10 +114,15 @@ def config_dict(steps, num_train=16384, fov=False):
 
 
 GT_STEP = {
-    "NAME": "gt_sampling", "USE_ROAD_PLANE": True, "DB_INFO_PATH": ["gt_database_train/db_infos.json"],
+    "NAME": "gt_sampling",
+    "USE_ROAD_PLANE": True,
+    "DB_INFO_PATH": ["gt_database_train/db_infos.json"],
     "PREPARE": {"filter_by_min_points": ["Car:5"], "filter_by_difficulty": [-1]},
-    "SAMPLE_GROUPS": ["Car:15"], "NUM_POINT_FEATURES": 4, "DATABASE_WITH_FAKELIDAR": False,
-    "REMOVE_EXTRA_WIDTH": [0.0, 0.0, 0.0], "LIMIT_WHOLE_SCENE": False,
+    "SAMPLE_GROUPS": ["Car:15"],
+    "NUM_POINT_FEATURES": 4,
+    "DATABASE_WITH_FAKELIDAR": False,
+    "REMOVE_EXTRA_WIDTH": [0.0, 0.0, 0.0],
+    "LIMIT_WHOLE_SCENE": False,
 }
 
 
@@ -163,11 +183,16 @@ def test_gt_sampling_places_objects_on_sloped_ground(source_db, use_plane):
         under = (np.abs(local[:, 0]) <= b[3] / 2) & (np.abs(local[:, 1]) <= b[4] / 2)
         assert under.sum() > 20
         worst_ground = max(worst_ground, np.abs((ground[under, :3] - bottom) @ up).max())
-        obj = out_pts[(out_pts[:, 3] == np.float32(OBJECT_TAG)) & aug.points_in_boxes_mask(out_pts, b[None])[:, 0]]
+        obj = out_pts[
+            (out_pts[:, 3] == np.float32(OBJECT_TAG))
+            & aug.points_in_boxes_mask(out_pts, b[None])[:, 0]
+        ]
         worst_obj = max(worst_obj, abs((obj[:, :3] - bottom) @ up).min())
     if use_plane:
         assert worst_ground <= 0.05, f"ground {worst_ground:.3f} m from a pasted box's bottom face"
-        assert worst_obj <= 0.02, f"an object's lowest point is {worst_obj:.3f} m off its bottom face"
+        assert worst_obj <= 0.02, (
+            f"an object's lowest point is {worst_obj:.3f} m off its bottom face"
+        )
         assert np.allclose(pasted[:, 7], ry, atol=np.deg2rad(0.5)), np.rad2deg(pasted[:, 7])
         assert np.allclose(pasted[:, 8], rx, atol=np.deg2rad(0.5)), np.rad2deg(pasted[:, 8])
     else:  # the official flat paste: objects float over / sink into the slope
@@ -180,9 +205,13 @@ def test_ground_fit_ignores_car_bodies_and_levels_unseen_slopes():
     xy = rng.uniform(-3, 3, (800, 2))
     a, b = 0.15, -0.05
     ground = np.c_[xy, 1.0 + a * xy[:, 0] + b * xy[:, 1] + rng.normal(0, 0.003, 800)]
-    body = np.c_[rng.uniform(-2, 1, (600, 2)), 1.4 + rng.uniform(0, 1.2, 600)]  # a car over half the disc
+    body = np.c_[
+        rng.uniform(-2, 1, (600, 2)), 1.4 + rng.uniform(0, 1.2, 600)
+    ]  # a car over half the disc
     plane = gdb.fit_ground_plane(np.r_[ground, body], (0.0, 0.0), 3.0)
-    assert abs(plane.a - a) < 0.01 and abs(plane.b - b) < 0.01 and abs(plane.height(0, 0) - 1.0) < 0.01
+    assert (
+        abs(plane.a - a) < 0.01 and abs(plane.b - b) < 0.01 and abs(plane.height(0, 0) - 1.0) < 0.01
+    )
     # points on one line (a far ring): the slope across it is not observable and comes out level
     line = np.c_[np.linspace(-3, 3, 60), np.zeros(60), np.full(60, -1.5)]
     plane = gdb.fit_ground_plane(line, (0.0, 0.0), 3.0)
@@ -217,7 +246,7 @@ def test_gt_database_reuse_rebuild_and_cli(tmp_path, capsys):
 
 
 def tilted_folder(root: Path, rng, frames=2):
-    """Frames of tilted cars (17-column labels) with points tagged by box (intensity = box index + 1)."""
+    """Frames of tilted cars (17-column labels), points tagged by box (intensity = box + 1)."""
     ids, all_boxes = [], []
     for k in range(frames):
         boxes = car_boxes(rng, 4, x=(22, 44), y=(-10, 10))
@@ -234,12 +263,14 @@ def tilted_folder(root: Path, rng, frames=2):
 
 
 def test_9dof_labels_survive_flip_and_rotation(tmp_path):
-    ids, boxes = tilted_folder(tmp_path, np.random.default_rng(4))
+    _, boxes = tilted_folder(tmp_path, np.random.default_rng(4))
     assert len((tmp_path / "label_2" / "000000.txt").read_text().splitlines()[0].split()) == 17
-    steps = [{"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x", "y"], "ENABLE_PROB": 1.0},
-             # the "y" flip mirrors x; a half turn brings the scene back into the x >= 0 range
-             {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": [np.pi - 0.4, np.pi + 0.4]},
-             {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.9, 1.1]}]
+    steps = [
+        {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x", "y"], "ENABLE_PROB": 1.0},
+        # the "y" flip mirrors x; a half turn brings the scene back into the x >= 0 range
+        {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": [np.pi - 0.4, np.pi + 0.4]},
+        {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.9, 1.1]},
+    ]
     cfg = from_dict(config_dict(steps, num_train=8192))
     ds = KittiTrainDataset(tmp_path, "train", cfg, seed=1)
     for epoch in range(3):
@@ -252,8 +283,10 @@ def test_9dof_labels_survive_flip_and_rotation(tmp_path):
             for j in range(4):
                 own = it["points"][it["points"][:, 3] == j + 1]
                 assert own.shape[0] > 50
-                ok = aug.points_in_boxes_mask(own, b[j:j + 1], margin=2e-3)[:, 0]
-                assert ok.all(), f"frame {i} epoch {epoch} box {j}: {int((~ok).sum())} points left the box"
+                ok = aug.points_in_boxes_mask(own, b[j : j + 1], margin=2e-3)[:, 0]
+                assert ok.all(), (
+                    f"frame {i} epoch {epoch} box {j}: {int((~ok).sum())} points left the box"
+                )
             # labels read from the 17-column files: the box volumes are unchanged up to the scaling
             s = b[:, 3] / boxes[i][:, 3]
             assert np.allclose(s, s[0], rtol=1e-3)
@@ -264,22 +297,41 @@ def test_augmentation_runs_in_configured_order(tmp_path):
     pts, boxes, _ = sloped_scene(rng, 0.0, 0.0, step=0.5)
     labels = np.ones(len(boxes), dtype=np.int64)
     steps = [
-        {"NAME": "slope_augmentation", "MODE": "improved", "PROB": 1.0, "DISTANCE": 12.0,
-         "ANGLE_DEG": 15.0, "AZIMUTH_DEG": 30.0, "SMOOTH": 2.0},
+        {
+            "NAME": "slope_augmentation",
+            "MODE": "improved",
+            "PROB": 1.0,
+            "DISTANCE": 12.0,
+            "ANGLE_DEG": 15.0,
+            "AZIMUTH_DEG": 30.0,
+            "SMOOTH": 2.0,
+        },
         {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"], "ENABLE_PROB": 1.0},
         {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": [0.4, 0.4]},
         {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.9, 1.1]},
     ]
     a = AugmentorConfig.from_dict({"AUG_CONFIG_LIST": steps}, ["Car"])
-    assert a.names == ("slope_augmentation", "random_world_flip", "random_world_rotation",
-                       "random_world_scaling")
+    assert a.names == (
+        "slope_augmentation",
+        "random_world_flip",
+        "random_world_rotation",
+        "random_world_scaling",
+    )
     p1, b1, _ = a.apply(pts, boxes, labels, np.random.default_rng(1))
     # by hand, in that order, from the same random stream
     r = np.random.default_rng(1)
     assert r.random() < 1.0  # the slope step's PROB draw
-    # (a scalar in the config is a (v, v) range: it is drawn too, so the stream does not depend on it)
-    p, b = aug.slope_augment(pts, boxes, r, mode="improved", distance=(12.0, 12.0),
-                             angle=(np.deg2rad(15.0),) * 2, azimuth=(np.deg2rad(30.0),) * 2, smooth=2.0)
+    # (a config scalar is a (v, v) range, drawn too: the stream does not depend on the values)
+    p, b = aug.slope_augment(
+        pts,
+        boxes,
+        r,
+        mode="improved",
+        distance=(12.0, 12.0),
+        angle=(np.deg2rad(15.0),) * 2,
+        azimuth=(np.deg2rad(30.0),) * 2,
+        smooth=2.0,
+    )
     p, b = aug.random_flip(p, b, r, axes=("x",), p=1.0)
     p, b = aug.global_rotation(p, b, r, rot_range=(0.4, 0.4))
     p, b = aug.global_scaling(p, b, r, scale_range=(0.9, 1.1))
@@ -290,14 +342,22 @@ def test_augmentation_runs_in_configured_order(tmp_path):
     assert np.abs(b2 - b1).max() > 0.5  # another order is another result
 
 
-def test_items_reproducible_by_seed_and_epoch(tmp_path, source_db):
-    src_root, _ = source_db
-    steps = [dict(GT_STEP, DB_INFO_PATH=["db/db_infos.json"]),
-             {"NAME": "slope_augmentation", "MODE": "improved", "PROB": 0.5, "DISTANCE": [10, 30],
-              "ANGLE_DEG": [-15, 15], "AZIMUTH_DEG": [-90, 90], "SMOOTH": 3.0},
-             {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]},
-             {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": 0.78539816},
-             {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.95, 1.05]}]
+def test_items_reproducible_by_seed_and_epoch(tmp_path):
+    steps = [
+        dict(GT_STEP, DB_INFO_PATH=["db/db_infos.json"]),
+        {
+            "NAME": "slope_augmentation",
+            "MODE": "improved",
+            "PROB": 0.5,
+            "DISTANCE": [10, 30],
+            "ANGLE_DEG": [-15, 15],
+            "AZIMUTH_DEG": [-90, 90],
+            "SMOOTH": 3.0,
+        },
+        {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]},
+        {"NAME": "random_world_rotation", "WORLD_ROT_ANGLE": 0.78539816},
+        {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.95, 1.05]},
+    ]
     cfg = from_dict(config_dict(steps, num_train=4096, fov=True))
     root = tmp_path / "data"
     source_folder(root, np.random.default_rng(11), frames=2, cars=4)
@@ -324,16 +384,26 @@ def test_items_reproducible_by_seed_and_epoch(tmp_path, source_db):
     # boxes outside the x/y range were dropped
     for it in first:
         c = boxes_to_corners(it["gt_boxes"])[:, :, :2]
-        assert np.all(((c[..., 0] >= 0) & (c[..., 0] <= 70.4) & (np.abs(c[..., 1]) <= 40)).any(axis=1))
+        assert np.all(
+            ((c[..., 0] >= 0) & (c[..., 0] <= 70.4) & (np.abs(c[..., 1]) <= 40)).any(axis=1)
+        )
         assert np.all((it["points"][:, 0] >= 0) & (it["points"][:, 0] <= 70.4))
 
 
 def test_sample_points_training_semantics(tmp_path):
     rng = np.random.default_rng(8)
-    near = np.c_[rng.uniform(2, 30, (6000, 1)), rng.uniform(-10, 10, (6000, 1)), np.full((6000, 1), G),
-                 np.zeros((6000, 1))]
-    far = np.c_[rng.uniform(45, 70, (700, 1)), rng.uniform(-10, 10, (700, 1)), np.full((700, 1), G),
-                np.arange(1, 701)[:, None]]
+    near = np.c_[
+        rng.uniform(2, 30, (6000, 1)),
+        rng.uniform(-10, 10, (6000, 1)),
+        np.full((6000, 1), G),
+        np.zeros((6000, 1)),
+    ]
+    far = np.c_[
+        rng.uniform(45, 70, (700, 1)),
+        rng.uniform(-10, 10, (700, 1)),
+        np.full((700, 1), G),
+        np.arange(1, 701)[:, None],
+    ]
     write_frame(tmp_path, "000000", np.r_[near, far], np.zeros((0, 9)))
     write_frame(tmp_path, "000001", far, np.zeros((0, 9)))
     write_split(tmp_path, ["000000", "000001"])
@@ -349,37 +419,92 @@ def test_sample_points_training_semantics(tmp_path):
     # test pipeline = the Detector's preprocess (seed 0, no shuffle, no augmentation)
     test = KittiTrainDataset(tmp_path, "train", cfg, training=False)
     raw = np.r_[near, far].astype(np.float32)
-    np.testing.assert_array_equal(test[0]["points"], preprocess(raw, point_cloud_range=cfg.point_cloud_range,
-                                                                num_points=cfg.num_points).points)
+    np.testing.assert_array_equal(
+        test[0]["points"],
+        preprocess(raw, point_cloud_range=cfg.point_cloud_range, num_points=cfg.num_points).points,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
 # errors
 
 
-@pytest.mark.parametrize("mutate, where", [
-    (lambda s: s[2].update(WORLD_ROT_ANGLE=[0.5]), "AUG_CONFIG_LIST[2].WORLD_ROT_ANGLE: expected [low, high]"),
-    (lambda s: s[2].update(WORLD_ROT_ANGLE="wide"), "AUG_CONFIG_LIST[2].WORLD_ROT_ANGLE: expected a finite"),
-    (lambda s: s[3].update(WORLD_SCALE_RANGE=[1.1, 0.9]), "AUG_CONFIG_LIST[3].WORLD_SCALE_RANGE: expected low <= high"),
-    (lambda s: s[1].update(ALONG_AXIS_LIST=["z"]), "AUG_CONFIG_LIST[1].ALONG_AXIS_LIST[0]: expected one of"),
-    (lambda s: s[1].update(ENABLE_PROB=1.5), "AUG_CONFIG_LIST[1].ENABLE_PROB: expected a number in"),
-    (lambda s: s[0].update(SAMPLE_GROUPS=["Car:many"]), "AUG_CONFIG_LIST[0].SAMPLE_GROUPS[0]: expected 'Class:count'"),
-    (lambda s: s[0].update(SAMPLE_GROUPS=["Van:4"]), "AUG_CONFIG_LIST[0].SAMPLE_GROUPS[0]: class 'Van' is not"),
-    (lambda s: s[0].update(DB_INFO_PATH=["kitti_dbinfos_train.pkl"]), "AUG_CONFIG_LIST[0].DB_INFO_PATH[0]: expected the JSON"),
-    (lambda s: s[0].update(DATABASE_WITH_FAKELIDAR=True), "AUG_CONFIG_LIST[0].DATABASE_WITH_FAKELIDAR: expected False"),
-    (lambda s: s[0]["PREPARE"].update(filter_by_points=[]), "AUG_CONFIG_LIST[0].PREPARE.filter_by_points: unknown key"),
-    (lambda s: s[4].update(MODE="steep"), "AUG_CONFIG_LIST[4].MODE: expected one of"),
-    (lambda s: s[4].update(ANGLE=[10, 20]), "AUG_CONFIG_LIST[4].ANGLE: unknown key"),
-    (lambda s: s[4].update(MODE="official", AZIMUTH_DEG=90), "AUG_CONFIG_LIST[4].AZIMUTH_DEG: only used with MODE"),
-    (lambda s: s.append({"NAME": "random_world_jitter"}), "AUG_CONFIG_LIST[5].NAME: expected one of"),
-    (lambda s: s.append({"NAME": "random_make_slope_in_scene", "PROB": 0.5, "SLOPE_DISTANCE": {"MEAN": 20},
-                         "SLOPE_ANGLE": {"MEAN": 15, "VAR": 5}}),
-     "AUG_CONFIG_LIST[5].SLOPE_DISTANCE: expected {MEAN: m, VAR: v}"),
-])
+@pytest.mark.parametrize(
+    "mutate, where",
+    [
+        (
+            lambda s: s[2].update(WORLD_ROT_ANGLE=[0.5]),
+            "AUG_CONFIG_LIST[2].WORLD_ROT_ANGLE: expected [low, high]",
+        ),
+        (
+            lambda s: s[2].update(WORLD_ROT_ANGLE="wide"),
+            "AUG_CONFIG_LIST[2].WORLD_ROT_ANGLE: expected a finite",
+        ),
+        (
+            lambda s: s[3].update(WORLD_SCALE_RANGE=[1.1, 0.9]),
+            "AUG_CONFIG_LIST[3].WORLD_SCALE_RANGE: expected low <= high",
+        ),
+        (
+            lambda s: s[1].update(ALONG_AXIS_LIST=["z"]),
+            "AUG_CONFIG_LIST[1].ALONG_AXIS_LIST[0]: expected one of",
+        ),
+        (
+            lambda s: s[1].update(ENABLE_PROB=1.5),
+            "AUG_CONFIG_LIST[1].ENABLE_PROB: expected a number in",
+        ),
+        (
+            lambda s: s[0].update(SAMPLE_GROUPS=["Car:many"]),
+            "AUG_CONFIG_LIST[0].SAMPLE_GROUPS[0]: expected 'Class:count'",
+        ),
+        (
+            lambda s: s[0].update(SAMPLE_GROUPS=["Van:4"]),
+            "AUG_CONFIG_LIST[0].SAMPLE_GROUPS[0]: class 'Van' is not",
+        ),
+        (
+            lambda s: s[0].update(DB_INFO_PATH=["kitti_dbinfos_train.pkl"]),
+            "AUG_CONFIG_LIST[0].DB_INFO_PATH[0]: expected the JSON",
+        ),
+        (
+            lambda s: s[0].update(DATABASE_WITH_FAKELIDAR=True),
+            "AUG_CONFIG_LIST[0].DATABASE_WITH_FAKELIDAR: expected False",
+        ),
+        (
+            lambda s: s[0]["PREPARE"].update(filter_by_points=[]),
+            "AUG_CONFIG_LIST[0].PREPARE.filter_by_points: unknown key",
+        ),
+        (lambda s: s[4].update(MODE="steep"), "AUG_CONFIG_LIST[4].MODE: expected one of"),
+        (lambda s: s[4].update(ANGLE=[10, 20]), "AUG_CONFIG_LIST[4].ANGLE: unknown key"),
+        (
+            lambda s: s[4].update(MODE="official", AZIMUTH_DEG=90),
+            "AUG_CONFIG_LIST[4].AZIMUTH_DEG: only used with MODE",
+        ),
+        (
+            lambda s: s.append({"NAME": "random_world_jitter"}),
+            "AUG_CONFIG_LIST[5].NAME: expected one of",
+        ),
+        (
+            lambda s: s.append(
+                {
+                    "NAME": "random_make_slope_in_scene",
+                    "PROB": 0.5,
+                    "SLOPE_DISTANCE": {"MEAN": 20},
+                    "SLOPE_ANGLE": {"MEAN": 15, "VAR": 5},
+                }
+            ),
+            "AUG_CONFIG_LIST[5].SLOPE_DISTANCE: expected {MEAN: m, VAR: v}",
+        ),
+    ],
+)
 def test_data_augmentor_errors_name_the_key_path(mutate, where):
     d = default_config().to_dict()
     steps = d["DATA_CONFIG"]["DATA_AUGMENTOR"]["AUG_CONFIG_LIST"]
-    steps[:] = [steps[0], steps[2], steps[3], steps[4], steps[1]]  # gt, flip, rotation, scaling, slope
+    steps[:] = [
+        steps[0],
+        steps[2],
+        steps[3],
+        steps[4],
+        steps[1],
+    ]  # gt, flip, rotation, scaling, slope
     mutate(steps)
     cfg = from_dict(d)  # the model config keeps the section verbatim; the augmentor validates it
     with pytest.raises(ConfigError) as e:
@@ -389,17 +514,29 @@ def test_data_augmentor_errors_name_the_key_path(mutate, where):
 
 def test_shipped_configs_parse():
     det6d = AugmentorConfig.from_config(default_config("det6d_car"))
-    assert det6d.names == ("gt_sampling", "slope_augmentation", "random_world_flip",
-                           "random_world_rotation", "random_world_scaling")
+    assert det6d.names == (
+        "gt_sampling",
+        "slope_augmentation",
+        "random_world_flip",
+        "random_world_rotation",
+        "random_world_scaling",
+    )
     gt = det6d.gt_sampling
-    assert gt.sample_groups == (("Car", 15),) and gt.min_points == (("Car", 5),) and gt.use_road_plane
+    assert (
+        gt.sample_groups == (("Car", 15),) and gt.min_points == (("Car", 5),) and gt.use_road_plane
+    )
     assert gt.db_info_path == "gt_database_train/db_infos.json" and gt.drop_difficulty == (-1,)
     rot = det6d.steps[3]
     assert rot.angle == (-0.78539816, 0.78539816) and rot.prob == 1.0
     assert det6d.steps[4].scale == (0.95, 1.05) and det6d.steps[2].prob == 0.5
     sasa = AugmentorConfig.from_config(default_config("3dssd_sasa_car"))
-    assert sasa.names == ("gt_sampling", "random_world_flip", "random_box_noise", "random_world_rotation",
-                          "random_world_scaling")
+    assert sasa.names == (
+        "gt_sampling",
+        "random_world_flip",
+        "random_box_noise",
+        "random_world_rotation",
+        "random_world_scaling",
+    )
     assert sasa.steps[3].prob == 0.5 and sasa.steps[4].scale == (0.9, 1.1)
 
 
@@ -408,14 +545,24 @@ def test_box_noise_keeps_points_in_tilted_boxes():
     boxes = car_boxes(rng, 6)
     boxes[:, 7], boxes[:, 8] = -0.2, 0.1
     pts = np.concatenate([box_points(b, 200, rng, j + 1.0) for j, b in enumerate(boxes)])
-    a = AugmentorConfig.from_dict({"AUG_CONFIG_LIST": [
-        {"NAME": "random_box_noise", "LOC_NOISE": [1.0, 1.0, 0.0], "SCALE_RANGE": [0.9, 1.1],
-         "ROTATION_RANGE": [-1.0, 1.0]}]}, ["Car"])
+    a = AugmentorConfig.from_dict(
+        {
+            "AUG_CONFIG_LIST": [
+                {
+                    "NAME": "random_box_noise",
+                    "LOC_NOISE": [1.0, 1.0, 0.0],
+                    "SCALE_RANGE": [0.9, 1.1],
+                    "ROTATION_RANGE": [-1.0, 1.0],
+                }
+            ]
+        },
+        ["Car"],
+    )
     p2, b2, _ = a.apply(pts, boxes, np.ones(6, dtype=np.int64), rng)
     assert np.abs(b2[:, :2] - boxes[:, :2]).max() > 0.1  # moved
     np.testing.assert_allclose(b2[:, 7:9], boxes[:, 7:9], atol=1e-9)  # still on their slope
     for j in range(6):
-        assert aug.points_in_boxes_mask(p2[p2[:, 3] == j + 1], b2[j:j + 1], margin=1e-4).all()
+        assert aug.points_in_boxes_mask(p2[p2[:, 3] == j + 1], b2[j : j + 1], margin=1e-4).all()
     iou = iou_bev(b2, b2)
     np.fill_diagonal(iou, 0)
     assert iou.max() == 0
@@ -431,7 +578,9 @@ def _good_folder(root: Path, n=4):
     ids = []
     for k in range(n):
         boxes = car_boxes(rng, 2)
-        pts = np.concatenate([flat_ground(rng, 0.1, step=1.0)] + [box_points(b, 100, rng, 0.7) for b in boxes])
+        pts = np.concatenate(
+            [flat_ground(rng, 0.1, step=1.0)] + [box_points(b, 100, rng, 0.7) for b in boxes]
+        )
         write_frame(root, f"{k:06d}", pts, boxes, with_pose=False)
         ids.append(f"{k:06d}")
     write_split(root, ids)
@@ -461,7 +610,9 @@ def test_bad_files_name_the_file(tmp_path, case, training):
         path.unlink()
     else:
         path.write_bytes(content)
-    cfg = from_dict(config_dict([{"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]}], num_train=1024))
+    cfg = from_dict(
+        config_dict([{"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]}], num_train=1024)
+    )
     ds = KittiTrainDataset(tmp_path, "train", cfg, training=training)
     ds[0]
     with pytest.raises(ValueError) as e:
@@ -500,7 +651,9 @@ def test_layouts_and_split_errors(tmp_path):
     (tmp_path / "training" / "split.txt").write_text(ids[1] + "\n")  # det6d-make-sloped output
     assert KittiTrainDataset(tmp_path / "training", "split", cfg).frame_ids == (ids[1],)
     assert len(KittiTrainDataset(tmp_path, None, cfg)) == 2  # every label file
-    with pytest.raises(ValueError, match=r"split 'test': no split file; looked for .*ImageSets/test.txt"):
+    with pytest.raises(
+        ValueError, match=r"split 'test': no split file; looked for .*ImageSets/test.txt"
+    ):
         KittiTrainDataset(tmp_path, "test", cfg)
 
 
@@ -514,7 +667,9 @@ def test_real_kitti_frames(kitti_dir, tmp_path):
     for sub, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt"), ("image_2", "png")):
         (root / "training" / sub).mkdir(parents=True)
         for i in ids:
-            os.symlink(kitti_dir / "training" / sub / f"{i}.{ext}", root / "training" / sub / f"{i}.{ext}")
+            os.symlink(
+                kitti_dir / "training" / sub / f"{i}.{ext}", root / "training" / sub / f"{i}.{ext}"
+            )
     write_split(root, ids)
     d = default_config().to_dict()
     steps = d["DATA_CONFIG"]["DATA_AUGMENTOR"]["AUG_CONFIG_LIST"]

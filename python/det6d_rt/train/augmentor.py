@@ -6,25 +6,26 @@ we do not implement). Every error names the key path, e.g.::
 
     DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST[2].WORLD_ROT_ANGLE: expected [low, high] ...
 
-Steps and their keys (``ENABLE_PROB`` is SASA's per-step probability; without it OpenPCDet flips each
-axis with probability 0.5 and always rotates / scales, which are our defaults):
+Steps and their keys (``ENABLE_PROB`` is SASA's per-step probability; without it OpenPCDet flips
+each axis with probability 0.5 and always rotates / scales, which are our defaults):
 
 ``gt_sampling``
-    ``DB_INFO_PATH`` [path] — the JSON index written by ``det6d-gt-db`` (relative to the data folder;
-    pickle files are never read); ``PREPARE`` {``filter_by_min_points``: ['Car:5'],
+    ``DB_INFO_PATH`` [path] — the JSON index written by ``det6d-gt-db`` (relative to the data
+    folder; pickle files are never read); ``PREPARE`` {``filter_by_min_points``: ['Car:5'],
     ``filter_by_difficulty``: [-1]}; ``SAMPLE_GROUPS`` ['Car:15']; ``NUM_POINT_FEATURES`` 4;
     ``DATABASE_WITH_FAKELIDAR`` False (True is refused); ``REMOVE_EXTRA_WIDTH`` [0, 0, 0];
-    ``LIMIT_WHOLE_SCENE`` False; ``USE_ROAD_PLANE`` True = place each object on the ground plane fitted
-    to the target scan under it (the official code reads KITTI's ``planes/`` files and pastes flat;
-    False pastes at the stored pose). Ours, optional: ``GROUND_MARGIN`` 1.0 (m around the footprint
-    used for the fit), ``GROUND_MIN_POINTS`` 10, ``GROUND_INLIER`` 0.1 (m). See
+    ``LIMIT_WHOLE_SCENE`` False; ``USE_ROAD_PLANE`` True = place each object on the ground plane
+    fitted to the target scan under it (the official code reads KITTI's ``planes/`` files and
+    pastes flat; False pastes at the stored pose). Ours, optional: ``GROUND_MARGIN`` 1.0 (m around
+    the footprint used for the fit), ``GROUND_MIN_POINTS`` 10, ``GROUND_INLIER`` 0.1 (m). See
     :func:`det6d_rt.train.gt_database.paste_objects`.
 ``slope_augmentation`` (ours; :func:`det6d_rt.data.augment.slope_augment`)
     ``MODE`` official | improved; ``PROB`` (probability of a slope per frame); ``DISTANCE`` [lo, hi]
-    m of the hinge; ``ANGLE_DEG`` [lo, hi] (> 0 uphill); ``AZIMUTH_DEG`` [lo, hi] or value (improved:
-    0 = ahead, 90 = left, gives roll); ``DOWNHILL_PROB`` (improved); ``SMOOTH`` (improved: arc length
-    in m; official: true/false = the official two-hinge split); ``GROUND_Z`` (improved: m or 'auto');
-    ``RESIMULATE`` (improved). A scalar where a range is allowed means that fixed value.
+    m of the hinge; ``ANGLE_DEG`` [lo, hi] (> 0 uphill); ``AZIMUTH_DEG`` [lo, hi] or value
+    (improved: 0 = ahead, 90 = left, gives roll); ``DOWNHILL_PROB`` (improved); ``SMOOTH``
+    (improved: arc length in m; official: true/false = the official two-hinge split);
+    ``GROUND_Z`` (improved: m or 'auto'); ``RESIMULATE`` (improved). A scalar where a range is
+    allowed means that fixed value.
 ``random_make_slope_in_scene`` (the De6D code's name, official semantics)
     ``PROB``; ``SLOPE_DISTANCE`` {MEAN, VAR}; ``SLOPE_ANGLE`` {MEAN, VAR} in degrees (the draw is
     MEAN + U[-1, 1]·VAR); ``SMOOTH``. Same as ``slope_augmentation`` with ``MODE: official``.
@@ -35,10 +36,10 @@ axis with probability 0.5 and always rotates / scales, which are our defaults):
 ``random_world_scaling``
     ``WORLD_SCALE_RANGE`` [lo, hi]; ``ENABLE_PROB`` 1.0.
 ``random_box_noise`` (SASA)
-    ``LOC_NOISE`` [sx, sy, sz] (normal std, m), ``SCALE_RANGE`` [lo, hi], ``ROTATION_RANGE`` [lo, hi]
-    rad; ``ENABLE_PROB`` 1.0. Up to 100 draws per box, the first whose BEV footprint (grown by 0.1 m)
-    overlaps no other box wins. Unlike the official code, a tilted box moves in its own ground plane
-    and turns about its own up axis, so it stays on its slope.
+    ``LOC_NOISE`` [sx, sy, sz] (normal std, m), ``SCALE_RANGE`` [lo, hi], ``ROTATION_RANGE`` [lo,
+    hi] rad; ``ENABLE_PROB`` 1.0. Up to 100 draws per box, the first whose BEV footprint (grown by
+    0.1 m) overlaps no other box wins. Unlike the official code, a tilted box moves in its own
+    ground plane and turns about its own up axis, so it stays on its slope.
 
 All world transforms keep pitch and roll exact (they come from :mod:`det6d_rt.data.augment`).
 """
@@ -115,8 +116,15 @@ def _strs(v, path: str) -> Tuple[str, ...]:
     return tuple(_str(x, f"{path}[{i}]") for i, x in enumerate(v))
 
 
-def _range(v, path: str, *, symmetric_scalar: bool = False, scalar_ok: bool = False,
-           low: Optional[float] = None, high: Optional[float] = None) -> Tuple[float, float]:
+def _range(
+    v,
+    path: str,
+    *,
+    symmetric_scalar: bool = False,
+    scalar_ok: bool = False,
+    low: Optional[float] = None,
+    high: Optional[float] = None,
+) -> Tuple[float, float]:
     """[lo, hi] with lo <= hi; a scalar a gives [-a, a] (symmetric_scalar) or [a, a] (scalar_ok)."""
     if not isinstance(v, (list, tuple)):
         if symmetric_scalar or scalar_ok:
@@ -153,7 +161,9 @@ class _Keys:
         self.d, self.path, self.known = d, path, tuple(known)
         for k in d:
             if k not in self.known:
-                raise _err(f"{path}.{k}", f"unknown key (known here: {', '.join(sorted(self.known))})")
+                raise _err(
+                    f"{path}.{k}", f"unknown key (known here: {', '.join(sorted(self.known))})"
+                )
 
     def get(self, key: str, conv, default=None, required: bool = False, **kw):
         p = f"{self.path}.{key}"
@@ -185,25 +195,43 @@ class GTSamplingStep:
     ground_inlier: float = 0.1
     name: str = field(default="gt_sampling", init=False)
 
-    KEYS = ("NAME", "DB_INFO_PATH", "PREPARE", "SAMPLE_GROUPS", "NUM_POINT_FEATURES",
-            "DATABASE_WITH_FAKELIDAR", "REMOVE_EXTRA_WIDTH", "LIMIT_WHOLE_SCENE", "USE_ROAD_PLANE",
-            "GROUND_MARGIN", "GROUND_MIN_POINTS", "GROUND_INLIER")
+    KEYS = (
+        "NAME",
+        "DB_INFO_PATH",
+        "PREPARE",
+        "SAMPLE_GROUPS",
+        "NUM_POINT_FEATURES",
+        "DATABASE_WITH_FAKELIDAR",
+        "REMOVE_EXTRA_WIDTH",
+        "LIMIT_WHOLE_SCENE",
+        "USE_ROAD_PLANE",
+        "GROUND_MARGIN",
+        "GROUND_MIN_POINTS",
+        "GROUND_INLIER",
+    )
 
     @classmethod
     def parse(cls, d, path: str, class_names: Sequence[str]) -> "GTSamplingStep":
         k = _Keys(d, path, cls.KEYS)
         paths = k.get("DB_INFO_PATH", _strs, required=True)
         if len(paths) != 1:
-            raise _err(f"{path}.DB_INFO_PATH", f"expected one index file, got {len(paths)}: {list(paths)}")
+            raise _err(
+                f"{path}.DB_INFO_PATH", f"expected one index file, got {len(paths)}: {list(paths)}"
+            )
         if not paths[0].endswith(".json"):
-            raise _err(f"{path}.DB_INFO_PATH[0]",
-                       "expected the JSON index written by det6d-gt-db (e.g. "
-                       f"'gt_database_train/db_infos.json'), got {paths[0]!r}: pickle files are never read")
+            raise _err(
+                f"{path}.DB_INFO_PATH[0]",
+                "expected the JSON index written by det6d-gt-db (e.g. "
+                f"'gt_database_train/db_infos.json'), got {paths[0]!r}: "
+                "pickle files are never read",
+            )
         groups = k.get("SAMPLE_GROUPS", _name_counts, required=True)
         for i, (n, _) in enumerate(groups):
             if n not in class_names:
-                raise _err(f"{path}.SAMPLE_GROUPS[{i}]",
-                           f"class {n!r} is not in CLASS_NAMES {list(class_names)}")
+                raise _err(
+                    f"{path}.SAMPLE_GROUPS[{i}]",
+                    f"class {n!r} is not in CLASS_NAMES {list(class_names)}",
+                )
         prep = k.get("PREPARE", lambda v, p: v, {})
         if not isinstance(prep, dict):
             raise _err(f"{path}.PREPARE", f"expected a mapping, got {prep!r}")
@@ -211,11 +239,17 @@ class GTSamplingStep:
         min_points = pk.get("filter_by_min_points", _name_counts, ())
         diff = pk.get("filter_by_difficulty", lambda v, p: v, [])
         if not isinstance(diff, (list, tuple)):
-            raise _err(f"{path}.PREPARE.filter_by_difficulty", f"expected a list of integers, got {diff!r}")
-        drop = tuple(_int(x, f"{path}.PREPARE.filter_by_difficulty[{i}]", low=-1) for i, x in enumerate(diff))
+            raise _err(
+                f"{path}.PREPARE.filter_by_difficulty", f"expected a list of integers, got {diff!r}"
+            )
+        drop = tuple(
+            _int(x, f"{path}.PREPARE.filter_by_difficulty[{i}]", low=-1) for i, x in enumerate(diff)
+        )
         if k.get("DATABASE_WITH_FAKELIDAR", _bool, False):
-            raise _err(f"{path}.DATABASE_WITH_FAKELIDAR",
-                       "expected False: det6d-gt-db writes LiDAR-frame databases only, got True")
+            raise _err(
+                f"{path}.DATABASE_WITH_FAKELIDAR",
+                "expected False: det6d-gt-db writes LiDAR-frame databases only, got True",
+            )
         width = k.get("REMOVE_EXTRA_WIDTH", _list3, (0.0, 0.0, 0.0))
         return cls(
             db_info_path=paths[0],
@@ -237,7 +271,8 @@ class GTSamplingStep:
         if gt_db is None:
             raise ValueError(
                 "gt_db: the config has a gt_sampling step, so a GTDatabase is required, got None "
-                "(KittiTrainDataset loads or builds it; det6d-gt-db DATA writes it)")
+                "(KittiTrainDataset loads or builds it; det6d-gt-db DATA writes it)"
+            )
         pts, b, lab, _ = paste_objects(points, boxes, labels, rng, gt_db, self, class_names)
         return pts, b, lab
 
@@ -245,7 +280,8 @@ class GTSamplingStep:
 def _list3(v, path: str) -> Tuple[float, float, float]:
     if not isinstance(v, (list, tuple)) or len(v) != 3:
         raise _err(path, f"expected 3 numbers, got {v!r}")
-    return tuple(_num(x, f"{path}[{i}]", low=0.0) for i, x in enumerate(v))  # type: ignore[return-value]
+    out = tuple(_num(x, f"{path}[{i}]", low=0.0) for i, x in enumerate(v))
+    return out  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -263,8 +299,18 @@ class SlopeStep:
     resimulate: bool = False
     name: str = "slope_augmentation"
 
-    KEYS = ("NAME", "MODE", "PROB", "DISTANCE", "ANGLE_DEG", "AZIMUTH_DEG", "DOWNHILL_PROB", "SMOOTH",
-            "GROUND_Z", "RESIMULATE")
+    KEYS = (
+        "NAME",
+        "MODE",
+        "PROB",
+        "DISTANCE",
+        "ANGLE_DEG",
+        "AZIMUTH_DEG",
+        "DOWNHILL_PROB",
+        "SMOOTH",
+        "GROUND_Z",
+        "RESIMULATE",
+    )
     OFFICIAL_KEYS = ("NAME", "PROB", "SLOPE_DISTANCE", "SLOPE_ANGLE", "SMOOTH")
 
     @classmethod
@@ -278,8 +324,11 @@ class SlopeStep:
             smooth = float(_bool(smooth_v, f"{path}.SMOOTH"))
             for key in ("AZIMUTH_DEG", "DOWNHILL_PROB", "GROUND_Z", "RESIMULATE"):
                 if key in d:
-                    raise _err(f"{path}.{key}", "only used with MODE: improved (the official slope "
-                               "has its hinge at z = 0, ahead, uphill)")
+                    raise _err(
+                        f"{path}.{key}",
+                        "only used with MODE: improved (the official slope "
+                        "has its hinge at z = 0, ahead, uphill)",
+                    )
         else:
             smooth = _num(smooth_v, f"{path}.SMOOTH", low=0.0, high=100.0)
         gz = d.get("GROUND_Z", aug.KITTI_GROUND_Z)
@@ -331,8 +380,13 @@ class SlopeStep:
         if self.mode == "official":
             kw["smooth"] = bool(self.smooth)
         else:
-            kw.update(azimuth=self.azimuth, downhill_prob=self.downhill_prob, smooth=self.smooth,
-                      ground_z=self.ground_z, resimulate=self.resimulate)
+            kw.update(
+                azimuth=self.azimuth,
+                downhill_prob=self.downhill_prob,
+                smooth=self.smooth,
+                ground_z=self.ground_z,
+                resimulate=self.resimulate,
+            )
         pts, b = aug.slope_augment(points, boxes, rng, **kw)
         return pts, b, labels
 
@@ -366,8 +420,14 @@ class RotationStep:
     def parse(cls, d, path: str) -> "RotationStep":
         k = _Keys(d, path, ("NAME", "WORLD_ROT_ANGLE", "ENABLE_PROB"))
         return cls(
-            angle=k.get("WORLD_ROT_ANGLE", _range, required=True, symmetric_scalar=True,
-                        low=-2 * math.pi, high=2 * math.pi),
+            angle=k.get(
+                "WORLD_ROT_ANGLE",
+                _range,
+                required=True,
+                symmetric_scalar=True,
+                low=-2 * math.pi,
+                high=2 * math.pi,
+            ),
             prob=k.get("ENABLE_PROB", _num, 1.0, low=0.0, high=1.0),
         )
 
@@ -413,8 +473,11 @@ class BoxNoiseStep:
     def parse(cls, d, path: str) -> "BoxNoiseStep":
         k = _Keys(d, path, ("NAME", "LOC_NOISE", "SCALE_RANGE", "ROTATION_RANGE", "ENABLE_PROB"))
         loc = d.get("LOC_NOISE", [1.0, 1.0, 0.0])
-        loc3 = (_num(loc, f"{path}.LOC_NOISE", low=0.0),) * 3 if not isinstance(loc, (list, tuple)) \
+        loc3 = (
+            (_num(loc, f"{path}.LOC_NOISE", low=0.0),) * 3
+            if not isinstance(loc, (list, tuple))
             else _list3(loc, f"{path}.LOC_NOISE")
+        )
         sc = d.get("SCALE_RANGE", [1.0, 1.0])
         if not isinstance(sc, (list, tuple)):  # the official scalar form: [1 - s, 1 + s]
             s = _num(sc, f"{path}.SCALE_RANGE", low=0.0, high=0.99)
@@ -424,16 +487,28 @@ class BoxNoiseStep:
         return cls(
             loc_noise=loc3,  # type: ignore[arg-type]
             scale=scale,
-            rotation=k.get("ROTATION_RANGE", _range, (0.0, 0.0), symmetric_scalar=True,
-                           low=-2 * math.pi, high=2 * math.pi),
+            rotation=k.get(
+                "ROTATION_RANGE",
+                _range,
+                (0.0, 0.0),
+                symmetric_scalar=True,
+                low=-2 * math.pi,
+                high=2 * math.pi,
+            ),
             prob=k.get("ENABLE_PROB", _num, 1.0, low=0.0, high=1.0),
         )
 
     def apply(self, points, boxes, labels, rng, gt_db, class_names):
         if self.prob < 1.0 and rng.random() >= self.prob:
             return points, boxes, labels
-        pts, b = box_noise(points, boxes, rng, loc_noise=self.loc_noise, scale_range=self.scale,
-                           rotation_range=self.rotation)
+        pts, b = box_noise(
+            points,
+            boxes,
+            rng,
+            loc_noise=self.loc_noise,
+            scale_range=self.scale,
+            rotation_range=self.rotation,
+        )
         return pts, b, labels
 
 
@@ -449,9 +524,17 @@ _PARSERS = {
 }
 
 
-def box_noise(points, boxes, rng: np.random.Generator, *, loc_noise=(1.0, 1.0, 0.0),
-              scale_range=(1.0, 1.0), rotation_range=(0.0, 0.0), num_try: int = 100,
-              extra_width: float = 0.1):
+def box_noise(
+    points,
+    boxes,
+    rng: np.random.Generator,
+    *,
+    loc_noise=(1.0, 1.0, 0.0),
+    scale_range=(1.0, 1.0),
+    rotation_range=(0.0, 0.0),
+    num_try: int = 100,
+    extra_width: float = 0.1,
+):
     """Move, scale and turn each box (and the points inside it grown by `extra_width`) by a random
     draw whose BEV footprint (grown by `extra_width`) overlaps no other box; a box without such a
     draw in `num_try` stays. The translation is projected into the box's ground plane and the turn
@@ -481,12 +564,16 @@ def box_noise(points, boxes, rng: np.random.Generator, *, loc_noise=(1.0, 1.0, 0
     current = grown.copy()
     new = b.copy()
     for i in range(nb):
-        cand = np.repeat(grown[i:i + 1], num_try, axis=0)
+        cand = np.repeat(grown[i : i + 1], num_try, axis=0)
         cand[:, :3] += loc[i] + up[i] * (b[i, DZ] * (scl[i, :, None] - 1) / 2)
         cand[:, 3:6] = b[i, 3:6] * scl[i, :, None] + extra_width
         cand[:, 6] += rot[i]
         others = np.delete(current, i, axis=0)
-        ok = np.ones(num_try, dtype=bool) if others.shape[0] == 0 else iou_bev(cand, others).max(axis=1) <= 0
+        ok = (
+            np.ones(num_try, dtype=bool)
+            if others.shape[0] == 0
+            else iou_bev(cand, others).max(axis=1) <= 0
+        )
         if not ok.any():
             continue
         j = int(np.argmax(ok))
@@ -498,7 +585,7 @@ def box_noise(points, boxes, rng: np.random.Generator, *, loc_noise=(1.0, 1.0, 0
         sel = owner == i
         if sel.any():
             local = (pts[sel, :3].astype(np.float64) - b[i, :3]) @ rmat[i]  # Rᵀ (p - c)
-            r_new = rotation_matrices(new[i:i + 1])[0]
+            r_new = rotation_matrices(new[i : i + 1])[0]
             pts[sel, :3] = (s * local) @ r_new.T + new[i, :3]
     return pts, new
 
@@ -519,8 +606,9 @@ class AugmentorConfig:
         return cls.from_dict(value, config.class_names)
 
     @classmethod
-    def from_dict(cls, d: Optional[Dict[str, Any]], class_names: Sequence[str],
-                  path: str = AUGMENTOR_PATH) -> "AugmentorConfig":
+    def from_dict(
+        cls, d: Optional[Dict[str, Any]], class_names: Sequence[str], path: str = AUGMENTOR_PATH
+    ) -> "AugmentorConfig":
         class_names = tuple(class_names)
         if d is None:
             return cls(steps=(), class_names=class_names)
@@ -564,8 +652,14 @@ class AugmentorConfig:
     def names(self) -> Tuple[str, ...]:
         return tuple(s.name for s in self.steps)
 
-    def apply(self, points: np.ndarray, boxes: np.ndarray, labels: np.ndarray,
-              rng: np.random.Generator, gt_db=None):
+    def apply(
+        self,
+        points: np.ndarray,
+        boxes: np.ndarray,
+        labels: np.ndarray,
+        rng: np.random.Generator,
+        gt_db=None,
+    ):
         """Run the steps in order. points (N, 3 + C) float, boxes (G, 7 | 9), labels (G,) 1-based.
 
         Returns (points (M, 3 + C) float32, boxes (G', 9) float64 with rz wrapped to [-π, π),

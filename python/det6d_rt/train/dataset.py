@@ -1,7 +1,7 @@
 """KITTI-layout training data: frames → augmented, preprocessed network inputs (numpy only).
 
-Layouts read (:func:`resolve_layout`): a KITTI root (``ImageSets/<split>.txt`` + ``training/``), or a
-folder holding ``velodyne/`` (or ``velodyne_reduced/``), ``label_2/``, ``calib/`` and optionally
+Layouts read (:func:`resolve_layout`): a KITTI root (``ImageSets/<split>.txt`` + ``training/``), or
+a folder holding ``velodyne/`` (or ``velodyne_reduced/``), ``label_2/``, ``calib/`` and optionally
 ``image_2/`` itself — ``det6d-sim`` output (``ImageSets/all.txt``) and ``det6d-make-sloped`` output
 (``split.txt``: pass ``split="split"``) included. The split is looked up as a file path, then
 ``ImageSets/<split>.txt`` and ``<split>.txt`` in the root and the split folder; ``split=None`` takes
@@ -45,7 +45,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -130,8 +130,11 @@ def resolve_layout(root: PathLike, split: Optional[str] = "train") -> KittiLayou
             cands += [base / "ImageSets" / f"{split}.txt", base / f"{split}.txt"]
         split_file = next((c for c in cands if c.is_file()), None)
         if split_file is None:
-            raise DataFileError(root, f"split {split!r}: no split file; looked for "
-                                + ", ".join(os.fspath(c) for c in cands))
+            raise DataFileError(
+                root,
+                f"split {split!r}: no split file; looked for "
+                + ", ".join(os.fspath(c) for c in cands),
+            )
         ids = tuple(ln.strip() for ln in split_file.read_text().splitlines() if ln.strip())
     if not ids:
         raise DataFileError(split_file or split_dir / "label_2", "no frames in the split")
@@ -164,7 +167,9 @@ def read_frame(layout: KittiLayout, fid: str) -> Dict:
         calib = Calibration.from_file(cp)
     except (ValueError, OSError) as e:
         raise DataFileError(cp, f"malformed calibration ({e})") from None
-    if not (np.isfinite(calib.P2).all() and np.isfinite(calib.R0).all() and np.isfinite(calib.V2C).all()):
+    if not (
+        np.isfinite(calib.P2).all() and np.isfinite(calib.R0).all() and np.isfinite(calib.V2C).all()
+    ):
         raise DataFileError(cp, "calibration has non-finite values")
     lp = layout.label_path(fid)
     if not lp.is_file():
@@ -176,12 +181,17 @@ def read_frame(layout: KittiLayout, fid: str) -> Dict:
     for k in ("location", "dimensions", "rotation_y", "pitch", "roll"):
         if not np.isfinite(anno[k]).all():
             raise DataFileError(lp, f"non-finite {k} value")
-    return {"points": points, "anno": anno, "calib": calib, "image_shape": png_shape(layout.image_path(fid))}
+    return {
+        "points": points,
+        "anno": anno,
+        "calib": calib,
+        "image_shape": png_shape(layout.image_path(fid)),
+    }
 
 
 def _processor(config: Det6DConfig, name: str) -> Optional[dict]:
     dp = config.data_config.data_processor
-    for p in (dp.value() if dp is not None else []):
+    for p in dp.value() if dp is not None else []:
         if isinstance(p, dict) and p.get("NAME") == name:
             return p
     return None
@@ -202,8 +212,17 @@ class KittiTrainDataset:
     split when the config has a ``gt_sampling`` step.
     """
 
-    def __init__(self, root: PathLike, split: Optional[str] = "train", config: Optional[Det6DConfig] = None,
-                 *, training: bool = True, seed: int = 0, skip_bad: bool = False, gt_db=None):
+    def __init__(
+        self,
+        root: PathLike,
+        split: Optional[str] = "train",
+        config: Optional[Det6DConfig] = None,
+        *,
+        training: bool = True,
+        seed: int = 0,
+        skip_bad: bool = False,
+        gt_db=None,
+    ):
         from .gt_database import GTDatabase, ensure_gt_database
 
         self.config = config if config is not None else default_config()
@@ -220,19 +239,25 @@ class KittiTrainDataset:
         self.fov_points_only = bool(dc.fov_points_only)
         mode = "train" if self.training else "test"
         sp = _processor(self.config, "sample_points")
-        self.num_points = int(_mode_value(sp.get("NUM_POINTS") if sp else None, mode, dc.num_points))
+        self.num_points = int(
+            _mode_value(sp.get("NUM_POINTS") if sp else None, mode, dc.num_points)
+        )
         sh = _processor(self.config, "shuffle_points")
         self.shuffle = bool(_mode_value(sh.get("SHUFFLE_ENABLED") if sh else None, mode, False))
         mk = _processor(self.config, "mask_points_and_boxes_outside_range")
         self.remove_outside_boxes = bool(mk.get("REMOVE_OUTSIDE_BOXES", True)) if mk else False
-        self.augmentor = (AugmentorConfig.from_config(self.config) if self.training
-                          else AugmentorConfig(steps=(), class_names=self.class_names))
+        self.augmentor = (
+            AugmentorConfig.from_config(self.config)
+            if self.training
+            else AugmentorConfig(steps=(), class_names=self.class_names)
+        )
         self.gt_db = None
         step = self.augmentor.gt_sampling
         if step is not None:
             if gt_db is None:
-                self.gt_db = ensure_gt_database(root, split, Path(root) / step.db_info_path,
-                                                skip_bad=self.skip_bad)
+                self.gt_db = ensure_gt_database(
+                    root, split, Path(root) / step.db_info_path, skip_bad=self.skip_bad
+                )
             elif isinstance(gt_db, GTDatabase):
                 self.gt_db = gt_db
             else:
@@ -271,14 +296,19 @@ class KittiTrainDataset:
                 if not self.skip_bad:
                     raise
                 self._record_bad(fid, str(e))
-        raise ValueError(f"{self.layout.split_dir}: every frame of the split is bad ({len(self.bad)}); "
-                         f"first: {next(iter(self.bad.values()))}")
+        raise ValueError(
+            f"{self.layout.split_dir}: every frame of the split is bad ({len(self.bad)}); "
+            f"first: {next(iter(self.bad.values()))}"
+        )
 
     def _record_bad(self, fid: str, msg: str) -> None:
         if fid not in self.bad:
             self.bad[fid] = msg
-            warnings.warn(f"skipping bad frame {fid} ({len(self.bad)} so far): {msg}", BadFrameWarning,
-                          stacklevel=3)
+            warnings.warn(
+                f"skipping bad frame {fid} ({len(self.bad)} so far): {msg}",
+                BadFrameWarning,
+                stacklevel=3,
+            )
 
     @property
     def n_bad(self) -> int:
@@ -312,17 +342,24 @@ class KittiTrainDataset:
         fr = read_frame(self.layout, fid)
         points = fr["points"]
         if points.shape[1] < self.num_features:
-            raise DataFileError(self.layout.velodyne_path(fid),
-                                f"expected >= {self.num_features} columns, got {points.shape[1]}")
+            raise DataFileError(
+                self.layout.velodyne_path(fid),
+                f"expected >= {self.num_features} columns, got {points.shape[1]}",
+            )
         points = points[:, : self.num_features]
         boxes, labels = self._boxes(fid, fr)
         image_shape = fr["image_shape"] or KITTI_IMAGE_SHAPE
         if not self.training:
             try:
-                pre = preprocess(points, point_cloud_range=self.point_cloud_range, num_points=self.num_points,
-                                 num_features=self.num_features, seed=0,
-                                 calib=fr["calib"] if self.fov_points_only else None,
-                                 image_shape=image_shape if self.fov_points_only else None)
+                pre = preprocess(
+                    points,
+                    point_cloud_range=self.point_cloud_range,
+                    num_points=self.num_points,
+                    num_features=self.num_features,
+                    seed=0,
+                    calib=fr["calib"] if self.fov_points_only else None,
+                    image_shape=image_shape if self.fov_points_only else None,
+                )
             except ValueError as e:
                 raise DataFileError(self.layout.velodyne_path(fid), str(e)) from None
             return self._out(fid, pre.points, boxes, labels)
@@ -333,13 +370,24 @@ class KittiTrainDataset:
         if self.remove_outside_boxes and boxes.shape[0]:
             r = self.point_cloud_range
             c = boxes_to_corners(boxes)[:, :, :2]
-            inside = (c[..., 0] >= r[0]) & (c[..., 0] <= r[3]) & (c[..., 1] >= r[1]) & (c[..., 1] <= r[4])
+            inside = (
+                (c[..., 0] >= r[0])
+                & (c[..., 0] <= r[3])
+                & (c[..., 1] >= r[1])
+                & (c[..., 1] <= r[4])
+            )
             keep = inside.any(axis=1)
             boxes, labels = boxes[keep], labels[keep]
         if points.shape[0] == 0:
-            raise DataFileError(self.layout.velodyne_path(fid),
-                                f"no point left in POINT_CLOUD_RANGE {list(self.point_cloud_range)}")
-        idx, _ = sample_indices(points[:, :3], self.num_points, seed=int(rng.integers(0, 2**63 - 1)))
+            raise DataFileError(
+                self.layout.velodyne_path(fid),
+                f"no point left in POINT_CLOUD_RANGE {list(self.point_cloud_range)}",
+            )
+        if self.num_points == -1:  # the official "no sampling"
+            idx = np.arange(points.shape[0])
+        else:
+            seed = int(rng.integers(0, 2**63 - 1))
+            idx, _ = sample_indices(points[:, :3], self.num_points, seed=seed)
         if self.shuffle:
             idx = idx[rng.permutation(idx.shape[0])]
         return self._out(fid, points[idx], boxes, labels)
@@ -355,7 +403,8 @@ class KittiTrainDataset:
 
 
 def collate(items: Sequence[Dict]) -> Dict:
-    """Batch items: ``frame_id`` list, ``points`` (B, N, F) float32, ``gt_boxes`` / ``gt_labels`` lists."""
+    """Batch items: ``frame_id`` list, ``points`` (B, N, F) float32, ``gt_boxes`` / ``gt_labels``
+    lists."""
     if not items:
         raise ValueError("items: expected at least one item, got 0")
     shapes = {it["points"].shape for it in items}

@@ -10,9 +10,9 @@ default OUT is ``DATA/gt_database_<split>/``; the shipped configs name
 ``DB_INFO_PATH: [gt_database_train/db_infos.json]`` (relative to the data folder).
 
 The index records a key: sha256 of the split file and, per frame, the label file, the calibration
-file and the scan's size. :func:`ensure_gt_database` reuses a database whose key matches and rebuilds
-a stale one (labels edited, frames added, another split), so a database never silently disagrees
-with its data.
+file and the scan's size. :func:`ensure_gt_database` reuses a database whose key matches and
+rebuilds a stale one (labels edited, frames added, another split), so a database never silently
+disagrees with its data.
 
 Pasting (:func:`paste_objects`, the ``gt_sampling`` step)
 ---------------------------------------------------------
@@ -29,14 +29,14 @@ into the slope, and its label lacks the slope). Here, with ``USE_ROAD_PLANE`` (t
 is fitted to the target scan around the spot (:func:`fit_ground_plane`: lowest point per 0.5 m cell
 in a disc of the footprint's half-diagonal + ``GROUND_MARGIN``, points of existing boxes excluded,
 seeds above the plane by more than 2·``GROUND_INLIER`` rejected, then a least-squares refit on every
-point within ``GROUND_INLIER`` of it, three times; slopes are ridge-regularised so that a window with
-points on one line only, e.g. one far ring, falls back to level in the direction it cannot see).
-The box gets the plane's pitch and roll (``R = Rx(rx)·Ry(ry)·Rz(rz)`` with the box's up axis = the
-plane normal; yaw kept), its bottom centre is put on the plane, and its points are moved rigidly
-with it (box frame → new pose), so the object neither floats nor sinks and its label has the slope.
-A spot with fewer than ``GROUND_MIN_POINTS`` ground points (occluded, out of the scan) is rejected:
-there is no ground to stand on. Then the target scan's points inside the pasted boxes (grown by
-``REMOVE_EXTRA_WIDTH``, added to the dimensions as in the official code) are removed.
+point within ``GROUND_INLIER`` of it, three times; slopes are ridge-regularised so that a window
+with points on one line only, e.g. one far ring, falls back to level in the direction it cannot
+see). The box gets the plane's pitch and roll (``R = Rx(rx)·Ry(ry)·Rz(rz)`` with the box's up axis
+= the plane normal; yaw kept), its bottom centre is put on the plane, and its points are moved
+rigidly with it (box frame → new pose), so the object neither floats nor sinks and its label has
+the slope. A spot with fewer than ``GROUND_MIN_POINTS`` ground points (occluded, out of the scan)
+is rejected: there is no ground to stand on. Then the target scan's points inside the pasted boxes
+(grown by ``REMOVE_EXTRA_WIDTH``, added to the dimensions as in the official code) are removed.
 """
 
 from __future__ import annotations
@@ -82,13 +82,15 @@ def default_index_path(root: PathLike, split: str = "train") -> Path:
 
 def kitti_difficulty(bbox: np.ndarray, truncated: np.ndarray, occluded: np.ndarray) -> np.ndarray:
     """(N,) int64 KITTI difficulty: 0 easy, 1 moderate, 2 hard, -1 none of them (the benchmark's
-    thresholds on 2D box height (40 / 25 / 25 px), occlusion (0 / 1 / 2), truncation (.15 / .3 / .5)).
+    thresholds on 2D box height 40 / 25 / 25 px, occlusion 0 / 1 / 2, truncation .15 / .3 / .5).
     """
     h = np.asarray(bbox, dtype=np.float64).reshape(-1, 4)
     height = h[:, 3] - h[:, 1] + 1
     t, o = np.asarray(truncated, dtype=np.float64), np.asarray(occluded)
     out = np.full(height.shape[0], -1, dtype=np.int64)
-    for level, (min_h, max_o, max_t) in reversed(list(enumerate(((40, 0, 0.15), (25, 1, 0.3), (25, 2, 0.5))))):
+    for level, (min_h, max_o, max_t) in reversed(
+        list(enumerate(((40, 0, 0.15), (25, 1, 0.3), (25, 2, 0.5))))
+    ):
         out[(height >= min_h) & (o <= max_o) & (t <= max_t)] = level
     return out
 
@@ -98,7 +100,8 @@ def kitti_difficulty(bbox: np.ndarray, truncated: np.ndarray, occluded: np.ndarr
 
 
 def database_key(layout) -> str:
-    """sha256 of the split file and, per frame, the label and calibration bytes and the scan size."""
+    """sha256 of the split file and, per frame, the label and calibration bytes and the scan
+    size."""
     h = hashlib.sha256(f"det6d-gt-db v{DB_VERSION}\n".encode())
     h.update("\n".join(layout.frame_ids).encode())
     if layout.split_file is not None:
@@ -112,16 +115,22 @@ def database_key(layout) -> str:
     return h.hexdigest()
 
 
-def build_gt_database(root: PathLike, split: Optional[str] = "train", out: Optional[PathLike] = None,
-                      *, skip_bad: bool = False, progress=None) -> Path:
+def build_gt_database(
+    root: PathLike,
+    split: Optional[str] = "train",
+    out: Optional[PathLike] = None,
+    *,
+    skip_bad: bool = False,
+    progress=None,
+) -> Path:
     """Write the database of `split`'s objects; returns the index path (see the module docstring).
 
     Bad frame files raise the dataset's ValueError naming the file (with `skip_bad`, the frame is
     left out and listed in the index's ``skipped``). Files of an earlier database in
     `out` are removed first (only when `out` holds our index, so no foreign folder is touched).
     """
-    from .dataset import DataFileError, read_frame, resolve_layout
     from ..data.kitti import anno_to_lidar_boxes
+    from .dataset import DataFileError, read_frame, resolve_layout
 
     layout = resolve_layout(root, split)
     out_dir = Path(out) if out is not None else default_index_path(root, split or "all").parent
@@ -146,8 +155,10 @@ def build_gt_database(root: PathLike, split: Optional[str] = "train", out: Optio
         pts, anno = fr["points"], fr["anno"]
         num_features = pts.shape[1] if num_features is None else num_features
         if pts.shape[1] != num_features:
-            raise ValueError(f"{layout.velodyne_path(fid)}: expected {num_features} columns as the "
-                             f"other scans, got {pts.shape[1]}")
+            raise ValueError(
+                f"{layout.velodyne_path(fid)}: expected {num_features} columns as the "
+                f"other scans, got {pts.shape[1]}"
+            )
         care = np.flatnonzero(anno["name"] != "DontCare")
         if care.size:
             sub = {key_: v[care] for key_, v in anno.items()}
@@ -162,17 +173,29 @@ def build_gt_database(root: PathLike, split: Optional[str] = "train", out: Optio
                 name = str(sub["name"][j])
                 fname = f"{fid}_{name}_{int(care[j])}.bin"
                 arr.tofile(out_dir / fname)
-                objects.append({
-                    "name": name, "frame_id": fid, "row": int(care[j]), "file": fname,
-                    "box": [float(x) for x in boxes[j]], "num_points": int(sel.shape[0]),
-                    "difficulty": int(diff[j]),
-                })
+                objects.append(
+                    {
+                        "name": name,
+                        "frame_id": fid,
+                        "row": int(care[j]),
+                        "file": fname,
+                        "box": [float(x) for x in boxes[j]],
+                        "num_points": int(sel.shape[0]),
+                        "difficulty": int(diff[j]),
+                    }
+                )
         if progress is not None:
             progress(k + 1, len(layout.frame_ids))
     meta = {
-        "version": DB_VERSION, "key": key, "split": split, "source": os.fspath(layout.split_dir),
-        "num_point_features": int(num_features or 4), "frames": len(layout.frame_ids),
-        "point_frame": "box", "skipped": skipped, "objects": objects,
+        "version": DB_VERSION,
+        "key": key,
+        "split": split,
+        "source": os.fspath(layout.split_dir),
+        "num_point_features": int(num_features or 4),
+        "frames": len(layout.frame_ids),
+        "point_frame": "box",
+        "skipped": skipped,
+        "objects": objects,
     }
     tmp = index.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(meta, indent=0))
@@ -188,12 +211,16 @@ class GTDatabase:
         try:
             meta = json.loads(self.index_path.read_text())
         except OSError as e:
-            raise ValueError(f"{self.index_path}: cannot read the GT database index ({e.strerror or e})") from None
+            raise ValueError(
+                f"{self.index_path}: cannot read the GT database index ({e.strerror or e})"
+            ) from None
         except json.JSONDecodeError as e:
             raise ValueError(f"{self.index_path}: not a JSON GT database index ({e})") from None
         if not isinstance(meta, dict) or meta.get("version") != DB_VERSION or "objects" not in meta:
             got = meta.get("version") if isinstance(meta, dict) else type(meta).__name__
-            raise ValueError(f"{self.index_path}: expected a det6d-gt-db index version {DB_VERSION}, got {got!r}")
+            raise ValueError(
+                f"{self.index_path}: expected a det6d-gt-db index version {DB_VERSION}, got {got!r}"
+            )
         self.meta = {k: v for k, v in meta.items() if k != "objects"}
         objs = meta["objects"]
         self.names = np.array([o["name"] for o in objs], dtype="<U32")
@@ -218,11 +245,16 @@ class GTDatabase:
         raw = np.fromfile(path, dtype=np.float32)
         f = self.num_point_features
         if raw.size != self.num_points[i] * f:
-            raise ValueError(f"{path}: expected {self.num_points[i]} x {f} float32 values, got {raw.size}")
+            raise ValueError(
+                f"{path}: expected {self.num_points[i]} x {f} float32 values, got {raw.size}"
+            )
         return raw.reshape(-1, f)
 
-    def pool(self, name: str, min_points: int = 0, drop_difficulty: Sequence[int] = ()) -> np.ndarray:
-        """Indices of the objects of class `name` with >= min_points points and an allowed difficulty."""
+    def pool(
+        self, name: str, min_points: int = 0, drop_difficulty: Sequence[int] = ()
+    ) -> np.ndarray:
+        """Indices of the objects of class `name` with >= min_points points and an allowed
+        difficulty."""
         key = (name, int(min_points), tuple(sorted(drop_difficulty)))
         if key not in self._pools:
             ok = (self.names == name) & (self.num_points >= min_points)
@@ -232,9 +264,15 @@ class GTDatabase:
         return self._pools[key]
 
 
-def ensure_gt_database(root: PathLike, split: Optional[str] = "train",
-                       index_path: Optional[PathLike] = None, *, rebuild: bool = False,
-                       skip_bad: bool = False, progress=None) -> GTDatabase:
+def ensure_gt_database(
+    root: PathLike,
+    split: Optional[str] = "train",
+    index_path: Optional[PathLike] = None,
+    *,
+    rebuild: bool = False,
+    skip_bad: bool = False,
+    progress=None,
+) -> GTDatabase:
     """Load the database at `index_path` (default ``ROOT/gt_database_<split>/db_infos.json``) if its
     key matches the data, else (re)build it there."""
     from .dataset import resolve_layout
@@ -247,7 +285,9 @@ def ensure_gt_database(root: PathLike, split: Optional[str] = "train",
                 return db
         except ValueError:
             pass  # unreadable / other version: rebuilt below
-    return GTDatabase(build_gt_database(root, split, index.parent, skip_bad=skip_bad, progress=progress))
+    return GTDatabase(
+        build_gt_database(root, split, index.parent, skip_bad=skip_bad, progress=progress)
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -286,9 +326,18 @@ def _lsq_plane(p: np.ndarray, ridge: float) -> GroundPlane:
     return GroundPlane(float(c[0]), float(c[1]), float(c[2]), float(a), float(b), int(p.shape[0]))
 
 
-def fit_ground_plane(xyz: np.ndarray, center_xy, radius: float, *, inlier: float = 0.1,
-                     min_points: int = 10, exclude_boxes: Optional[np.ndarray] = None,
-                     cell: float = 0.5, ridge: float = 0.5, iterations: int = 3) -> Optional[GroundPlane]:
+def fit_ground_plane(
+    xyz: np.ndarray,
+    center_xy,
+    radius: float,
+    *,
+    inlier: float = 0.1,
+    min_points: int = 10,
+    exclude_boxes: Optional[np.ndarray] = None,
+    cell: float = 0.5,
+    ridge: float = 0.5,
+    iterations: int = 3,
+) -> Optional[GroundPlane]:
     """Ground plane of the scan points within `radius` (BEV) of `center_xy`, or None when fewer than
     `min_points` ground points are there. Method in the module docstring; `ridge` (m² per point
     cloud) pulls unobservable slopes to 0 and is negligible for a window with spread-out points.
@@ -299,7 +348,9 @@ def fit_ground_plane(xyz: np.ndarray, center_xy, radius: float, *, inlier: float
     p = xyz[dx * dx + dy * dy <= radius * radius, :3].astype(np.float64)
     if exclude_boxes is not None and len(exclude_boxes) and p.shape[0]:
         eb = as_boxes9(exclude_boxes)
-        near = np.hypot(eb[:, 0] - cx, eb[:, 1] - cy) <= radius + 0.5 * np.linalg.norm(eb[:, 3:6], axis=1)
+        near = np.hypot(eb[:, 0] - cx, eb[:, 1] - cy) <= radius + 0.5 * np.linalg.norm(
+            eb[:, 3:6], axis=1
+        )
         if near.any():
             p = p[~points_in_boxes_mask(p, eb[near]).any(axis=1)]
     if p.shape[0] < min_points:
@@ -360,8 +411,15 @@ def _inside_any(xyz: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return out
 
 
-def paste_objects(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, rng: np.random.Generator,
-                  db: GTDatabase, step, class_names: Sequence[str]):
+def paste_objects(
+    points: np.ndarray,
+    boxes: np.ndarray,
+    labels: np.ndarray,
+    rng: np.random.Generator,
+    db: GTDatabase,
+    step,
+    class_names: Sequence[str],
+):
     """The ``gt_sampling`` step (module docstring). `step` is an augmentor ``GTSamplingStep``.
 
     Returns (points (M, F) float32 — pasted objects' points first, boxes (G + S, 9),
@@ -374,8 +432,10 @@ def paste_objects(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, rng
     lab = np.asarray(labels, dtype=np.int64).reshape(-1)
     f = step.num_point_features
     if pts.shape[1] < f or db.num_point_features < f:
-        raise ValueError(f"points: NUM_POINT_FEATURES is {f}, the scan has {pts.shape[1]} columns and "
-                         f"the database {db.index_path} {db.num_point_features}")
+        raise ValueError(
+            f"points: NUM_POINT_FEATURES is {f}, the scan has {pts.shape[1]} columns and "
+            f"the database {db.index_path} {db.num_point_features}"
+        )
     stats = PasteStats()
     xyz = pts[:, :3]
     current = b.copy()  # existing + accepted, for the collision test
@@ -398,8 +458,14 @@ def paste_objects(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, rng
                 continue
             if step.use_road_plane:
                 radius = 0.5 * float(np.hypot(src[3], src[4])) + step.ground_margin
-                plane = fit_ground_plane(xyz, src[:2], radius, inlier=step.ground_inlier,
-                                         min_points=step.ground_min_points, exclude_boxes=b)
+                plane = fit_ground_plane(
+                    xyz,
+                    src[:2],
+                    radius,
+                    inlier=step.ground_inlier,
+                    min_points=step.ground_min_points,
+                    exclude_boxes=b,
+                )
                 if plane is None:
                     stats.no_ground += 1
                     continue
@@ -421,8 +487,12 @@ def paste_objects(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, rng
     grown[:, 3:6] += np.asarray(step.remove_extra_width, dtype=np.float64)
     keep = ~_inside_any(xyz, grown)
     out_pts = np.concatenate([*new_points, np.asarray(pts[keep, :f], dtype=np.float32)], axis=0)
-    return (out_pts, np.concatenate([b, pasted], axis=0),
-            np.concatenate([lab, np.asarray(new_labels, dtype=np.int64)]), stats)
+    return (
+        out_pts,
+        np.concatenate([b, pasted], axis=0),
+        np.concatenate([lab, np.asarray(new_labels, dtype=np.int64)]),
+        stats,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -432,10 +502,16 @@ def paste_objects(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, rng
 def main(argv: Optional[List[str]] = None) -> int:
     """``det6d-gt-db DATA [--split train] [--out DIR] [--force]``."""
     p = argparse.ArgumentParser(prog="det6d-gt-db", description=__doc__.split("\n\n")[0])
-    p.add_argument("data", help="KITTI-layout folder (ImageSets/<split>.txt, velodyne/, label_2/, calib/)")
-    p.add_argument("--split", default="train", help="split name or split file (default %(default)s)")
+    p.add_argument(
+        "data", help="KITTI-layout folder (ImageSets/<split>.txt, velodyne/, label_2/, calib/)"
+    )
+    p.add_argument(
+        "--split", default="train", help="split name or split file (default %(default)s)"
+    )
     p.add_argument("--out", help="database folder (default DATA/gt_database_<split>)")
-    p.add_argument("--force", action="store_true", help="rebuild even if an up-to-date database exists")
+    p.add_argument(
+        "--force", action="store_true", help="rebuild even if an up-to-date database exists"
+    )
     a = p.parse_args(argv)
     index = Path(a.out) / INDEX_NAME if a.out else default_index_path(a.data, Path(a.split).stem)
     try:
