@@ -1,0 +1,299 @@
+"""Training step of det6d_rt.model: ragged (default) vs padded NCHW grouping, in the same run.
+
+A full step per batch (forward with the point ops, the loss, backward, Adam step) in train mode,
+timed per frame at batch 1 and 2 (and ``--batch-size B``), the two formulations interleaved repeat
+by repeat on one model so that both see the same machine load; a per-phase split (forward / loss
+/ backward / optimiser step, and the point ops inside the forward) and the peak RSS of a fresh
+process running each configuration (``VmHWM``; ``--no-rss`` skips it).
+
+Input: real KITTI frames 000000.. of the shared samples, preprocessed (range crop, seeded sampling
+to 16384); without them the built-in synthetic scene. Loss: ``det6d_rt.train.losses`` on
+``det6d_rt.train.targets.assign_targets`` with the frames' Car labels when importable, else the sum
+of squares of cls_logits + reg_codes + vote offsets + the SASA confidence logits (every parameter
+gets a gradient); the printout says which. Weights: a fresh init (seed 0).
+
+    PYTHONPATH=python python benchmarks/bench_train.py [--threads 2] [--repeats 3]
+        [--batch-size 4] [--groupings ragged,padded] [--device cpu|cuda] [--amp bf16]
+
+Machines here are shared: report medians, and compare the two formulations of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import KITTI, environment, print_table, write_json  # noqa: E402
+
+N_FRAMES = 6  # 000000 .. 000005 of the shared samples
+
+
+def load_frames(cfg, n: int):
+    """n preprocessed frames (num_points, F) and their Car boxes (G, 9) LiDAR, labels (G,)."""
+    from det6d_rt.data.synthetic import synthetic_scene
+    from det6d_rt.preprocess import preprocess_for
+
+    frames, boxes, source = [], [], "synthetic scene (det6d_rt.data.synthetic)"
+    vel = KITTI / "training" / "velodyne"
+    have_kitti = vel.is_dir() and all((vel / f"{i:06d}.bin").is_file() for i in range(N_FRAMES))
+    for i in range(n):
+        j = i % N_FRAMES
+        if have_kitti:
+            raw = np.fromfile(vel / f"{j:06d}.bin", dtype=np.float32).reshape(-1, 4)
+            boxes.append(_kitti_cars(j))
+            source = f"KITTI training {', '.join(f'{k:06d}' for k in range(min(n, N_FRAMES)))}"
+        else:
+            raw = synthetic_scene(seed=j)
+            boxes.append(np.zeros((0, 9), np.float32))
+        frames.append(preprocess_for(cfg, raw, seed=i).points)
+    return frames, boxes, source
+
+
+def _kitti_cars(j: int) -> np.ndarray:
+    from det6d_rt.data.calib import Calibration
+    from det6d_rt.data.kitti import anno_to_lidar_boxes, read_label
+
+    lab = KITTI / "training" / "label_2" / f"{j:06d}.txt"
+    cal = KITTI / "training" / "calib" / f"{j:06d}.txt"
+    if not (lab.is_file() and cal.is_file()):
+        return np.zeros((0, 9), np.float32)
+    anno = read_label(lab)
+    cars = np.asarray(anno["name"]) == "Car"
+    if not cars.any():
+        return np.zeros((0, 9), np.float32)
+    sub = {k: (np.asarray(v)[cars] if np.ndim(v) else v) for k, v in anno.items()}
+    return anno_to_lidar_boxes(sub, Calibration.from_file(cal)).astype(np.float32)
+
+
+def make_loss(cfg):
+    """(loss_fn(out, gt_boxes) → scalar, description)."""
+    import torch
+
+    try:
+        from det6d_rt.train.losses import compute_losses
+        from det6d_rt.train.targets import assign_targets
+    except ImportError:
+        def sum_of_squares(out, gt):
+            terms = [out["cls_logits"], out["reg_codes"], out["vote_offsets"]]
+            terms += [c for c in out["sa_conf_logits"] if c is not None]
+            return sum((t.float() ** 2).sum() for t in terms)
+        return sum_of_squares, ("sum of squares of cls_logits, reg_codes, vote offsets, SASA "
+                                "logits (det6d_rt.train.losses not importable)")
+
+    def official(out, gt):
+        dev = out["vote_xyz"].device
+        boxes = [torch.from_numpy(g).to(dev) for g in gt]
+        labels = [torch.ones(len(g), dtype=torch.long, device=dev) for g in gt]
+        with torch.no_grad():
+            targets = assign_targets(out, boxes, labels, cfg)
+        return compute_losses(out, targets, cfg)[0]
+    return official, "det6d_rt.train.losses.compute_losses on assign_targets (KITTI Car labels)"
+
+
+_OPS_MS = [0.0]  # point-op time of the current step (the wrapped det6d_rt.model.point_ops calls)
+
+
+def _wrap_point_ops() -> None:
+    from det6d_rt.model import detector as det_mod
+    from det6d_rt.model import point_ops
+
+    if getattr(det_mod.point_ops, "_bench_wrapped", False):
+        return
+    for name in ("furthest_point_sample", "weighted_furthest_point_sample",
+                 "feature_furthest_point_sample", "ball_query"):
+        fn = getattr(point_ops, name)
+
+        def wrapped(*a, _fn=fn, **k):
+            t0 = time.perf_counter()
+            r = _fn(*a, **k)
+            _OPS_MS[0] += (time.perf_counter() - t0) * 1e3
+            return r
+        setattr(point_ops, name, wrapped)
+    point_ops._bench_wrapped = True
+
+
+class Stepper:
+    """One model + Adam; ``step(grouping)`` runs a full training step and records its phases."""
+
+    def __init__(self, cfg, batch: int, device: str, amp: str, threads: int):
+        import torch
+
+        from det6d_rt.model import build_model
+
+        self.torch = torch
+        torch.manual_seed(0)
+        self.model = build_model(cfg).to(device).train()
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-4)
+        frames, self.gt, self.source = load_frames(cfg, batch)
+        self.points = torch.from_numpy(np.stack(frames)).to(device)
+        self.loss_fn, self.loss_name = make_loss(cfg)
+        self.device, self.amp, self.batch = device, amp, batch
+        self.phases = defaultdict(lambda: defaultdict(list))
+        _wrap_point_ops()
+
+    def _sync(self):
+        if self.device.startswith("cuda"):
+            self.torch.cuda.synchronize()
+
+    def step(self, grouping: str) -> float:
+        torch = self.torch
+        self.model.grouping = grouping
+        _OPS_MS[0] = 0.0
+        self._sync()
+        t0 = time.perf_counter()
+        ctx = (torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16)
+               if self.amp == "bf16" else torch.autocast(self.device.split(":")[0], enabled=False))
+        with ctx:
+            out = self.model(self.points)
+            self._sync()
+            t1 = time.perf_counter()
+            loss = self.loss_fn(out, self.gt)
+        self._sync()
+        t2 = time.perf_counter()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self._sync()
+        t3 = time.perf_counter()
+        self.opt.step()
+        self._sync()
+        t4 = time.perf_counter()
+        if not torch.isfinite(loss):
+            raise SystemExit(f"{grouping}: non-finite loss {float(loss)}")
+        ph = self.phases[grouping]
+        for k, v in (("forward", t1 - t0), ("loss", t2 - t1), ("backward", t3 - t2),
+                     ("optimiser step", t4 - t3), ("step", t4 - t0)):
+            ph[k].append(v * 1e3)
+        ph["  point ops (in forward)"].append(_OPS_MS[0])
+        return (t4 - t0) * 1e3
+
+
+def vm_hwm_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def rss_child(args) -> None:
+    """Child mode: 2 steps of one configuration, then print the process's peak RSS as json."""
+    cfg, _ = _setup(args)
+    st = Stepper(cfg, args.rss_batch, args.device, args.amp, args.threads)
+    for _ in range(2):
+        st.step(args.rss_grouping)
+    print(json.dumps({"peak_rss_mb": vm_hwm_mb()}))
+
+
+def _setup(args):
+    import torch
+
+    from det6d_rt import config as C
+
+    torch.set_num_threads(args.threads)
+    try:
+        from det6d_rt import ops
+
+        ops.set_num_threads(args.threads)
+        simd = "fused mlp fast path" if ops.mlp_max_has_fast_path() else "no fused fast path"
+    except ImportError:
+        simd = "no compiled ops"
+    return C.default_config(args.config), simd
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3, help="timed steps per configuration")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch-size", type=int, default=None, help="also time this batch size")
+    ap.add_argument("--groupings", default="ragged,padded")
+    ap.add_argument("--config", default="det6d_car")
+    ap.add_argument("--device", default="cpu", help="cpu | cuda[:i]")
+    ap.add_argument("--amp", default="none", choices=["none", "bf16"])
+    ap.add_argument("--no-rss", action="store_true", help="skip the per-configuration RSS runs")
+    ap.add_argument("--rss-grouping", help=argparse.SUPPRESS)
+    ap.add_argument("--rss-batch", type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.rss_grouping:
+        rss_child(args)
+        return
+
+    import torch
+
+    cfg, simd = _setup(args)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {args.device}: torch.cuda.is_available() is False")
+    groupings = [g for g in args.groupings.split(",") if g]
+    batches = sorted({1, 2} | ({args.batch_size} if args.batch_size else set()))
+    env = environment()
+    dev_name = (torch.cuda.get_device_name(torch.device(args.device))
+                if args.device.startswith("cuda") else env.get("cpu", "?"))
+    print(f"CPU: {env.get('cpu', '?')}, torch {torch.__version__} CPU capability "
+          f"{torch.backends.cpu.get_cpu_capability()} ({simd}), {args.threads} threads; "
+          f"device {args.device} ({dev_name}), amp {args.amp}")
+
+    rows, results = [], {}
+    for b in batches:
+        st = Stepper(cfg, b, args.device, args.amp, args.threads)
+        if b == batches[0]:
+            print(f"input: {st.source}; loss: {st.loss_name}")
+        for _ in range(args.warmup):
+            for g in groupings:
+                st.step(g)
+        st.phases.clear()
+        for _ in range(args.repeats):  # interleaved: both formulations see the same load
+            for g in groupings:
+                st.step(g)
+        for g in groupings:
+            ph = st.phases[g]
+            med = {k: float(np.median(v)) for k, v in ph.items()}
+            rss = None
+            if not args.no_rss:
+                rss = _child_rss(args, g, b)
+            results[f"{g}_b{b}"] = {"batch": b, "grouping": g, "median_ms": med,
+                                    "samples_ms": {k: list(v) for k, v in ph.items()},
+                                    "peak_rss_mb": rss}
+            rows.append({"grouping": g, "batch": b, "step s/frame": med["step"] / b / 1e3,
+                         "forward": med["forward"] / b / 1e3,
+                         "point ops": med["  point ops (in forward)"] / b / 1e3,
+                         "loss": med["loss"] / b / 1e3, "backward": med["backward"] / b / 1e3,
+                         "opt step": med["optimiser step"] / b / 1e3,
+                         "frames/s": b * 1e3 / med["step"], "peak RSS MB": rss,
+                         "n": len(ph["step"])})
+        del st
+    print("per frame, seconds (medians over the interleaved repeats):")
+    print_table(rows, ["grouping", "batch", "step s/frame", "forward", "point ops", "loss",
+                       "backward", "opt step", "frames/s", "peak RSS MB", "n"])
+    if {"ragged", "padded"} <= set(groupings):
+        for b in batches:
+            r, p = results[f"ragged_b{b}"], results[f"padded_b{b}"]
+            print(f"batch {b}: padded / ragged step time = "
+                  f"{p['median_ms']['step'] / r['median_ms']['step']:.2f}x")
+    path = write_json(f"bench_train_{args.device.split(':')[0]}_{args.amp}", {
+        "threads": args.threads, "device": args.device, "device_name": dev_name, "amp": args.amp,
+        "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "config": args.config, "results": results})
+    print(f"wrote {path}")
+
+
+def _child_rss(args, grouping: str, batch: int):
+    cmd = [sys.executable, __file__, "--rss-grouping", grouping, "--rss-batch", str(batch),
+           "--threads", str(args.threads), "--config", args.config, "--device", args.device,
+           "--amp", args.amp]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        print(f"RSS run {grouping} batch {batch} failed:\n{res.stderr[-2000:]}")
+        return None
+    return json.loads(res.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+
+
+if __name__ == "__main__":
+    main()

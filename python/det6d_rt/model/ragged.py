@@ -1,0 +1,245 @@
+"""Ragged grouping for the per-neighbour MLPs: DESIGN §7 applied to training (and inference).
+
+The official SA layer gathers every group padded to k neighbours (``(B, 3 + C, M, K)``, cyclic repeats
+of the hits), runs the 1×1-conv MLP on all M·K columns and max-pools over K. Max over a multiset
+equals max over its set, so the same output comes from the ``cnt`` distinct hits alone:
+
+* **ragged rows**: the hits of every centre of every frame, concatenated (``T = Σ cnt`` rows, those
+  of one centre contiguous, in hit order), channels-last ``(T, C)``;
+* **first-layer hoisting**: ``W·[p_j − c; f_j] = (W_x p_j + W_f f_j) − W_x c``: the first layer is
+  computed once per source point (``P``, ``(N, C1)``) and once per centre (``Q``), gathered per row
+  and subtracted (the gather's backward is an index-add, autograd's ``index_select`` backward);
+* **channels-last matmuls** ``(T, C) @ Wᵀ`` with the official Conv / BatchNorm modules' parameters
+  (``conv.weight`` viewed as (out, in)), so state dicts are unchanged;
+* **segment max** (:class:`SegmentMax`): per centre and channel the max over its rows; the backward
+  sends the gradient to the (first) arg-max row, as ``max_pool2d`` does over the padded columns;
+  an empty group gives exactly 0 and no gradient. The last ReLU is applied after the max
+  (``max relu(y) = relu(max y)``, same values and gradients; one (T, C) pass fewer).
+
+BatchNorm in train mode uses the statistics of the **distinct rows** (T per channel). The official
+padded formulation counts every padded column (M·K per channel): a hit repeated by the cyclic
+padding is counted as often as it is repeated (a centre with 2 hits and k = 32 counts each 16 times),
+and an empty group contributes k copies of the point at index 0, which are masked out of the
+output but not out of the statistics. So in train mode the batch statistics (and the running
+averages they feed) weight dense and sparse neighbourhoods differently from the official code
+(distinct-row statistics weight every real neighbour once); in eval mode (running statistics)
+both formulations compute the same function. Gradients are equal when BN is frozen (a test).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "RaggedGroups",
+    "ragged_groups",
+    "SegmentMax",
+    "segment_max",
+    "batch_norm_rows",
+    "rows_forward",
+    "ragged_mlp_max",
+]
+
+
+@dataclass
+class RaggedGroups:
+    """The distinct hits of S centres (all frames of a batch), as flat rows.
+
+    src : (T,) int64
+        Row of each hit in the flat source table (frame b's point j at ``b * N + j``).
+    seg : (T,) int64
+        Centre of each hit (``b * M + m``), nondecreasing: rows of a centre are contiguous.
+    pos : (T,) int64
+        ``compact_seg * kmax + rank`` of each hit: its slot in a dense (S', kmax) layout of the
+        non-empty centres (used by the segment max).
+    nonempty : (S',) int64
+        The centres with at least one hit.
+    starts : (S',) int64
+        First row of each non-empty centre.
+    kmax : int
+        Largest hit count (0 when every group is empty).
+    n_seg : int
+        S, the number of centres (empty ones included).
+    """
+
+    src: torch.Tensor
+    seg: torch.Tensor
+    pos: torch.Tensor
+    nonempty: torch.Tensor
+    starts: torch.Tensor
+    kmax: int
+    n_seg: int
+
+    @property
+    def rows(self) -> int:
+        return int(self.src.shape[0])
+
+
+def ragged_groups(idx: Sequence[np.ndarray], cnt: Sequence[np.ndarray], n_src: int,
+                  device) -> RaggedGroups:
+    """Flatten per-frame ball-query results into :class:`RaggedGroups`.
+
+    idx : per frame (M, k) int64 (the first ``cnt[m]`` entries of row m are the hits, in order);
+    cnt : per frame (M,) int64; n_src : source points per frame (the frame offset of ``src``).
+    """
+    if len(idx) != len(cnt):
+        raise ValueError(f"idx, cnt: expected one array per frame each, got {len(idx)} and "
+                         f"{len(cnt)}")
+    srcs, counts = [], []
+    m_off = []
+    total_m = 0
+    for b, (ib, cb) in enumerate(zip(idx, cnt)):
+        ib = np.asarray(ib)
+        cb = np.asarray(cb, dtype=np.int64).reshape(-1)
+        if ib.ndim != 2 or ib.shape[0] != cb.shape[0]:
+            raise ValueError(f"idx[{b}], cnt[{b}]: expected shapes (M, k) and (M,), got "
+                             f"{ib.shape} and {cb.shape}")
+        k = ib.shape[1]
+        if cb.size and (cb.min() < 0 or cb.max() > k):
+            raise ValueError(f"cnt[{b}]: expected counts in [0, {k}], got [{cb.min()}, "
+                             f"{cb.max()}]")
+        mask = np.arange(k)[None, :] < cb[:, None]
+        srcs.append(ib[mask].astype(np.int64) + b * n_src)  # row-major: per centre, hit order
+        counts.append(cb)
+        m_off.append(total_m)
+        total_m += cb.shape[0]
+    counts_np = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+    src = np.concatenate(srcs) if srcs else np.zeros(0, np.int64)
+    seg = np.repeat(np.arange(total_m, dtype=np.int64), counts_np)
+    nonempty = np.flatnonzero(counts_np > 0)
+    ne_counts = counts_np[nonempty]
+    starts = np.cumsum(ne_counts) - ne_counts
+    kmax = int(ne_counts.max()) if ne_counts.size else 0
+    compact = np.repeat(np.arange(nonempty.size, dtype=np.int64), ne_counts)
+    rank = np.arange(src.size, dtype=np.int64) - np.repeat(starts, ne_counts)
+    pos = compact * kmax + rank
+
+    def t(a):
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64)).to(device)
+
+    return RaggedGroups(t(src), t(seg), t(pos), t(nonempty), t(starts), kmax, total_m)
+
+
+class SegmentMax(torch.autograd.Function):
+    """Per-centre, per-channel max over contiguous row segments; empty segments give 0.
+
+    Forward: ``scatter_reduce(amax)`` into zeros (``include_self=False``: an empty segment keeps
+    its 0). When a gradient is needed, the arg-max row of each output is the first row of its
+    segment equal to the max (``scatter_reduce(amin)`` of the row numbers where equal), the
+    tie rule of ``max_pool2d``. Backward: each output's gradient goes to that row only (a
+    scatter; no two outputs share a (row, channel) since segments are disjoint).
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, seg: torch.Tensor, nonempty: torch.Tensor,
+                n_seg: int) -> torch.Tensor:
+        t, c = x.shape
+        seg_c = seg[:, None].expand(t, c)
+        out = x.new_zeros((n_seg, c)).scatter_reduce_(0, seg_c, x, "amax", include_self=False)
+        ctx.rows = t
+        if not ctx.needs_input_grad[0]:
+            return out
+        rows = torch.arange(t, device=x.device, dtype=torch.int32)[:, None].expand(t, c)
+        hit = torch.where(x == out.index_select(0, seg), rows, torch.iinfo(torch.int32).max)
+        arg = torch.full((n_seg, c), torch.iinfo(torch.int32).max, dtype=torch.int32,
+                         device=x.device).scatter_reduce_(0, seg_c, hit, "amin")
+        ctx.save_for_backward(nonempty, arg.index_select(0, nonempty).long())
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        nonempty, arg = ctx.saved_tensors
+        g = grad.new_zeros((ctx.rows, grad.shape[1]))
+        if arg.numel():
+            g.scatter_(0, arg, grad.index_select(0, nonempty))
+        return g, None, None, None
+
+
+def segment_max(x: torch.Tensor, groups: RaggedGroups) -> torch.Tensor:
+    """(T, C) rows of `groups` → (S, C): max per centre, 0 for an empty group."""
+    if x.ndim != 2 or x.shape[0] != groups.rows:
+        raise ValueError(f"x: expected shape ({groups.rows}, C), got {tuple(x.shape)}")
+    return SegmentMax.apply(x, groups.seg, groups.nonempty, groups.n_seg)
+
+
+def batch_norm_rows(bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """A BatchNorm{1,2}d module applied to channels-last rows (R, C): statistics over the R rows.
+
+    Same bookkeeping as ``_BatchNorm.forward`` (``num_batches_tracked``, momentum None = cumulative
+    average, running statistics in eval mode). A ``SyncBatchNorm`` (DDP) accepts 2-D input and is
+    called as is, so its statistics stay synchronised.
+    """
+    if isinstance(bn, nn.SyncBatchNorm):
+        return bn(x)
+    if not isinstance(bn, nn.modules.batchnorm._BatchNorm):
+        raise TypeError(f"bn: expected a BatchNorm module, got {type(bn).__name__}")
+    factor = 0.0 if bn.momentum is None else bn.momentum
+    if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+        factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+    use_batch = bn.training or (bn.running_mean is None and bn.running_var is None)
+    track = not bn.training or bn.track_running_stats
+    return F.batch_norm(
+        x, bn.running_mean if track else None, bn.running_var if track else None,
+        bn.weight, bn.bias, use_batch, factor, bn.eps)
+
+
+def _weight(conv: nn.Module) -> torch.Tensor:
+    return conv.weight.flatten(1)  # (out, in, 1[, 1]) → (out, in), a view
+
+
+def rows_forward(seq: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
+    """An official Conv{1,2}d(1×1) / BatchNorm / ReLU sequence on channels-last rows (R, C_in)."""
+    for mod in seq:
+        if isinstance(mod, (nn.Conv1d, nn.Conv2d)):
+            x = x @ _weight(mod).t()
+            if mod.bias is not None:
+                x = x + mod.bias
+        elif isinstance(mod, nn.modules.batchnorm._BatchNorm):
+            x = batch_norm_rows(mod, x)
+        elif isinstance(mod, nn.ReLU):
+            x = F.relu(x, inplace=True)  # batch_norm's backward needs its input, not its output
+        else:
+            raise TypeError(f"seq: unexpected module {type(mod).__name__}")
+    return x
+
+
+def _check_mlp(seq: nn.Sequential) -> List[nn.Module]:
+    mods = list(seq)
+    if len(mods) % 3 or len(mods) == 0 or not all(
+            isinstance(mods[i], nn.Conv2d) and isinstance(mods[i + 1], nn.BatchNorm2d)
+            and isinstance(mods[i + 2], nn.ReLU) for i in range(0, len(mods), 3)):
+        raise TypeError("seq: expected (Conv2d, BatchNorm2d, ReLU) blocks (the official shared "
+                        f"MLP), got {[type(m).__name__ for m in mods]}")
+    return mods
+
+
+def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tensor,
+                   groups: RaggedGroups) -> torch.Tensor:
+    """One grouping scale: shared MLP on the distinct hits, then the segment max.
+
+    x_src : (B·N, 3 + C) source rows ``[x, y, z, f…]``; centres : (B·M, 3);
+    returns (B·M, C_out), 0 for an empty group. Equals the padded formulation's
+    ``max_K(mask · mlp([p − c; f]))`` (up to rounding; BN in eval mode, or see the module
+    docstring for train-mode statistics).
+    """
+    mods = _check_mlp(seq)
+    w1 = _weight(mods[0])
+    p = x_src @ w1.t()                      # per source point: W_x p + W_f f
+    q = centres @ w1[:, :3].t()             # per centre: W_x c
+    h = p.index_select(0, groups.src) - q.index_select(0, groups.seg)
+    n_blocks = len(mods) // 3
+    for i in range(n_blocks):
+        conv, bn = mods[3 * i], mods[3 * i + 1]
+        if i:
+            h = h @ _weight(conv).t()
+        h = batch_norm_rows(bn, h)
+        if i + 1 < n_blocks:
+            h = F.relu(h, inplace=True)
+    return F.relu(segment_max(h, groups))
