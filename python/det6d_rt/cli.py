@@ -98,7 +98,8 @@ def demo_detector(artifact: Optional[Path], threads: Optional[int], repeats: int
         artifact = _cache_dir() / f"demo_det6d_car_seed0_{_demo_key()}.det6d"
         if not (artifact / "manifest.json").is_file():
             print(f"exporting the bundled demo model (random weights, seed 0) to {artifact} ...")
-            code = export_main(["--random-weights", "0", "-o", str(artifact), "--no-verify", "--quiet"])
+            code = export_main(
+                ["--random-weights", "0", "-o", str(artifact), "--no-verify", "--quiet"])
             if code != 0:
                 return code
     from .runtime.__main__ import main as run_main

@@ -89,7 +89,8 @@ def _check_row(v, name: str, where: str) -> None:
     carry the KITTI placeholders -1 / -1000 / -10 and are only checked for finiteness)."""
     fields = ("truncated", "occluded", "alpha", "bbox left", "bbox top", "bbox right",
               "bbox bottom", "height", "width", "length", "x", "y", "z", "rotation_y")
-    extra = {1: ("score",), 2: ("pitch", "roll"), 3: ("score", "pitch", "roll")}.get(len(v) - 14, ())
+    extra = {1: ("score",), 2: ("pitch", "roll"), 3: ("score", "pitch", "roll")}.get(
+        len(v) - 14, ())
     for key, x in zip(fields + extra, v):
         if not np.isfinite(x):
             raise ValueError(f"{where}: field '{key}': expected a finite number, got {x}")
@@ -202,15 +203,25 @@ def image_bbox(
 ) -> np.ndarray:
     """(N, 4) float64 image-2 boxes ``[u0, v0, u1, v1]`` around the projected corners of LiDAR
     boxes (N, 7 | 9), clipped to `image_shape` (height, width) when given.
+
+    Only corners in front of the camera count (a corner behind it projects mirrored). A box with no
+    corner in front is not in the image: with `image_shape` its box is ``[0, 0, 0, 0]`` (empty, as
+    for any box clipped away), without it the projection of all eight corners.
     """
     boxes = np.asarray(boxes, dtype=np.float64)
-    uv, _ = calib.lidar_to_img(boxes_to_corners(boxes).reshape(-1, 3))
+    uv, depth = calib.lidar_to_img(boxes_to_corners(boxes).reshape(-1, 3))
     uv = uv.reshape(boxes.shape[0], 8, 2)
-    bbox = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1)
+    front = depth.reshape(-1, 8, 1) > 0
+    behind = ~front.any(axis=1)[:, 0]
+    front = front | behind[:, None, None]
+    lo = np.where(front, uv, np.inf).min(axis=1)
+    hi = np.where(front, uv, -np.inf).max(axis=1)
+    bbox = np.concatenate([lo, hi], axis=1)
     if image_shape is not None:
         h, w = image_shape[:2]
         bbox[:, [0, 2]] = np.clip(bbox[:, [0, 2]], 0, w - 1)
         bbox[:, [1, 3]] = np.clip(bbox[:, [1, 3]], 0, h - 1)
+        bbox[behind] = 0.0
     return bbox
 
 
@@ -247,14 +258,14 @@ def lidar_boxes_to_anno(
 
 def in_image(boxes: np.ndarray, calib, image_shape: Sequence[int]) -> np.ndarray:
     """(N,) bool: LiDAR boxes (N, 7 | 9) that KITTI can evaluate in image 2 of `image_shape`
-    (height, width): at least one corner in front of the camera and a projected 2D box that keeps a
-    positive width and height after clipping to the image (a box entirely outside the image clips
+    (height, width): its centre in front of the camera and a projected 2D box (of the corners in
+    front, :func:`image_bbox`) that keeps a positive width and height after clipping to the image (a box entirely outside the image clips
     to a zero-width box, which the KITTI difficulty filters cannot use)."""
     boxes = np.asarray(boxes, dtype=np.float64)
     if boxes.shape[0] == 0:
         return np.zeros(0, dtype=bool)
-    _, depth = calib.lidar_to_img(boxes_to_corners(boxes).reshape(-1, 3))
-    front = (depth.reshape(-1, 8) > 0).any(axis=1)
+    _, depth = calib.lidar_to_img(boxes[:, :3])
+    front = depth > 0  # the centre: a box mostly behind the camera is not in image 2
     bb = image_bbox(boxes, calib, image_shape)
     with np.errstate(invalid="ignore"):
         return front & (bb[:, 2] > bb[:, 0]) & (bb[:, 3] > bb[:, 1])

@@ -109,8 +109,9 @@ def _check_file(directory, file, digest, where, kind, manifest_path, verify_chec
 
 
 def plan_from_config(cfg) -> Dict[str, Any]:
-    """The pipeline plan of a :class:`det6d_rt.config.Det6DConfig` (validated): what ``det6d-export``
-    writes as the manifest's ``pipeline`` and what the runtime executes, in plain JSON types."""
+    """The pipeline plan of a validated :class:`det6d_rt.config.Det6DConfig`: what
+    ``det6d-export`` writes as the manifest's ``pipeline`` and what the runtime executes, in plain
+    JSON types."""
     layers: List[Dict[str, Any]] = []
     for i in range(cfg.num_layers):
         layers.append(
