@@ -22,13 +22,12 @@ naming the iteration and the last good checkpoint; a non-finite state is never w
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import random
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
@@ -169,13 +168,18 @@ class Trainer:
         self.net = self.model
         if self.world > 1:
             if args.sync_bn:
-                if self.device.type != "cuda":
-                    raise ValueError("--sync-bn: synchronised BatchNorm needs CUDA devices "
-                                     "(torch's SyncBatchNorm has no CPU kernel); train without it")
-                self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+                # torch's SyncBatchNorm has CUDA kernels only; ours runs on gloo too
+                if self.device.type == "cuda":
+                    self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+                else:
+                    from .distributed import convert_sync_batchnorm
+
+                    self.model = convert_sync_batchnorm(self.model)
             self.net = torch.nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         self.targets, self.losses = targets, losses
+        # DDP: normalise by the counts of the whole global batch (see compute_losses)
+        self.reduce_count = _mean_over_processes if self.world > 1 else None
         self.optimizer = build_optimizer(self.model, self.optim_cfg, self.lr)
         self.steps_per_epoch = math.ceil(len(self.sampler) / self.batch_size)
         self.total_steps = self.epochs * self.steps_per_epoch
@@ -207,7 +211,9 @@ class Trainer:
             rng = meta.get("rng_state")
             if isinstance(rng, dict):
                 torch.set_rng_state(rng["torch"])
-                np.random.set_state(tuple(rng["numpy"]))
+                name, key, pos, has_gauss, cached = rng["numpy"]
+                np.random.set_state((name, np.asarray(key, dtype=np.uint32), pos, has_gauss,
+                                     cached))
                 random.setstate(_tuplify(rng["python"]))
         # else: a model-only checkpoint (e.g. a shipped zoo model): fresh optimiser and schedule
         self.last_checkpoint = Path(path)
@@ -226,7 +232,8 @@ class Trainer:
         extra = {
             "scheduler_state": self.scheduler.state_dict(),
             "it_in_epoch": self.it_in_epoch,
-            "rng_state": {"torch": torch.get_rng_state(), "numpy": list(np.random.get_state()),
+            # plain ints / strings / tensors only: checkpoints are read with weights_only=True
+            "rng_state": {"torch": torch.get_rng_state(), "numpy": _np_state(),
                           "python": random.getstate()},
             "train_args": dataclasses.asdict(self.args),
         }
@@ -264,10 +271,12 @@ class Trainer:
         else:
             out = self.net(points)
         tg = self.targets.assign_targets(out, gt_boxes, gt_labels, self.cfg)
-        loss, terms = self.losses.compute_losses(out, tg, self.cfg)
-        if not torch.isfinite(loss):
+        loss, terms = self.losses.compute_losses(out, tg, self.cfg,
+                                                 reduce_count=self.reduce_count)
+        value = float(loss.detach())
+        if not math.isfinite(value):
             raise TrainingDiverged(
-                f"iteration {self.it}: loss is {float(loss)} ({_fmt_terms(terms)}); stopped, "
+                f"iteration {self.it}: loss is {value} ({_fmt_terms(terms)}); stopped, "
                 f"nothing written (last good checkpoint: {self.last_checkpoint})")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -279,7 +288,7 @@ class Trainer:
         lr = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()
-        return {"loss": float(loss), **{k: float(v) for k, v in terms.items()},
+        return {"loss": value, **{k: float(v) for k, v in terms.items()},
                 "grad_norm": float(gn), "lr": float(lr)}
 
     # -- the run ------------------------------------------------------------------------------------
@@ -348,6 +357,11 @@ class Trainer:
         return history
 
 
+def _np_state():
+    name, key, pos, has_gauss, cached = np.random.get_state()
+    return [name, [int(k) for k in key], int(pos), int(has_gauss), float(cached)]
+
+
 def _tuplify(x):
     return tuple(_tuplify(v) for v in x) if isinstance(x, (list, tuple)) else x
 
@@ -362,6 +376,14 @@ def _to_float(v):
 
 def _fmt_terms(terms: Dict[str, Any]) -> str:
     return ", ".join(f"{k} {float(v):.4g}" for k, v in terms.items())
+
+
+def _mean_over_processes(t: torch.Tensor) -> torch.Tensor:
+    import torch.distributed as dist
+
+    t = t.clone()
+    dist.all_reduce(t)
+    return t / dist.get_world_size()
 
 
 def _init_distributed(device: str):

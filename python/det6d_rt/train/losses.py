@@ -51,7 +51,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -314,8 +314,16 @@ def _check(t, name: str, shape: Tuple[Optional[int], ...]) -> torch.Tensor:
 
 
 def compute_losses(out: Mapping[str, Any], targets: Mapping[str, Any],
-                   config: Det6DConfig) -> Tuple[torch.Tensor, Dict[str, float]]:
+                   config: Det6DConfig, *,
+                   reduce_count: Optional[Callable[[torch.Tensor], torch.Tensor]] = None,
+                   ) -> Tuple[torch.Tensor, Dict[str, float]]:
     """The training loss of one batch → (scalar tensor with the graph, {term: float}).
+
+    `reduce_count` maps each normaliser (a count of positives / non-ignored rows of this batch) to
+    the one to divide by; data-parallel training passes "sum over the processes / world size", so
+    that N processes averaging their gradients train exactly like one process with the whole batch
+    (the official code divides by each GPU's own counts, which weighs a frame by how many positives
+    its GPU's other frames have). Counts are clamped to ≥ 1 after the reduction.
 
     `out` is the model's dict (``vote_xyz`` (B, M, 3), ``cls_logits`` (B·M, C), ``reg_codes``
     (B·M, code_size), ``sa_conf_logits`` list of (B, M_i) or None), `targets` the dict of
@@ -341,11 +349,18 @@ def compute_losses(out: Mapping[str, Any], targets: Mapping[str, Any],
     t_box = _check(_need(targets, "targets", "box_targets"), "targets['box_targets']", (n, 9))
     terms: Dict[str, torch.Tensor] = {}
     beta = lc.beta
+
+    def norm(count: torch.Tensor, dtype) -> torch.Tensor:
+        c = count.to(dtype)
+        if reduce_count is not None:
+            c = reduce_count(c.detach())
+        return c.clamp_min(1.0)
+
     vote_flat = votes.reshape(n, 3)
 
     # vote: smooth-L1 on the candidates inside a (grown) GT box, / #vote positives
     vpos = t_vote_lab > 0
-    n_vpos = vpos.sum().clamp_min(1).to(votes.dtype)
+    n_vpos = norm(vpos.sum(), votes.dtype)
     terms["point_loss_vote"] = (
         smooth_l1(vote_flat[vpos] - t_vote[vpos], beta).sum() / n_vpos * w.vote_reg_weight)
 
@@ -360,10 +375,10 @@ def compute_losses(out: Mapping[str, Any], targets: Mapping[str, Any],
         onehot = onehot * scaled[:, None].to(onehot.dtype)
     bce = F.binary_cross_entropy_with_logits(cls_logits, onehot, reduction="none").mean(dim=1)
     terms["point_loss_cls"] = (
-        (bce * cls_w).sum() / cls_w.sum().clamp_min(1.0) * w.point_cls_weight)
+        (bce * cls_w).sum() / norm(cls_w.sum(), cls_w.dtype) * w.point_cls_weight)
 
     # box terms on the positive rows, / #pos
-    n_pos = pos.sum().clamp_min(1).to(reg.dtype)
+    n_pos = norm(pos.sum(), reg.dtype)
     rp, rt = reg[pos], t_reg[pos]
     terms["point_loss_offset_reg"] = (
         smooth_l1(rp[:, 0:6] - rt[:, 0:6], beta).sum() / n_pos * w.point_offset_reg_weight)
@@ -382,7 +397,7 @@ def compute_losses(out: Mapping[str, Any], targets: Mapping[str, Any],
         terms["point_loss_pitch_cls"] = (
             sigmoid_focal(rp[:, g], rt[:, g]).sum() / n_pos * w.point_pitch_cls_weight)
         sloped = rt[:, g] > 0
-        n_sloped = sloped.sum().clamp_min(1).to(reg.dtype)
+        n_sloped = norm(sloped.sum(), reg.dtype)
         terms["point_loss_pitch_reg"] = (
             smooth_l1(rp[sloped, pr] - rt[sloped, pr], beta).sum() / n_sloped
             * w.point_pitch_reg_weight)
@@ -436,7 +451,7 @@ def compute_losses(out: Mapping[str, Any], targets: Mapping[str, Any],
                 li = F.binary_cross_entropy_with_logits(x, tgt, reduction="none")
             else:
                 li = sigmoid_focal(x, tgt)
-            li = (li * wt).sum() / wt.sum().clamp_min(1.0) * lc.sasa.layer_weights[i]
+            li = (li * wt).sum() / norm(wt.sum(), wt.dtype) * lc.sasa.layer_weights[i]
             terms[f"point_loss_sasa_layer_{i}"] = li
             sasa_terms.append(li)
         terms["point_loss_sasa"] = sum(sasa_terms, reg.new_zeros(()))

@@ -1,0 +1,321 @@
+"""det6d-train: sampler, schedule, a smoke run through export and the runtime, exact resume, the NaN
+stop, the plot, bad data, and 2-process DDP equality.
+
+The runs use a reduced Det6D config (4096 points, SA layers 1024 / 256+256 / 128+128, the official
+widths and box code) on four simulated frames, so a training iteration takes a fraction of a second.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("open3d")  # the simulator writes the training frames
+
+from helpers import child_env  # noqa: E402
+
+from det6d_rt import config as C  # noqa: E402
+from det6d_rt.train import EpochSampler, OptimizationConfig  # noqa: E402
+from det6d_rt.train.optim import build_optimizer, build_scheduler  # noqa: E402
+
+
+def small_config_dict(num_points: int = 4096) -> dict:
+    d = copy.deepcopy(C.default_config("det6d_car").to_dict())
+    sa = d["MODEL"]["BACKBONE_3D"]["SA_CONFIG"]
+    sa["NPOINT_LIST"] = [[1024], [256, 256], [128, 128]]
+    sa["SAMPLE_RANGE_LIST"] = [[[0, num_points]], [[0, 1024], [0, 1024]], [[0, 256], [256, 512]]]
+    d["MODEL"]["POINT_HEAD"]["SAMPLE_RANGE"] = [0, 128]
+    for p in d["DATA_CONFIG"]["DATA_PROCESSOR"]:
+        if p["NAME"] == "sample_points":
+            p["NUM_POINTS"] = {"train": num_points, "test": num_points}
+    # the simulator's calibration is KITTI's, but keep every point: more signal for 4 frames
+    d["DATA_CONFIG"]["FOV_POINTS_ONLY"] = False
+    return d
+
+
+@pytest.fixture(scope="module")
+def small_yaml(tmp_path_factory) -> Path:
+    import yaml
+
+    p = tmp_path_factory.mktemp("cfg") / "small.yaml"
+    p.write_text(yaml.safe_dump(small_config_dict(), sort_keys=False))
+    C.from_yaml(p)  # valid
+    return p
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory) -> Path:
+    from det6d_rt.sim.cli import generate
+
+    out = tmp_path_factory.mktemp("sim")
+    generate(out, frames=4, seed=11, terrain="mixed", progress=False)
+    return out
+
+
+def _args(small_yaml, sim_data, out, **kw):
+    from det6d_rt.train import TrainArgs
+
+    base = dict(config=str(small_yaml), data=str(sim_data), split="all", out=str(out), epochs=2,
+                batch_size=2, workers=0, seed=3, ckpt_every=0, progress=False, threads=2)
+    base.update(kw)
+    return TrainArgs(**base)
+
+
+# -- pieces ----------------------------------------------------------------------------------------
+def test_epoch_sampler_order_ranks_and_start():
+    s = EpochSampler(10, seed=5)
+    s.set_epoch(0)
+    a = list(s)
+    assert sorted(a) == list(range(10))
+    s.set_epoch(1)
+    assert list(s) != a and sorted(s) == list(range(10))
+    s.set_epoch(0)
+    assert list(s) == a  # the order is a function of (seed, epoch) only
+    s.set_start(4)
+    assert list(s) == a[4:] and len(s) == 6
+    r0, r1, r2 = (EpochSampler(10, seed=5, rank=r, world=3) for r in range(3))
+    parts = [list(r) for r in (r0, r1, r2)]
+    assert [len(p) for p in parts] == [4, 4, 4]  # padded to 12 by repeating the head
+    assert sorted(parts[0] + parts[1] + parts[2]) == sorted(a + a[:2])
+    with pytest.raises(ValueError, match="n: expected a non-empty"):
+        EpochSampler(0)
+
+
+def test_optimization_errors_name_the_key():
+    with pytest.raises(C.ConfigError, match=r"OPTIMIZATION\.PCT_START: expected a number in \(0, 1\)"):
+        OptimizationConfig.from_dict({"PCT_START": 1.5})
+    with pytest.raises(C.ConfigError, match=r"OPTIMIZATION\.OPTIMIZER: expected one of"):
+        OptimizationConfig.from_dict({"OPTIMIZER": "sgd_magic"})
+    with pytest.raises(C.ConfigError, match=r"OPTIMIZATION\.LRR: unknown key"):
+        OptimizationConfig.from_dict({"LRR": 1})
+    with pytest.raises(C.ConfigError, match=r"OPTIMIZATION\.MOMS: expected 2 values"):
+        OptimizationConfig.from_dict({"MOMS": [0.9]})
+
+
+def test_one_cycle_follows_the_openpcdet_phases():
+    """lr and β₁ per step against the one-cycle formulas written out by hand."""
+    o = OptimizationConfig.from_dict({"LR": 0.01, "DIV_FACTOR": 10, "PCT_START": 0.4,
+                                      "MOMS": [0.95, 0.85]})
+    model = torch.nn.Linear(3, 2)
+    opt = build_optimizer(model, o)
+    total = 50
+    sched = build_scheduler(opt, o, total, steps_per_epoch=10)
+
+    def cos(a, b, t):  # cosine from a (t=0) to b (t=1)
+        return b + (a - b) * (1 + math.cos(math.pi * t)) / 2
+
+    up = 0.4 * total - 1  # torch counts phase ends as step indices
+    for step in range(total):
+        lr, beta1 = opt.param_groups[0]["lr"], opt.param_groups[0]["betas"][0]
+        if step <= up:
+            want_lr, want_b = cos(0.001, 0.01, step / up), cos(0.95, 0.85, step / up)
+        else:
+            t = (step - up) / (total - 1 - up)
+            want_lr, want_b = cos(0.01, 0.001 / 1e4, t), cos(0.85, 0.95, t)
+        assert lr == pytest.approx(want_lr, rel=1e-9, abs=1e-15), step
+        assert beta1 == pytest.approx(want_b, rel=1e-9), step
+        opt.step()
+        sched.step()
+
+
+# -- runs --------------------------------------------------------------------------------------------
+def test_smoke_run_loss_falls_and_exports(small_yaml, sim_data, tmp_path):
+    """20 iterations on the same 4 frames: the loss falls, the log has every term, the checkpoint
+    goes through det6d-export and the torch-free Detector."""
+    from det6d_rt.train import train
+    from det6d_rt.train.logging import read_log
+
+    out = tmp_path / "run"
+    hist = train(_args(small_yaml, sim_data, out, epochs=10, max_iters=20, lr=0.003))
+    losses = [h["loss"] for h in hist]
+    assert len(losses) == 20 and all(np.isfinite(losses))
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5]), losses
+    recs = [r for r in read_log(out) if "event" not in r]
+    assert len(recs) == 20
+    assert {"loss", "lr", "grad_norm", "frames_per_s", "step_s"} <= set(recs[0])
+    assert len([k for k in recs[0] if k.startswith(("loss_", "point_", "vote", "sasa"))]) >= 4, \
+        sorted(recs[0])
+    ckpt = out / "checkpoints" / "latest.pth"
+    assert ckpt.is_file()
+
+    from det6d_rt.model import load_model
+
+    model, rep = load_model(ckpt, return_report=True)
+    assert rep.config_source == "embedded" and rep.meta["it"] == 20
+
+    art = tmp_path / "model.det6d"
+    r = subprocess.run([sys.executable, "-m", "det6d_export", str(ckpt), "-o", str(art)],
+                       capture_output=True, text=True, env=child_env(), timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    import det6d_rt
+    from det6d_rt.data.kitti import read_velodyne
+
+    det = det6d_rt.Detector(str(art), num_threads=2)
+    res = det.run(read_velodyne(sim_data / "velodyne" / "000000.bin"))
+    assert np.isfinite(res.boxes).all() and res.boxes.shape[1] == 9
+
+
+def test_resume_equals_uninterrupted(small_yaml, sim_data, tmp_path):
+    """3 iterations + resume + 3 iterations = 6 uninterrupted iterations, loss for loss (CPU),
+    across an epoch boundary (2 steps per epoch)."""
+    from det6d_rt.train import train
+
+    full = train(_args(small_yaml, sim_data, tmp_path / "full", epochs=4, max_iters=6))
+    first = train(_args(small_yaml, sim_data, tmp_path / "a", epochs=4, max_iters=3))
+    ckpt = tmp_path / "a" / "checkpoints" / "latest.pth"
+    second = train(_args(small_yaml, sim_data, tmp_path / "a", epochs=4, max_iters=6,
+                         resume=str(ckpt)))
+    got = [h["loss"] for h in first + second]
+    want = [h["loss"] for h in full]
+    assert len(got) == 6
+    assert got == want, (got, want)
+    assert [h["lr"] for h in first + second] == [h["lr"] for h in full]
+
+
+def test_nan_loss_stops_naming_iteration_and_checkpoint(small_yaml, sim_data, tmp_path,
+                                                        monkeypatch):
+    from det6d_rt.train import TrainingDiverged, train
+    from det6d_rt.train import losses as L
+
+    real = L.compute_losses
+    calls = {"n": 0}
+
+    def poisoned(out, tg, cfg):
+        loss, terms = real(out, tg, cfg)
+        calls["n"] += 1
+        return (loss * float("nan"), terms) if calls["n"] == 3 else (loss, terms)
+
+    monkeypatch.setattr(L, "compute_losses", poisoned)
+    out = tmp_path / "run"
+    with pytest.raises(TrainingDiverged, match=r"iteration 2: loss is nan.*last good checkpoint: "
+                                               r".*checkpoint_epoch1\.pth"):
+        train(_args(small_yaml, sim_data, out, epochs=3))
+    names = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert names == ["checkpoint_epoch1.pth", "latest.pth"], names
+
+
+def test_plot_and_cli_errors(small_yaml, sim_data, tmp_path):
+    from det6d_rt.train import train
+    from det6d_rt.train.cli import main
+
+    out = tmp_path / "run"
+    train(_args(small_yaml, sim_data, out, epochs=1, max_iters=2))
+    assert main(["--plot", str(out)]) == 0
+    assert (out / "curves.png").stat().st_size > 1000
+    assert main(["--plot", str(tmp_path / "nothing")]) == 2
+    assert main(["no_such_config", "--data", str(sim_data)]) == 2
+    assert main([str(small_yaml), "--data", str(sim_data), "--split", "nosplit",
+                 "--out", str(tmp_path / "x")]) == 2
+
+
+_DDP_CHILD = r"""
+import json, os, sys
+import torch
+from det6d_rt.train import TrainArgs, Trainer
+args = TrainArgs(**json.loads(sys.argv[1]))
+tr = Trainer(args)
+tr.fit()
+if tr.rank == 0:
+    torch.save({k: v.detach().clone() for k, v in tr.model.state_dict().items()}, sys.argv[2])
+"""
+
+
+def test_ddp_two_processes_equal_one_with_the_global_batch(small_yaml, sim_data, tmp_path):
+    """2 gloo processes × batch 1 for K steps = 1 process × batch 2 (BN statistics synchronised
+    across the processes), parameters equal to float tolerance."""
+    import socket
+
+    k = 3
+    base = dict(config=str(small_yaml), data=str(sim_data), split="all", epochs=4, workers=0,
+                seed=3, ckpt_every=0, progress=False, threads=1, max_iters=k, sync_bn=True)
+    script = tmp_path / "child.py"
+    script.write_text(_DDP_CHILD)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = []
+    for rank in range(2):
+        env = child_env(WORLD_SIZE=2, RANK=rank, LOCAL_RANK=rank, MASTER_ADDR="127.0.0.1",
+                        MASTER_PORT=port, OMP_NUM_THREADS=1)
+        a = dict(base, batch_size=1, out=str(tmp_path / "ddp"))
+        procs.append(subprocess.Popen(
+            [sys.executable, str(script), json.dumps(a), str(tmp_path / "ddp.pt")], env=env,
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(outs)
+    one = dict(base, batch_size=2, out=str(tmp_path / "one"))
+    r = subprocess.run([sys.executable, str(script), json.dumps(one), str(tmp_path / "one.pt")],
+                       env=child_env(OMP_NUM_THREADS=1), capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    a, b = torch.load(tmp_path / "ddp.pt"), torch.load(tmp_path / "one.pt")
+    assert a.keys() == b.keys()
+    worst = max(float((a[n].double() - b[n].double()).abs().max()) for n in a
+                if a[n].is_floating_point())
+    moved = max(float(a[n].double().abs().max()) for n in a if a[n].is_floating_point())
+    assert worst < 1e-4 * max(moved, 1.0), worst
+
+
+_SBN_CHILD = r"""
+import os, sys, torch, torch.distributed as dist
+from det6d_rt.train.distributed import RowSyncBatchNorm
+dist.init_process_group("gloo")
+r = dist.get_rank()
+torch.manual_seed(0)
+x = (torch.randn(13, 5, dtype=torch.float32) * 3 + 7)  # same draw on both ranks
+w = torch.randn(13, 5)
+bn = RowSyncBatchNorm(5)
+with torch.no_grad():
+    bn.weight.uniform_(0.5, 2.0); bn.bias.uniform_(-1, 1)
+mine = x[:6] if r == 0 else x[6:]
+mine = mine.clone().requires_grad_(True)
+y = bn.train()(mine)
+(y * (w[:6] if r == 0 else w[6:])).sum().backward()
+dist.all_reduce(bn.weight.grad)
+torch.save({"y": y.detach(), "gx": mine.grad, "gw": bn.weight.grad, "rm": bn.running_mean,
+            "rv": bn.running_var}, sys.argv[1] + f".{r}")
+dist.destroy_process_group()
+"""
+
+
+def test_row_sync_batchnorm_equals_one_process(tmp_path):
+    """2 gloo processes holding 6 and 7 rows = one BatchNorm over the 13 rows: output, input and
+    weight gradients, running statistics."""
+    import socket
+
+    script = tmp_path / "sbn.py"
+    script.write_text(_SBN_CHILD)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = [subprocess.Popen([sys.executable, str(script), str(tmp_path / "o")],
+                              env=child_env(WORLD_SIZE=2, RANK=r, MASTER_ADDR="127.0.0.1",
+                                            MASTER_PORT=port, OMP_NUM_THREADS=1),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for r in range(2)]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(outs)
+    a, b = (torch.load(tmp_path / f"o.{r}") for r in range(2))
+    torch.manual_seed(0)
+    x = (torch.randn(13, 5) * 3 + 7).requires_grad_(True)
+    w = torch.randn(13, 5)
+    ref = torch.nn.BatchNorm1d(5)
+    with torch.no_grad():
+        ref.weight.uniform_(0.5, 2.0)
+        ref.bias.uniform_(-1, 1)
+    y = ref.train()(x)
+    (y * w).sum().backward()
+    torch.testing.assert_close(torch.cat([a["y"], b["y"]]), y.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(torch.cat([a["gx"], b["gx"]]), x.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(a["gw"], ref.weight.grad, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(a["rm"], ref.running_mean, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(a["rv"], ref.running_var, rtol=1e-5, atol=1e-6)
