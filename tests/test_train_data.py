@@ -202,20 +202,25 @@ def test_gt_sampling_places_objects_on_sloped_ground(source_db, use_plane):
 
 def test_ground_fit_ignores_car_bodies_and_levels_unseen_slopes():
     rng = np.random.default_rng(2)
-    xy = rng.uniform(-3, 3, (800, 2))
     a, b = 0.15, -0.05
-    ground = np.c_[xy, 1.0 + a * xy[:, 0] + b * xy[:, 1] + rng.normal(0, 0.003, 800)]
-    body = np.c_[
-        rng.uniform(-2, 1, (600, 2)), 1.4 + rng.uniform(0, 1.2, 600)
-    ]  # a car over half the disc
+
+    def height(xy):
+        return 1.0 + a * xy[:, 0] + b * xy[:, 1]
+
+    xy = rng.uniform(-3, 3, (1500, 2))
+    under = (xy[:, 0] < 1) & (xy[:, 0] > -2) & (xy[:, 1] < 1) & (xy[:, 1] > -2)
+    xy = xy[~under]  # the car hides the ground under it
+    ground = np.c_[xy, height(xy) + rng.normal(0, 0.003, len(xy))]
+    bxy = rng.uniform(-2, 1, (800, 2))  # its body: 0.3 m up to 1.5 m over the ground
+    body = np.c_[bxy, height(bxy) + rng.uniform(0.3, 1.5, 800)]
     plane = gdb.fit_ground_plane(np.r_[ground, body], (0.0, 0.0), 3.0)
-    assert (
-        abs(plane.a - a) < 0.01 and abs(plane.b - b) < 0.01 and abs(plane.height(0, 0) - 1.0) < 0.01
-    )
+    assert abs(plane.a - a) < 0.005 and abs(plane.b - b) < 0.005, plane
+    assert abs(plane.height(0, 0) - 1.0) < 0.01, plane
     # points on one line (a far ring): the slope across it is not observable and comes out level
-    line = np.c_[np.linspace(-3, 3, 60), np.zeros(60), np.full(60, -1.5)]
+    x = np.linspace(-3, 3, 60)
+    line = np.c_[x, np.zeros(60), -1.5 + 0.1 * x]
     plane = gdb.fit_ground_plane(line, (0.0, 0.0), 3.0)
-    assert abs(plane.b) < 1e-6 and abs(plane.a) < 1e-6
+    assert abs(plane.a - 0.1) < 1e-3 and abs(plane.b) < 1e-9, plane
     assert gdb.fit_ground_plane(line[:5], (0.0, 0.0), 3.0) is None
 
 
@@ -239,6 +244,36 @@ def test_gt_database_reuse_rebuild_and_cli(tmp_path, capsys):
     db2 = gdb.ensure_gt_database(tmp_path, "train")
     assert db2.key != db.key and len(db2) == 4
     assert sorted(p.name for p in index.parent.glob("*.bin")) == sorted(db2.files)
+
+
+def test_gt_database_concurrent_builds_and_foreign_folder(tmp_path):
+    import threading
+
+    source_folder(tmp_path, np.random.default_rng(1), frames=2, cars=2)
+    out = tmp_path / "db"
+    errors = []
+
+    def build():
+        try:
+            gdb.build_gt_database(tmp_path, "train", out)
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=build) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    db = gdb.GTDatabase(out / gdb.INDEX_NAME)
+    assert sorted(p.name for p in out.iterdir()) == sorted([*db.files, gdb.INDEX_NAME])
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    with pytest.raises(ValueError, match="is not a det6d-gt-db folder"):
+        gdb.build_gt_database(tmp_path, "train", foreign)
+    assert (foreign / "notes.txt").read_text() == "keep me"
 
 
 # --------------------------------------------------------------------------------------------------

@@ -45,7 +45,9 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple, Union
@@ -126,21 +128,24 @@ def build_gt_database(
     """Write the database of `split`'s objects; returns the index path (see the module docstring).
 
     Bad frame files raise the dataset's ValueError naming the file (with `skip_bad`, the frame is
-    left out and listed in the index's ``skipped``). Files of an earlier database in
-    `out` are removed first (only when `out` holds our index, so no foreign folder is touched).
+    left out and listed in the index's ``skipped``). The database is written to a temporary
+    sibling folder and renamed into place when complete, so a reader never sees half of one and
+    several processes building at once (DDP ranks) are safe: the first to finish installs its
+    folder, a later one with the same key discards its own, a stale one is replaced. An existing
+    `out` that is not a database folder (no index) is refused, never overwritten.
     """
     from ..data.kitti import anno_to_lidar_boxes
     from .dataset import DataFileError, read_frame, resolve_layout
 
     layout = resolve_layout(root, split)
     out_dir = Path(out) if out is not None else default_index_path(root, split or "all").parent
-    index = out_dir / INDEX_NAME
     key = database_key(layout)
-    if index.is_file():
-        for f in out_dir.glob("*.bin"):
-            f.unlink()
-        index.unlink()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / INDEX_NAME).is_file():
+        raise ValueError(f"{out_dir}: exists and is not a det6d-gt-db folder (no {INDEX_NAME})")
+    final_dir = out_dir
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    out_dir = Path(tempfile.mkdtemp(prefix=f".{final_dir.name}.building-", dir=final_dir.parent))
+    index = out_dir / INDEX_NAME
     objects = []
     num_features = None
     skipped: Dict[str, str] = {}
@@ -197,10 +202,32 @@ def build_gt_database(
         "skipped": skipped,
         "objects": objects,
     }
-    tmp = index.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(meta, indent=0))
-    os.replace(tmp, index)  # the index appears only once every object file is written
-    return index
+    index.write_text(json.dumps(meta, indent=0))
+    return _install(out_dir, final_dir, key) / INDEX_NAME
+
+
+def _install(built: Path, final: Path, key: str) -> Path:
+    """Rename the finished folder `built` to `final` (see :func:`build_gt_database`)."""
+    for _ in range(10):
+        try:
+            os.rename(built, final)  # atomic; fails when `final` exists and is not empty
+            return final
+        except OSError:
+            pass
+        try:
+            current = json.loads((final / INDEX_NAME).read_text()).get("key")
+        except (OSError, ValueError):
+            current = None
+        if current == key:  # another process installed the same database first
+            shutil.rmtree(built, ignore_errors=True)
+            return final
+        stale = Path(tempfile.mkdtemp(prefix=f".{final.name}.stale-", dir=final.parent))
+        try:
+            os.rename(final, stale / final.name)
+        except OSError:
+            pass  # someone else moved it first
+        shutil.rmtree(stale, ignore_errors=True)
+    raise ValueError(f"{final}: could not install the GT database built in {built}")
 
 
 class GTDatabase:
