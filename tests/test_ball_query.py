@@ -9,7 +9,7 @@ from helpers import assert_same_indices
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from det6d_rt import ops, reference
+from det6d_rt import _ext, ops, reference
 
 F32 = np.float32
 
@@ -306,7 +306,7 @@ def test_sparse_wide_hits_take_the_sort_path(rng):
 
 _PORTABLE_CHECK = """
 import numpy as np
-from det6d_rt import ops, reference
+from det6d_rt import _ext, ops, reference
 rng = np.random.default_rng(3)
 clouds = [
     (rng.random((3000, 3)) * 4).astype(np.float32),
@@ -526,3 +526,64 @@ def test_out_buffers_must_not_overlap():
     with pytest.raises(ValueError, match=r"out: expected buffers that do not overlap each other"):
         ops.ball_query_multi(np.zeros((4, 3), F32), np.zeros((5, 3), F32), [(1.0, 2), (2.0, 2)],
                              out=[shared, shared])
+
+
+_NON_FINITE_CHECK = """
+import numpy as np
+from det6d_rt import _ext, ops
+rng = np.random.default_rng(11)
+xyz = (rng.random((1, 5000, 3)) * 20).astype(np.float32)
+centers = xyz[:, ::9].copy()
+bad_p = rng.choice(5000, 700, replace=False)
+bad_c = rng.choice(centers.shape[1], 60, replace=False)
+for vals in ([np.nan], [np.inf, -np.inf], [np.nan, np.inf]):
+    x, c = xyz.copy(), centers.copy()
+    x[0, bad_p, rng.integers(0, 3, 700)] = rng.choice(vals, 700)
+    c[0, bad_c, rng.integers(0, 3, 60)] = rng.choice(vals, 60)
+    # the same query with the non-finite points far away (never a hit) and the non-finite
+    # centres far away on the other side (no hits)
+    xf = np.where(np.isfinite(x).all(-1, keepdims=True), x, np.float32(3e38))
+    cf = np.where(np.isfinite(c).all(-1, keepdims=True), c, np.float32(-3e38))
+    for r_in, r_out, k in ((0.0, 1.5, 16), (0.5, 3.0, 64), (0.0, 1e30, 8)):
+        got = _ext.ball_query(x, c, r_out, r_in, k)
+        ref = ops.ball_query(xf, cf, r_out, k, min_radius=r_in)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]), (vals, r_out)
+        assert not got[1][0, bad_c].any() and not got[0][0, bad_c].any()
+    multi = _ext.ball_query_multi(x, c, [1.5, 3.0], [0.0, 0.5], [16, 64])
+    assert np.array_equal(multi[1][0], _ext.ball_query(x, c, 3.0, 0.5, 64)[0])
+    allbad = np.full((1, 300, 3), vals[0], np.float32)
+    idx, cnt = _ext.ball_query(allbad, c, 2.0, 0.0, 4)
+    assert not idx.any() and not cnt.any()
+print("ok")
+"""
+
+
+@pytest.mark.parametrize("isa", ["native", "avx2", "scalar"])
+def test_non_finite_points_and_centres_are_never_hits(isa):
+    # The private kernel (the runtime passes network vote centres, which may be NaN) never indexes
+    # out of bounds: a NaN / Inf point is never a hit and a NaN / Inf centre has none, exactly as if
+    # they were finite and out of reach. ops.ball_query itself refuses them (below).
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ)
+    if isa != "native":
+        env["DET6D_BQ_ISA"] = isa
+    out = subprocess.run([sys.executable, "-c", _NON_FINITE_CHECK], env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_num_neighbors_upper_bound():
+    xyz = np.zeros((10, 3), F32)
+    for k in (2**16 + 1, 2**62, 2**63, 2**64):
+        with pytest.raises(ValueError, match=r"num_neighbors: expected an integer <= 65536, got"):
+            ops.ball_query(xyz, xyz, 1.0, k)
+        with pytest.raises(ValueError, match=r"balls\[0\] num_neighbors: expected an integer <= 65536"):
+            ops.ball_query_multi(xyz, xyz, [(1.0, k)])
+    with pytest.raises(ValueError, match=r"num_neighbors: expected an integer in \[1, 65536\], got"):
+        _ext.ball_query(xyz[None], xyz[None], 1.0, 0.0, 2**62)
+    assert ops.ball_query(xyz, xyz[:1], 1.0, 2**16)[0].shape == (1, 2**16)
+    with pytest.raises(ValueError, match=r"centers: expected finite values, got nan at row \(0,\)"):
+        ops.ball_query(xyz, np.full((1, 3), np.nan, F32), 1.0, 4)

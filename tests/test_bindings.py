@@ -95,6 +95,13 @@ def test_thread_budget_rejects_non_positive(bad):
         ops.set_num_threads(bad)
 
 
+@pytest.mark.parametrize("big", [2**31, 2**63, 2**64])
+def test_thread_budget_rejects_values_beyond_a_c_int(big):
+    # a named ValueError, not pybind11's "incompatible function arguments"
+    with pytest.raises(ValueError, match=rf"n: expected an integer <= 2147483647, got {big}"):
+        ops.set_num_threads(big)
+
+
 def test_thread_budget_rejects_non_integer():
     with pytest.raises(TypeError, match=r"n: expected an integer"):
         ops.set_num_threads(1.5)

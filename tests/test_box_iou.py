@@ -345,3 +345,16 @@ def test_3d_exhaustive_vs_halfspace_volume():
         ref = np.array([ref_iou_3d(x, y) for x, y in zip(a, b)])
         worst = max(worst, float(np.abs(got - ref).max()))
     assert worst < 1e-7, worst
+
+
+@pytest.mark.parametrize("name", ["iou_bev", "iou_3d", "iou_bev_aligned", "iou_3d_aligned"])
+def test_private_iou_refuses_non_finite_boxes(name):
+    from det6d_rt import _ext
+
+    good = np.array([[0, 0, 0, 2, 2, 2, 0.3, 0.1, 0.0]] * 4)
+    for side in ("boxes_a", "boxes_b"):
+        a, b = good.copy(), good.copy()
+        (a if side == "boxes_a" else b)[2, 4] = np.nan
+        with pytest.raises(ValueError, match=side + r": expected finite values, got nan at row \(2,\)"):
+            getattr(_ext, name)(a, b)
+    assert np.allclose(getattr(_ext, name)(good, good), 1.0)

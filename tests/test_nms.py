@@ -120,3 +120,39 @@ def test_absurd_boxes_do_not_break_the_grid():
         iou = ops.iou_bev(b, b) if kind == "bev" else ops.iou_3d(b, b)
         assert np.isfinite(iou).all()
         assert_same_indices(ops.nms(b, s, 0.1, kind=kind), ref_nms(iou, s, 0.1))
+
+
+def _random_boxes(n, seed=3):
+    r = np.random.default_rng(seed)
+    b = np.zeros((n, 7))
+    b[:, :2] = r.uniform(0, 20, (n, 2))
+    b[:, 3:6] = r.uniform(1, 4, (n, 3))
+    b[:, 6] = r.uniform(-3, 3, n)
+    return b, r.random(n)
+
+
+def test_limits_beyond_int64_mean_no_limit():
+    b, s = _random_boxes(60)
+    full = ops.nms(b, s, 0.1)
+    for big in (60, 61, 2**62, 2**63, 2**70):
+        assert_same_indices(ops.nms(b, s, 0.1, pre_max_size=big, post_max_size=big), full)
+    assert_same_indices(ops.nms(b, s, 0.1, post_max_size=3), full[:3])
+
+
+@pytest.mark.parametrize("kind", [0, 1])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_private_nms_refuses_non_finite_boxes(kind, bad):
+    # NaN never reaches the ranking or the clipping, even through the private module (the runtime
+    # drops non-finite boxes before NMS; ops.nms refuses them with the same message).
+    from det6d_rt import _ext
+
+    b, s = _random_boxes(40)
+    b[17, 3 + kind] = bad
+    with pytest.raises(ValueError, match=r"boxes: expected finite values, got .* at row \(17,\)"):
+        _ext.nms(b, s, 0.1, kind, -1, -1)
+    with pytest.raises(ValueError, match=r"boxes: expected finite values, got .* at row \(17,\)"):
+        ops.nms(b, s, 0.1, kind=["bev", "3d"][kind])
+    s[3] = np.nan
+    b[17, 3 + kind] = 1.0
+    with pytest.raises(ValueError, match=r"scores: expected finite values, got nan at row \(3,\)"):
+        _ext.nms(b, s, 0.1, kind, -1, -1)

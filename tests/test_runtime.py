@@ -333,3 +333,81 @@ def test_fov_crop(detector, scene, kitti_dir):
     assert len(detector.run(behind, calib=calib, image_shape=(375, 1242))) == 0
     with pytest.raises(ValueError, match="calib and image_shape"):
         detector.run(scene, calib=calib)
+
+
+# ---- input contract and non-finite outputs (issue 13) -----------------------------------------
+
+
+def test_intensity_outside_0_1_is_clamped_and_counted(detector, scene, scene_result):
+    assert scene[:, 3].min() >= 0 and scene[:, 3].max() <= 1 and scene_result.num_clamped == 0
+    hi, lo = scene.copy(), scene.copy()
+    hi[::3, 3] = 1e4  # rows clamped to 1 ...
+    lo[::3, 3] = -1e30  # ... or to 0: the result is exactly the one of the clamped scan
+    for bad, v in ((hi, 1.0), (lo, 0.0)):
+        ref = scene.copy()
+        ref[::3, 3] = v
+        det = detector.run(bad)
+        assert det.num_clamped == len(range(0, len(scene), 3)) and det.num_dropped == 0
+        np.testing.assert_array_equal(det.boxes, detector.run(ref).boxes)
+        assert det.to_dict()["num_clamped"] == det.num_clamped
+    det = detector.run(np.where(np.arange(len(scene))[:, None] % 2 == 0, scene,
+                                scene * [1, 1, 1, 1e30]).astype(np.float64))
+    assert np.isfinite(det.boxes).all() and det.num_clamped > 0
+
+
+def test_coordinates_beyond_10_km_are_dropped(detector, scene, scene_result):
+    far = np.asarray([[1e4 + 1, 0, 0, 0.5], [10, 1, 3e38, 0.5], [10, -2e5, 0, 0.5]], np.float32)
+    det = detector.run(np.concatenate([scene[:100], far, scene[100:]]))
+    assert det.num_dropped == 3 and det.num_input == scene.shape[0] + 3
+    np.testing.assert_array_equal(det.boxes, scene_result.boxes)
+    edge = np.asarray([[1e4, 0, 0, 0.5], [10, 1, -1e4, 0.5]], np.float32)  # inclusive limit
+    assert detector.run(np.concatenate([scene, edge])).num_dropped == 0
+
+
+def test_non_finite_boxes_are_dropped_before_nms_and_counted(detector):
+    rng = np.random.default_rng(4)
+    boxes = np.zeros((50, 9), np.float32)
+    boxes[:, :2] = rng.uniform(0, 60, (50, 2))
+    boxes[:, 3:6] = rng.uniform(1, 4, (50, 3))
+    scores = rng.uniform(0.5, 1.0, (50, len(detector.class_names))).astype(np.float32)
+    boxes[3, 4], boxes[7, 0], boxes[9, 6] = np.inf, np.nan, -np.inf
+    scores[11, 0] = np.nan
+    scores[13] = 0.0  # below the threshold: not a candidate, not counted
+    boxes[13, 3] = np.inf
+    keep, s, labels, n_bad = detector._postprocess(boxes, scores)
+    assert n_bad == 4 and not set(keep.tolist()) & {3, 7, 9, 11, 13}
+    assert np.isfinite(boxes[keep]).all() and np.isfinite(s).all()
+
+
+def test_num_threads_is_capped_at_the_hardware(artifact):
+    from det6d_rt import Detector, _ext
+
+    hw = _ext.hardware_threads()
+    for n in (hw + 1, 1000, 2**63):
+        with pytest.warns(RuntimeWarning, match=rf"num_threads: {n} requested, capped at the "
+                          rf"{hw} hardware threads"):
+            det = Detector(artifact, num_threads=n)
+        assert det.num_threads == hw
+    with pytest.raises(ValueError, match=r"num_threads: expected an integer >= 1, got 0"):
+        Detector(artifact, num_threads=0)
+
+
+@pytest.mark.parametrize("case", ["z_3e38", "intensity_1e4", "intensity_1e30"])
+def test_issue_13_reproductions_on_kitti(detector, kitti_dir, case):
+    from det6d_rt.data.kitti import read_velodyne
+
+    p = read_velodyne(kitti_dir / "training" / "velodyne" / "000000.bin")
+    n_rows = len(range(0, len(p), 10))
+    if case == "z_3e38":
+        p[::10, 2:4] = 3e38
+    elif case == "intensity_1e4":
+        p[:, 3] = 1e4
+    else:
+        p[::2, 3], p[1::2, 3] = 1e30, -1e30
+    det = detector.run(p)
+    assert np.isfinite(det.boxes).all() and np.isfinite(det.scores).all() and len(det) > 0
+    assert det.num_dropped_boxes == 0
+    if case == "z_3e38":
+        assert det.num_dropped == n_rows and det.num_clamped == 0
+    else:
+        assert det.num_dropped == 0 and det.num_clamped == len(p)

@@ -188,6 +188,22 @@ def test_errors_name_the_argument(change, match):
         ops.mlp_max_hoisted(pt, ct, idx.astype(np.float32), cnt, ws, bs)
 
 
+@pytest.mark.parametrize("bad", [1e-30, 3, None, "w", np.float32(1)])
+@pytest.mark.parametrize("which", ["weights", "biases"])
+def test_layer_lists_that_are_not_sequences_name_the_argument(bad, which):
+    from det6d_rt import ops
+
+    pt, ct, idx, cnt, ws, bs = make_case([16, 16, 32])
+    args = {"weights": ws, "biases": bs, which: bad}
+    if which == "biases" and bad is None:  # None means "no biases": one per weight is missing
+        with pytest.raises(ValueError, match=r"biases: expected one bias per weight \(2\), got 0"):
+            ops.mlp_max_hoisted(pt, ct, idx, cnt, ws, None)
+        return
+    with pytest.raises(TypeError, match=which + r": expected a sequence of float32 arrays \(one "
+                       r"per layer\), got " + type(bad).__name__):
+        ops.mlp_max_hoisted(pt, ct, idx, cnt, args["weights"], args["biases"])
+
+
 def test_detector_fused_equals_onnxruntime_path():
     pytest.importorskip("torch")
     pytest.importorskip("onnx")

@@ -583,6 +583,7 @@ def _exactness_suite(case_a: str = "") -> None:
     assert_same_indices(ops.furthest_point_sample(xyz, 3), [0, 5, 39999])
     same = np.ones((40000, 3), F32)
     assert_same_indices(ops.furthest_point_sample(same, 4), np.zeros(4, np.int64))
+    _non_finite_suite(r)
     if case_a:
         z = np.load(Path(case_a) / "intermediates.npz")
         pts = np.load(Path(case_a) / "input_points.npy")[:, :3]
@@ -592,6 +593,42 @@ def _exactness_suite(case_a: str = "") -> None:
         s = ops.weighted_furthest_point_sample(z["sa0_xyz"][0], w1, 512)
         assert_same_indices(s, z["sa1_sample0_sfps_local_idx"][0])
     print("width", _ext._fps_vector_width())
+
+
+def _non_finite_suite(r) -> None:
+    """The kernels' rule for values ops refuses (the runtime's S-FPS weights come from network
+    logits): NaN weights count as 0, +Inf as the largest float; non-finite xyz is a ValueError."""
+    xyz = _cloud(r, 3000)[None]
+    w = r.random((1, 3000)).astype(F32)
+    w[0, ::3] = np.nan
+    w[0, 5::7] = np.inf
+    clean = np.where(np.isnan(w), F32(0), np.where(np.isinf(w), np.finfo(F32).max, w)).astype(F32)
+    for a, b, m in [(0, 3000, 400), (100, 2500, 300)]:
+        got = _ext.weighted_furthest_point_sample(xyz, w, m, a, b)
+        ref = ops.weighted_furthest_point_sample(xyz[0], clean[0], m, start=a, end=b)
+        assert_same_indices(got[0], ref)
+    nan = np.full((1, 3000), np.nan, F32)  # every leaf all-NaN: its maximum must stay a real point
+    got = _ext.weighted_furthest_point_sample(xyz, nan, 200, 0, 3000)
+    assert_same_indices(got[0], ops.weighted_furthest_point_sample(xyz[0], np.zeros(3000, F32), 200))
+    f = r.normal(size=(1, 3000, 2)).astype(F32)
+    f[0, ::5] = np.nan
+    got = _ext.feature_furthest_point_sample(xyz, f, 100, 1.0, 0, 3000)[0]
+    assert got.min() >= 0 and got.max() < 3000
+    for op, args in [
+        (_ext.furthest_point_sample, ()),
+        (_ext.weighted_furthest_point_sample, (w,)),
+        (_ext.feature_furthest_point_sample, (f,)),
+    ]:
+        for bad in (np.nan, np.inf):
+            x = xyz.copy()
+            x[0, 1234, 1] = bad
+            tail = (1.0, 0, 3000) if op is _ext.feature_furthest_point_sample else (0, 3000)
+            with pytest.raises(ValueError, match=r"xyz: expected finite values, got .* at row "
+                               r"\(0, 1234\)"):
+                op(x, *args, 10, *tail)
+        # outside the sampled slice it is never read, so it does not matter
+        tail = (1.0, 0, 1000) if op is _ext.feature_furthest_point_sample else (0, 1000)
+        assert op(x, *args, 10, *tail).max() < 1000
 
 
 @pytest.mark.parametrize("width", [8, 4])

@@ -90,7 +90,8 @@ void bind_neighbors(py::module_& m) {
         require_shape(xyz, "xyz", {-1, -1, 3}, "(B, N, 3)");
         require_shape(centers, "centers", {-1, -1, 3}, "(B, M, 3)");
         require_same(centers.shape(0), xyz.shape(0), "centers", "batch size", "xyz");
-        DET6D_CHECK(num_neighbors >= 1, "num_neighbors: expected an integer >= 1, got ",
+        DET6D_CHECK(num_neighbors >= 1 && num_neighbors <= det6d::kMaxNeighbors,
+                    "num_neighbors: expected an integer in [1, ", det6d::kMaxNeighbors, "], got ",
                     num_neighbors);
         const py::ssize_t b = xyz.shape(0), n = xyz.shape(1), mm = centers.shape(1);
         auto idx = output_array<std::int64_t>(
@@ -125,7 +126,9 @@ void bind_neighbors(py::module_& m) {
         std::vector<CArray<std::int64_t>> idx, cnt;
         std::vector<det6d::BallSpec> specs(nb);
         for (size_t i = 0; i < nb; ++i) {
-          DET6D_CHECK(ks[i] >= 1, "num_neighbors: expected an integer >= 1, got ", ks[i]);
+          DET6D_CHECK(ks[i] >= 1 && ks[i] <= det6d::kMaxNeighbors,
+                      "num_neighbors: expected an integer in [1, ", det6d::kMaxNeighbors,
+                      "], got ", ks[i]);
           idx.push_back(output_array<std::int64_t>(list_item(out_indices, i, nb, "out indices"),
                                                    {b, mm, static_cast<py::ssize_t>(ks[i])},
                                                    "out indices", "int64"));

@@ -57,17 +57,28 @@ inline std::uint64_t row_base(const Grid& g, std::int64_t cy, std::int64_t cz) {
   return row_hash(cy, cz);
 }
 
+// Non-finite points (a NaN or Inf coordinate) are never hits: their float distance to any centre is
+// NaN or Inf, and neither is < a finite r_out². They are kept out of the grid (bounds, cells), whose
+// geometry is then finite; a centre with a non-finite coordinate has no hits (same argument).
+inline bool finite3(float x, float y, float z) {
+  // x - x is 0 for a finite x and NaN for NaN / Inf; branch-free so that the loops vectorise.
+  return ((x - x) + (y - y)) + (z - z) == 0.0f;
+}
+
+// Bounds of the finite points; lo > hi (+Inf / -Inf) when there is none.
 DET6D_TARGET_CLONES
 void bounds(const float* xyz, std::int64_t n, float* lo, float* hi) {
-  float lx = xyz[0], ly = xyz[1], lz = xyz[2], hx = lx, hy = ly, hz = lz;
-  for (std::int64_t i = 1; i < n; ++i) {
+  const float inf = std::numeric_limits<float>::infinity();
+  float lx = inf, ly = inf, lz = inf, hx = -inf, hy = -inf, hz = -inf;
+  for (std::int64_t i = 0; i < n; ++i) {
     const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
-    lx = x < lx ? x : lx;
-    ly = y < ly ? y : ly;
-    lz = z < lz ? z : lz;
-    hx = x > hx ? x : hx;
-    hy = y > hy ? y : hy;
-    hz = z > hz ? z : hz;
+    const bool f = finite3(x, y, z);
+    lx = f && x < lx ? x : lx;
+    ly = f && y < ly ? y : ly;
+    lz = f && z < lz ? z : lz;
+    hx = f && x > hx ? x : hx;
+    hy = f && y > hy ? y : hy;
+    hz = f && z > hz ? z : hz;
   }
   lo[0] = lx, lo[1] = ly, lo[2] = lz, hi[0] = hx, hi[1] = hy, hi[2] = hz;
 }
@@ -90,25 +101,33 @@ void point_buckets(const float* xyz, std::int64_t n, const Grid& g, std::uint32_
     // total cells <= 2^31, so the flat index is exact in double and fits 32 bits.
     const double nx = static_cast<double>(g.dims[0]), ny = static_cast<double>(g.dims[1]);
     for (std::int64_t i = 0; i < n; ++i) {
-      const double cx = axis_cell(xyz[3 * i], ox, inv, tx);
-      const double cy = axis_cell(xyz[3 * i + 1], oy, inv, ty);
-      const double cz = axis_cell(xyz[3 * i + 2], oz, inv, tz);
-      out[i] = static_cast<std::uint32_t>((cz * ny + cy) * nx + cx);
+      const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
+      const double cx = axis_cell(x, ox, inv, tx);
+      const double cy = axis_cell(y, oy, inv, ty);
+      const double cz = axis_cell(z, oz, inv, tz);
+      const std::uint32_t cell = static_cast<std::uint32_t>((cz * ny + cy) * nx + cx);
+      out[i] = finite3(x, y, z) ? cell : static_cast<std::uint32_t>(g.table);  // table: never read
     }
     return;
   }
   const std::uint64_t mask = g.table - 1;
   for (std::int64_t i = 0; i < n; ++i) {
-    const std::int64_t cx = axis_cell(xyz[3 * i], ox, inv, tx);
-    const std::int64_t cy = axis_cell(xyz[3 * i + 1], oy, inv, ty);
-    const std::int64_t cz = axis_cell(xyz[3 * i + 2], oz, inv, tz);
-    out[i] = static_cast<std::uint32_t>((row_hash(cy, cz) + static_cast<std::uint64_t>(cx)) & mask);
+    const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
+    const std::int64_t cx = axis_cell(x, ox, inv, tx);
+    const std::int64_t cy = axis_cell(y, oy, inv, ty);
+    const std::int64_t cz = axis_cell(z, oz, inv, tz);
+    const std::uint32_t cell =
+        static_cast<std::uint32_t>((row_hash(cy, cz) + static_cast<std::uint64_t>(cx)) & mask);
+    out[i] = finite3(x, y, z) ? cell : static_cast<std::uint32_t>(g.table);
   }
 }
 
 void build_grid(const float* xyz, std::int64_t n, double cell_hint, Grid& g) {
   float flo[3] = {0, 0, 0}, fhi[3] = {0, 0, 0};
   if (n > 0) bounds(xyz, n, flo, fhi);
+  if (!(flo[0] <= fhi[0])) {  // no finite point: any finite grid (every point is in the extra bucket)
+    for (int a = 0; a < 3; ++a) flo[a] = fhi[a] = 0.0f;
+  }
   double lo[3], hi[3], extent = 0.0;
   for (int a = 0; a < 3; ++a) {
     lo[a] = flo[a];
@@ -136,12 +155,13 @@ void build_grid(const float* xyz, std::int64_t n, double cell_hint, Grid& g) {
   point_buckets(xyz, n, g, bucket.data());
   // Counting sort with one array: counts, inclusive prefix sums (= bucket ends), then a scatter in
   // reverse index order that decrements the ends to the bucket starts. Reverse visiting keeps every
-  // bucket in increasing index order.
-  g.start.assign(g.table + 1, 0);
+  // bucket in increasing index order. Bucket `table` holds the non-finite points after all cells;
+  // queries read start[0..table] only, so they never see it.
+  g.start.assign(g.table + 2, 0);
   std::int32_t* st = g.start.data();
   for (std::int64_t i = 0; i < n; ++i) ++st[bucket[i]];
-  for (std::uint64_t b = 1; b < g.table; ++b) st[b] += st[b - 1];
-  st[g.table] = static_cast<std::int32_t>(n);
+  for (std::uint64_t b = 1; b <= g.table; ++b) st[b] += st[b - 1];
+  st[g.table + 1] = static_cast<std::int32_t>(n);
   g.px.resize(static_cast<size_t>(n));
   g.py.resize(static_cast<size_t>(n));
   g.pz.resize(static_cast<size_t>(n));
@@ -353,6 +373,7 @@ __attribute__((target("avx2,popcnt"))) void scan_avx2(const Grid& g, const Range
 
 // Point ranges of the grid that can hold hits of centre c; disjoint, at most kMaxRanges.
 int candidate_ranges(const Grid& g, const float* c, double reach, Range* out) {
+  if (!finite3(c[0], c[1], c[2])) return 0;  // no point is within a finite radius of it
   std::int64_t lo[3], hi[3];
   for (int a = 0; a < 3; ++a) {
     const double u0 = (static_cast<double>(c[a]) - reach - g.origin[a]) * g.inv_cell - kCoordSlack;
@@ -648,7 +669,8 @@ void ball_query_multi(const float* xyz, std::int64_t batch, std::int64_t n, cons
   float r_max = 0.0f;
   for (int b = 0; b < num_balls; ++b) {
     const BallSpec& s = specs[b];
-    DET6D_CHECK(s.k >= 1, "num_neighbors: expected an integer >= 1, got ", s.k);
+    DET6D_CHECK(s.k >= 1 && s.k <= kMaxNeighbors, "num_neighbors: expected an integer in [1, ",
+                kMaxNeighbors, "], got ", s.k);
     DET6D_CHECK(std::isfinite(s.radius), "radius: expected a finite number, got ", s.radius);
     DET6D_CHECK(std::isfinite(s.min_radius) && s.min_radius >= 0.0f,
                 "min_radius: expected a finite number >= 0, got ", s.min_radius);

@@ -416,6 +416,8 @@ void iou_matrix(const double* a, Index n, int wa, const double* b, Index m, int 
                 Make make, Iou iou) {
   check_box_width(wa, "boxes_a");
   check_box_width(wb, "boxes_b");
+  check_finite_boxes(a, n, wa, "boxes_a");
+  check_finite_boxes(b, m, wb, "boxes_b");
   std::vector<Geom> ga(static_cast<size_t>(n)), gb(static_cast<size_t>(m));
   for (Index i = 0; i < n; ++i) make(a + i * wa, wa, ga[i]);
   for (Index j = 0; j < m; ++j) make(b + j * wb, wb, gb[j]);
@@ -431,6 +433,8 @@ void iou_pairs(const double* a, int wa, const double* b, int wb, Index n, double
                Iou iou) {
   check_box_width(wa, "boxes_a");
   check_box_width(wb, "boxes_b");
+  check_finite_boxes(a, n, wa, "boxes_a");
+  check_finite_boxes(b, n, wb, "boxes_b");
   parallel_for(n, 256, [&](Index lo, Index hi) {
     for (Index i = lo; i < hi; ++i) {
       Geom x, y;

@@ -110,6 +110,7 @@ std::vector<Index> nms(const double* boxes, Index n, int width, const double* sc
   DET6D_CHECK(kind == NmsKind::kBev || kind == NmsKind::k3d,
               "kind: expected bev (0) or 3d (1), got ", static_cast<int>(kind));
   DET6D_CHECK(n < (Index(1) << 31), "boxes: expected fewer than 2^31 rows, got ", n);
+  check_finite_boxes(boxes, n, width, "boxes");
   std::vector<Ranked> order(static_cast<size_t>(n));
   for (Index i = 0; i < n; ++i) {
     DET6D_CHECK(std::isfinite(scores[i]), "scores: expected finite values, got ", scores[i],

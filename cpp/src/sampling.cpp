@@ -17,6 +17,7 @@
 #include <memory>
 #include <new>
 #include <numeric>
+#include <stdexcept>
 #include <utility>
 #include <vector>
 
@@ -208,6 +209,15 @@ struct Leaves {
   std::vector<unsigned char> tiny;  // S-FPS: leaf holds a weight below 1e-12 (double path)
 };
 
+// S-FPS weight as the kernels use it: NaN counts as 0 (the lowest weight: its score is the 1e-12
+// floor times the distance) and +Inf as the largest float, so that every score is a number >= 0
+// (an Inf weight times temp 0 would be NaN) and no leaf maximum can be NaN. Finite weights are
+// used as given, so finite input keeps the reference's bits.
+inline float clean_weight(float w) {
+  if (std::isnan(w)) return 0.0f;
+  return w > std::numeric_limits<float>::max() ? std::numeric_limits<float>::max() : w;
+}
+
 struct KdPoint {
   float c[3];
   std::int32_t i;
@@ -389,8 +399,9 @@ void build_leaves(const float* xyz, const float* w, Index n, Leaves& L) {
       L.t[k] = real ? kInitDist : kPadValue;
       L.orig[k] = real ? p.i : kBigIdx;
       if (w) {
-        L.w[k] = real ? w[p.i] : 1.0f;
-        if (real && static_cast<double>(w[p.i]) < kMinWeight) L.tiny[static_cast<size_t>(l)] = 1;
+        const float wk = real ? clean_weight(w[p.i]) : 1.0f;
+        L.w[k] = wk;
+        if (real && static_cast<double>(wk) < kMinWeight) L.tiny[static_cast<size_t>(l)] = 1;
       }
       for (int a = 0; a < 3; ++a) {
         mn[a] = std::min(mn[a], p.c[a]);
@@ -431,6 +442,14 @@ void build_leaves(const float* xyz, const float* w, Index n, Leaves& L) {
     }
     refresh_group(L, g);
   }
+}
+
+// Every real entry scores >= 0 > the pads' -1 (finite xyz, clean weights), so the argmax is always
+// a real point; this one compare per pick keeps a broken invariant from reading out of bounds.
+inline void check_pick(Index pick, Index n) {
+  if (pick < 0 || pick >= n)
+    throw std::runtime_error(format("det6d internal error: FPS pick ", pick, " outside [0, ", n,
+                                    ") (please report the input)"));
 }
 
 // S-FPS score of one entry, exactly as the reference: float(double(t) * max(double(w), 1e-12)).
@@ -607,6 +626,7 @@ DET6D_INLINE void pick_loop(const float* xyz, Leaves& L, Index first, Index m, I
       update(l, vx, vy, vz);
     });
     last = leaf_argmax<V>(L);
+    check_pick(last, L.n);
     out[i] = last + offset;
   }
 }
@@ -704,6 +724,7 @@ void pick_loop(const float* xyz, Leaves& L, Index first, Index m, Index offset, 
       update(l);
     });
     last = leaf_argmax(L);
+    check_pick(last, L.n);
     out[i] = last + offset;
   }
 }
@@ -864,9 +885,29 @@ void check_sample_args(Index batch, Index n, Index start, Index end, Index m) {
               end - start, ", got ", m);
 }
 
+static void check_finite_xyz(const float* xyz, Index batch, Index n, Index start, Index end) {
+  for (Index b = 0; b < batch; ++b) {
+    const float* p = xyz + (b * n + start) * 3;
+    const Index cnt = (end - start) * 3;
+    // Branch-free (vectorised) first pass: a float is NaN or Inf iff its exponent bits are all set.
+    std::uint32_t bad = 0;
+    for (Index j = 0; j < cnt; ++j) {
+      std::uint32_t bits;
+      std::memcpy(&bits, p + j, sizeof bits);
+      bad |= static_cast<std::uint32_t>((bits & 0x7f800000u) == 0x7f800000u);
+    }
+    if (!bad) continue;
+    for (Index j = 0; j < cnt; ++j) {
+      DET6D_CHECK(std::isfinite(p[j]), "xyz: expected finite values, got ", p[j], " at row (", b,
+                  ", ", start + j / 3, ")");
+    }
+  }
+}
+
 void furthest_point_sample(const float* xyz, Index batch, Index n, Index start, Index end, Index m,
                            Index* out) {
   check_sample_args(batch, n, start, end, m);
+  check_finite_xyz(xyz, batch, n, start, end);
   parallel_for(batch, 1, [&](Index b0, Index b1) {
     for (Index b = b0; b < b1; ++b) {
       const float* p = xyz + (b * n + start) * 3;
@@ -880,14 +921,21 @@ void furthest_point_sample(const float* xyz, Index batch, Index n, Index start, 
 void weighted_furthest_point_sample(const float* xyz, const float* weights, Index batch, Index n,
                                     Index start, Index end, Index m, Index* out) {
   check_sample_args(batch, n, start, end, m);
+  check_finite_xyz(xyz, batch, n, start, end);
   parallel_for(batch, 1, [&](Index b0, Index b1) {
     for (Index b = b0; b < b1; ++b) {
       const float* p = xyz + (b * n + start) * 3;
       const float* w = weights + b * n + start;
       const Index cnt = end - start;
-      Index first = 0;  // argmax of the raw float weights, lowest index on ties
-      for (Index j = 1; j < cnt; ++j)
-        if (w[j] > w[first]) first = j;
+      Index first = 0;  // argmax of the (clean) float weights, lowest index on ties
+      float wmax = clean_weight(w[0]);
+      for (Index j = 1; j < cnt; ++j) {
+        const float wj = clean_weight(w[j]);
+        if (wj > wmax) {
+          first = j;
+          wmax = wj;
+        }
+      }
       Leaves L;
       build_leaves(p, w, cnt, L);
       for (Index l = 0; l < L.num; ++l) rescore_leaf_scalar(L, l);  // scores of temp = 1e10
@@ -901,6 +949,7 @@ void feature_furthest_point_sample(const float* xyz, const float* features, Inde
                                    Index c, Index start, Index end, Index m, float gamma,
                                    Index* out) {
   check_sample_args(batch, n, start, end, m);
+  check_finite_xyz(xyz, batch, n, start, end);
   DET6D_CHECK(c >= 0, "features: expected >= 0 channels, got ", c);
   DET6D_CHECK(gamma >= 0.0f && std::isfinite(gamma), "gamma: expected a finite number >= 0, got ",
               gamma);

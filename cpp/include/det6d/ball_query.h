@@ -26,14 +26,23 @@
 // balance); every centre's row is computed on its own, so results do not depend on the thread
 // count. Re-entrant, no global state.
 //
-// Preconditions (std::invalid_argument otherwise): B, N, M >= 0; K >= 1;
-// 0 <= min_radius < radius; coordinates finite (checked by the Python wrapper);
-// N < 2^31 - 1 (point ids are int32).
+// Preconditions (std::invalid_argument otherwise): B, N, M >= 0; 1 <= K <= kMaxNeighbors;
+// 0 <= min_radius < radius, both finite; N < 2^31 - 1 (point ids are int32).
+//
+// Non-finite coordinates are memory-safe and follow the same rule (the Python wrapper refuses
+// them; the runtime may pass a NaN vote centre): a point with a NaN / Inf coordinate is never a
+// hit, and a centre with one has no hits (count 0, indices 0), because its float d2 is NaN or Inf
+// and neither is < radius^2. Finite coordinates of any magnitude are exact (d2 may overflow to
+// Inf: not a hit).
 #pragma once
 
 #include <cstdint>
 
 namespace det6d {
+
+// Upper bound of K: more slots than any point-based detector uses (the official models use <= 128)
+// and small enough that B * M * K stays far from int64 overflow for any realistic B * M.
+constexpr std::int64_t kMaxNeighbors = std::int64_t{1} << 16;
 
 void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const float* centers,
                 std::int64_t m, float radius, float min_radius, std::int64_t k,

@@ -19,7 +19,11 @@
 // for x > −1.788e-7, where the float sum 1 + exp(−x) rounds to 2, exactly as in torch),
 // ry = float(−thr) − res · float(factor) (ground aware) or res · float(factor) (minus).
 // Single-threaded (the work is ~1 µs for 256 rows). Checks angle_bin_num >= 1 and the pitch / roll
-// codes (std::invalid_argument); codes and points are not checked for finiteness.
+// codes (std::invalid_argument); codes and points are not checked for finiteness: any floats are
+// memory-safe (the bin index is the first maximum, always in [0, B); a NaN logit never wins) and
+// give what the formulas give — NaN propagates, and exp overflows to Inf for log dims above ~88.7
+// (the official decoder does not clamp them either). det6d_rt.ops.decode_boxes refuses non-finite
+// codes; the Detector drops decoded boxes that are not finite before NMS and counts them.
 #pragma once
 
 #include "det6d/common.h"

@@ -16,7 +16,8 @@
 //
 // Degenerate input: a box with a non-positive dimension that the IoU uses (dx, dy for BEV; dx, dy,
 // dz for 3D) has IoU 0 with every box, itself included. Pairs whose axis-aligned bounds do not
-// overlap strictly get exactly 0. NaN / Inf must be rejected by the caller (det6d_rt.ops does).
+// overlap strictly get exactly 0. A NaN / Inf anywhere in a box is std::invalid_argument naming
+// boxes_a / boxes_b and the row (checked here as in det6d_rt.ops: no caller can skip it).
 // Full-pose 3D IoU treats points within 1e-9 × (size of the pair) of a face plane as on it, so it
 // is accurate to that scale: boxes thinner than that get a rough (still finite, in [0, 1]) value.
 //

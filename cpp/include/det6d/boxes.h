@@ -26,6 +26,18 @@ constexpr double kGimbalEps = 1e-6;
 // Throws std::invalid_argument unless width is 7 or 9.
 void check_box_width(int width, const char* name);
 
+// Throws std::invalid_argument naming `name` and the first row of boxes (n, width) that holds a
+// NaN or Inf (IoU and NMS refuse them: a non-finite box has no defined overlap, and clipping it
+// would only produce NaN areas). One pass over the input, far below the cost of any IoU.
+inline void check_finite_boxes(const double* boxes, Index n, int width, const char* name) {
+  for (Index i = 0; i < n; ++i) {
+    for (int k = 0; k < width; ++k) {
+      const double v = boxes[i * width + k];
+      DET6D_CHECK(v - v == 0.0, name, ": expected finite values, got ", v, " at row (", i, ",)");
+    }
+  }
+}
+
 // r (9 doubles, row-major) = Rx(rx) · Ry(ry) · Rz(rz).
 void rotation_matrix(double rz, double ry, double rx, double* r);
 

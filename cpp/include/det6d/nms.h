@@ -17,7 +17,8 @@
 // and a candidate stops at the first kept box that suppresses it. Single-threaded.
 //
 // Preconditions (std::invalid_argument otherwise): width 7 or 9, 0 <= iou_threshold <= 1, finite
-// scores.
+// scores and finite boxes (NaN / Inf never reach the ranking or the clipping; the runtime drops
+// non-finite boxes before NMS and counts them).
 #pragma once
 
 #include <vector>

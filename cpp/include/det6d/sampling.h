@@ -28,7 +28,11 @@
 //
 // Threading: clouds of a batch run in parallel over det6d::parallel_for (get_num_threads()); one
 // cloud is sequential. Results never depend on the thread count. Re-entrant; no global state.
-// Errors: std::invalid_argument naming the argument (the Python wrappers validate first).
+// Errors: std::invalid_argument naming the argument (the Python wrappers validate first). All three
+// ops refuse non-finite xyz in the sampled slices ("xyz: expected finite values, got nan at row
+// (b, i)"; one vectorised pass): NaN has no place in a distance order and would break the KD split.
+// F-FPS features may hold anything: a pair whose feature distance is NaN never lowers a temp, so
+// the picks stay in range (the Python wrapper refuses non-finite features).
 #pragma once
 
 #include "det6d/common.h"
@@ -48,7 +52,10 @@ void check_sample_args(Index batch, Index n, Index start, Index end, Index m);
 void furthest_point_sample(const float* xyz, Index batch, Index n, Index start, Index end, Index m,
                            Index* out);
 
-// S-FPS. weights (batch, n), finite and >= 0 (not re-checked here beyond what memory safety needs).
+// S-FPS. weights (batch, n): finite values >= 0 give the reference's picks. Other values are
+// memory-safe and defined, for callers that do not validate (the runtime's S-FPS weights come from
+// network logits): a NaN weight counts as 0 (the lowest weight, score floored at 1e-12 · temp),
+// +Inf as the largest float, negative weights as 0 (the reference's 1e-12 floor).
 void weighted_furthest_point_sample(const float* xyz, const float* weights, Index batch, Index n,
                                     Index start, Index end, Index m, Index* out);
 

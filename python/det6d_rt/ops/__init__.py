@@ -40,8 +40,12 @@ from .geometry import (  # noqa: F401  (box ops, issue 3)
 
 
 def set_num_threads(n: int) -> None:
-    """Set how many threads the C++ ops may use (default 1; the Detector sets it from its budget)."""
-    _ext.set_num_threads(_check_int(n, "n", low=1))
+    """Set how many threads the C++ ops may use (default 1; the Detector sets it from its budget).
+
+    ``1 <= n <= 2**31 - 1`` (a C int). An op starts at most ``n`` threads per call, and never more
+    than it has chunks of work; more than the hardware's threads only adds start-up cost.
+    """
+    _ext.set_num_threads(_check_int(n, "n", low=1, high=2**31 - 1))
 
 
 def get_num_threads() -> int:

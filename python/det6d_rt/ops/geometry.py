@@ -179,8 +179,10 @@ def nms(
     thr = check_float(iou_threshold, "iou_threshold", low=0.0, high=1.0)
     if kind not in _NMS_KINDS:
         raise ValueError(f"kind: expected 'bev' or '3d', got {kind!r}")
-    pre = -1 if pre_max_size is None else check_int(pre_max_size, "pre_max_size", low=0)
-    post = -1 if post_max_size is None else check_int(post_max_size, "post_max_size", low=0)
+    # A limit >= N is no limit: clamp to N so that any Python int fits the kernel's int64.
+    n = b.shape[0]
+    pre = -1 if pre_max_size is None else min(check_int(pre_max_size, "pre_max_size", low=0), n)
+    post = -1 if post_max_size is None else min(check_int(post_max_size, "post_max_size", low=0), n)
     return _ext.nms(b, s, thr, _NMS_KINDS[kind], pre, post)
 
 

@@ -10,6 +10,7 @@ the layers once (reusable, immutable); ``center_terms`` forms the per-centre hoi
 
 from __future__ import annotations
 
+import numbers
 from typing import Optional, Sequence
 
 import numpy as np
@@ -21,6 +22,17 @@ from .neighbors import _ints
 __all__ = ["center_terms", "mlp_max_hoisted", "mlp_max_has_fast_path", "pack_mlp"]
 
 PackedMlp = _ext.PackedMlp
+
+
+def _layers(value, name: str) -> list:
+    """`value` as a list of per-layer arrays; TypeError naming `name` if it is not a sequence."""
+    want = f"{name}: expected a sequence of float32 arrays (one per layer)"
+    if value is None or isinstance(value, (str, bytes, numbers.Number, np.generic)):
+        raise TypeError(f"{want}, got {type(value).__name__} {value!r:.60}")
+    try:
+        return list(value)
+    except TypeError as e:
+        raise TypeError(f"{want}, got {type(value).__name__}") from e
 
 
 def pack_mlp(weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], c0: Optional[int] = None):
@@ -40,7 +52,7 @@ def pack_mlp(weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], c0: Op
     PackedMlp
         Immutable; ``in_width``, ``out_width``, ``num_layers``.
     """
-    weights, biases = list(weights), list(biases)
+    weights, biases = _layers(weights, "weights"), _layers(biases, "biases")
     if len(weights) != len(biases):
         raise ValueError(
             f"biases: expected one bias per weight ({len(weights)}), got {len(biases)}"

@@ -33,6 +33,9 @@ __all__ = [
 ]
 
 _F32_MAX = float(np.finfo(np.float32).max)
+# Upper bound of num_neighbors (det6d::kMaxNeighbors): far above any detector's K (<= 128 in the
+# official models), and it keeps B * M * K far from int64 overflow and absurd allocations.
+MAX_NEIGHBORS = 2**16
 
 
 def _coords(value, name: str, ndims: Tuple[int, ...], letter: str) -> np.ndarray:
@@ -143,7 +146,7 @@ def ball_query(
     radius : float
         Outer radius r_out > min_radius (strict: a point at exactly r_out is excluded).
     num_neighbors : int
-        K >= 1, slots per centre.
+        K, slots per centre, ``1 <= K <= 65536`` (``MAX_NEIGHBORS``).
     min_radius : float
         Inner radius r_in >= 0 (inclusive), 0 for a ball.
     out : (indices, counts), optional
@@ -161,7 +164,7 @@ def ball_query(
     """
     xyz, centers = _query_points(xyz, centers)
     r_out, r_in = _radii(radius, min_radius, "")
-    k = check_int(num_neighbors, "num_neighbors", low=1)
+    k = check_int(num_neighbors, "num_neighbors", low=1, high=MAX_NEIGHBORS)
     buf = _index_out(out, centers.shape[:-1] + (k,), centers.shape[:-1], xyz, centers)
     if xyz.ndim == 2:
         bi, bc = (None, None) if buf is None else (buf[0][None], buf[1][None])
@@ -206,7 +209,7 @@ def ball_query_multi(xyz, centers, balls, out=None) -> List[Tuple[np.ndarray, np
         if not isinstance(spec, (tuple, list)) or len(spec) not in (2, 3):
             raise TypeError(f"balls[{i}]: expected (radius, num_neighbors[, min_radius]), got {spec!r}")
         r_out, r_in = _radii(spec[0], spec[2] if len(spec) == 3 else 0.0, f"balls[{i}] ")
-        k = check_int(spec[1], f"balls[{i}] num_neighbors", low=1)
+        k = check_int(spec[1], f"balls[{i}] num_neighbors", low=1, high=MAX_NEIGHBORS)
         radii.append(r_out)
         inner.append(r_in)
         ks.append(k)

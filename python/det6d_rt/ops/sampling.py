@@ -153,7 +153,7 @@ def feature_furthest_point_sample(
     num_samples : int
         M, with ``1 <= M <= end - start``.
     gamma : float
-        Weight of the feature distance, finite and ``>= 0``.
+        Weight of the feature distance, ``>= 0`` and finite in float32.
     start, end : int, optional
         Slice of each cloud to sample from (default the whole cloud).
 
@@ -165,7 +165,7 @@ def feature_furthest_point_sample(
     xyz = _points(xyz)
     single = xyz.ndim == 2
     f = _per_point(features, "features", xyz, channels=True)
-    g = check_float(gamma, "gamma", low=0.0)
+    g = check_float(gamma, "gamma", low=0.0, high=float(np.finfo(np.float32).max))
     m, a, b = _slice_and_count(xyz.shape[-2], num_samples, start, end)
     out = _ext.feature_furthest_point_sample(
         _batched(xyz, single), _batched(f, single), m, float(np.float32(g)), a, b

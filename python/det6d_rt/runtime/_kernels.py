@@ -30,6 +30,9 @@ from .. import _ext
 BACKENDS: Dict[str, str] = {}
 
 
+hardware_threads = _ext.hardware_threads
+
+
 def fps(xyz, n, start, end):
     return _ext.furthest_point_sample(xyz[None], int(n), int(start), int(end))[0]
 

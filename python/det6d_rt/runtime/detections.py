@@ -25,8 +25,11 @@ class Detections:
         ``post``;
         ``head_sa.*``, ``head.post``, ``decode``, ``nms``), plus ``"total"``
     num_input : rows of the input array
-    num_dropped : input rows dropped because they held NaN / Inf
+    num_dropped : input rows dropped because they held NaN / Inf or a coordinate beyond ±10 km
     num_in_range : finite rows inside the point-cloud range (before sampling to the network size)
+    num_clamped : input rows whose intensity was clamped to [0, 1]
+    num_dropped_boxes : decoded boxes not below the score threshold that were dropped before NMS
+        because a value of the box or its score was NaN / Inf (0 for any sane model and input)
     """
 
     boxes: np.ndarray
@@ -37,6 +40,8 @@ class Detections:
     num_input: int = 0
     num_dropped: int = 0
     num_in_range: int = 0
+    num_clamped: int = 0
+    num_dropped_boxes: int = 0
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
@@ -57,6 +62,8 @@ class Detections:
             "num_input": self.num_input,
             "num_dropped": self.num_dropped,
             "num_in_range": self.num_in_range,
+            "num_clamped": self.num_clamped,
+            "num_dropped_boxes": self.num_dropped_boxes,
         }
 
     def to_kitti(self, calib, image_shape=None) -> List[str]:

@@ -45,6 +45,7 @@ from __future__ import annotations
 import os
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Dict, List, Optional
 
@@ -59,9 +60,54 @@ __all__ = ["Detector"]
 _F32 = np.float32
 
 
+# Input contract of Detector.run (see its docstring). A coordinate beyond 10 km is no LiDAR return
+# (KITTI's HDL-64E reaches ~120 m), and bounding coordinates keeps every squared distance and the
+# network's activations far from float32 overflow. Features (KITTI reflectance) are clamped to the
+# range the official data holds: training and KITTI frames have intensity in [0, 1].
+COORD_LIMIT = 1e4
+FEATURE_RANGE = (0.0, 1.0)
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     x = x.astype(_F32, copy=False)
-    return (_F32(1) / (_F32(1) + np.exp(-x))).astype(_F32)
+    # exp(-x) overflows to inf for x < -88.7, and 1 / (1 + inf) = 0 is the correct limit: no warning.
+    with np.errstate(over="ignore"):
+        return (_F32(1) / (_F32(1) + np.exp(-x))).astype(_F32)
+
+
+def _sanitize(arr: np.ndarray):
+    """The rows of `arr` that meet the input contract, with the features clamped.
+
+    Returns (points, rows dropped, rows clamped). A row is dropped when a value is NaN / Inf or a
+    coordinate exceeds COORD_LIMIT in magnitude; feature columns are clamped to FEATURE_RANGE. The
+    common case (nothing to do) costs one min and one max per column group and makes no copy.
+    """
+    xyz, feat = arr[:, :3], arr[:, 3:]
+    lo, hi = FEATURE_RANGE
+    n = arr.shape[0]
+    if n == 0:
+        return arr, 0, 0
+    # min / max propagate NaN, and NaN fails every comparison: such input takes the slow path.
+    fast_xyz = bool(xyz.min() >= -COORD_LIMIT and xyz.max() <= COORD_LIMIT)
+    fast_feat = feat.size == 0 or bool(feat.min() >= lo and feat.max() <= hi)
+    if fast_xyz and fast_feat:
+        return arr, 0, 0
+    dropped = 0
+    if not fast_xyz or not np.isfinite(feat).all():
+        with np.errstate(invalid="ignore"):
+            ok = (np.abs(xyz) <= COORD_LIMIT).all(axis=1) & np.isfinite(feat).all(axis=1)
+        dropped = n - int(np.count_nonzero(ok))
+        if dropped:
+            arr = arr[ok]
+            feat = arr[:, 3:]
+    clamped = 0
+    if feat.size:
+        out = ((feat < lo) | (feat > hi)).any(axis=1)
+        clamped = int(np.count_nonzero(out))
+        if clamped:
+            arr = arr.copy() if not dropped else arr
+            np.clip(arr[:, 3:], lo, hi, out=arr[:, 3:])
+    return arr, dropped, clamped
 
 
 _ARENA_LOCK = threading.Lock()
@@ -116,7 +162,8 @@ class Detector:
     ----------
     artifact : directory written by ``det6d-export`` (or its ``manifest.json``)
     num_threads : thread budget shared by onnxruntime and the C++ ops (default: the CPUs this
-        process may run on). The C++ op budget is process-wide (``det6d_rt.ops.set_num_threads``).
+        process may run on). More than the machine's hardware threads is capped to that number with
+        a RuntimeWarning. The C++ op budget is process-wide (``det6d_rt.ops.set_num_threads``).
     score_threshold, nms_threshold, max_detections : override the artifact's post-processing
         (``SCORE_THRESH``, ``NMS_THRESH``, ``NMS_POST_MAXSIZE``)
     seed : seed of the (deterministic) point sampling when a scan does not have exactly the
@@ -163,6 +210,17 @@ class Detector:
             if num_threads is not None
             else _default_threads()
         )
+        hw = max(1, int(K.hardware_threads()))
+        if self.num_threads > hw:
+            # Threads beyond the hardware's only add start-up and switching cost (and 1 000 would
+            # start ~10 000 onnxruntime workers across the sessions).
+            warnings.warn(
+                f"num_threads: {self.num_threads} requested, capped at the {hw} hardware threads "
+                "of this machine",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.num_threads = hw
         post = dict(plan["post_processing"])
         if score_threshold is not None:
             post["score_thresh"] = V.check_float(
@@ -377,13 +435,26 @@ class Detector:
 
         Parameters
         ----------
-        points : (N, 4) float32 or float64 ``x, y, z, intensity`` (LiDAR frame); any N, including 0.
-            Rows with NaN / Inf are dropped (counted in ``Detections.num_dropped``).
+        points : (N, 4) float32 or float64 ``x, y, z, intensity`` (LiDAR frame, metres); any N,
+            including 0. Input contract, applied before the official crop and sampling:
+
+            * a row with NaN / Inf, or with a coordinate beyond ±10 km (``COORD_LIMIT``: no LiDAR
+              return; it would overflow float32 squared distances), is dropped
+              (``Detections.num_dropped``);
+            * intensity is KITTI reflectance in [0, 1] (what the official data and training hold):
+              values outside are clamped to [0, 1] (``Detections.num_clamped``). Scale 0-255
+              intensities by 1/255 first: a scan whose rows are all clamped is not KITTI data.
+
+            x and y are then cropped to the artifact's point-cloud range and z is not (the official
+            test pipeline), so finite input of any magnitude runs.
         calib, image_shape : optional camera-FOV crop (KITTI ``FOV_POINTS_ONLY``)
 
         Returns
         -------
         Detections
+            Never a non-finite box or score: decoded boxes with a NaN / Inf value (log sizes above
+            ~88 overflow exp; the official decoder does not clamp them either) are dropped before
+            NMS and counted in ``Detections.num_dropped_boxes``.
         """
         return self._run(points, calib=calib, image_shape=image_shape)[0]
 
@@ -426,7 +497,7 @@ class Detector:
             raise ValueError(f"points: expected shape (N, {c}) (x, y, z, intensity), got {shape}")
         return arr
 
-    def _empty(self, clock, n_in, n_drop, n_range) -> Detections:
+    def _empty(self, clock, n_in, n_drop, n_range, n_clamped) -> Detections:
         clock.lap("preprocess")
         t = dict(clock.t)
         t["total"] = sum(t.values())
@@ -439,6 +510,7 @@ class Detector:
             n_in,
             n_drop,
             n_range,
+            num_clamped=n_clamped,
         )
 
     def _ort(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -485,6 +557,7 @@ class Detector:
         plan = self.plan
         arr = self._validate(points)
         n_in = int(arr.shape[0])
+        arr, n_drop, n_clamped = _sanitize(arr)
         try:
             pre = P.preprocess(
                 arr,
@@ -497,16 +570,15 @@ class Detector:
             )
         except ValueError:
             # The only data-dependent refusal of preprocess: no point left after the crops
-            # (arguments were validated above). Anything else is re-raised.
-            finite = np.isfinite(arr).all(axis=1)
-            with np.errstate(invalid="ignore"):
-                inside = P.crop_mask(arr, plan["point_cloud_range"]) & finite
-                if calib is not None and image_shape is not None and np.any(inside):
-                    inside &= P.fov_mask(np.where(finite[:, None], arr, 0), calib, image_shape)
+            # (arguments were validated above, and _sanitize left finite rows only). Anything else
+            # is re-raised.
+            inside = P.crop_mask(arr, plan["point_cloud_range"])
+            if calib is not None and image_shape is not None and np.any(inside):
+                inside &= P.fov_mask(arr, calib, image_shape)
             if np.any(inside):
                 raise
-            return self._empty(clock, n_in, n_in - int(np.count_nonzero(finite)), 0), {}
-        n_drop = pre.n_nonfinite
+            return self._empty(clock, n_in, n_drop, 0, n_clamped), {}
+        n_drop += pre.n_nonfinite  # 0: _sanitize dropped them already
         pts = pre.points
         clock.lap("preprocess")
         rec: Optional[Dict[str, np.ndarray]] = {"input_points": pts} if record else None
@@ -625,7 +697,7 @@ class Detector:
         boxes = K.decode(codes, vote_xyz, plan["box_coder"])
         cls_scores = _sigmoid(cls_logits)
         clock.lap("decode")
-        keep, scores, labels = self._postprocess(boxes, cls_scores)
+        keep, scores, labels, n_bad_boxes = self._postprocess(boxes, cls_scores)
         clock.lap("nms")
         t = dict(clock.t)
         t["total"] = sum(t.values())
@@ -638,6 +710,8 @@ class Detector:
             n_in,
             n_drop,
             pre.n_cropped,
+            num_clamped=n_clamped,
+            num_dropped_boxes=n_bad_boxes,
         )
         if rec is not None:
             rec.update(
@@ -681,13 +755,17 @@ class Detector:
 
     def _postprocess(self, boxes: np.ndarray, cls_scores: np.ndarray):
         """Official class-agnostic post-processing: max over classes, score threshold, top-k, BEV
-        NMS."""
+        NMS; candidates with a non-finite box or score are dropped first (returned count)."""
         post = self.post
         scores = cls_scores.max(axis=1)
         labels = cls_scores.argmax(axis=1).astype(np.int64) + 1
-        cand = np.flatnonzero(scores >= _F32(post["score_thresh"]))
+        # "not below the threshold" so that a NaN score is counted with the non-finite boxes
+        live = ~(scores < _F32(post["score_thresh"]))
+        finite = np.isfinite(boxes).all(axis=1) & np.isfinite(cls_scores).all(axis=1)
+        n_bad = int(np.count_nonzero(live & ~finite))
+        cand = np.flatnonzero(live & finite)
         if cand.size == 0:
-            return cand, np.zeros(0, _F32), np.zeros(0, np.int64)
+            return cand, np.zeros(0, _F32), np.zeros(0, np.int64), n_bad
         # Official order: top NMS_PRE_MAXSIZE by score, greedy NMS, first NMS_POST_MAXSIZE kept.
         kept = K.nms_bev(
             boxes[cand, :7],
@@ -697,4 +775,4 @@ class Detector:
             post["nms_post_maxsize"],
         )
         keep = cand[kept]
-        return keep, scores[keep], labels[keep]
+        return keep, scores[keep], labels[keep], n_bad
