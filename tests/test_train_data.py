@@ -88,7 +88,7 @@ def source_folder(root: Path, rng, frames=3, cars=8):
         fid = f"{k:06d}"
         boxes = car_boxes(rng, cars)
         pts = [flat_ground(rng, SOURCE_GROUND_TAG)] + [
-            box_points(b, 300, rng, OBJECT_TAG) for b in boxes
+            box_points(b, int(rng.integers(100, 400)), rng, OBJECT_TAG) for b in boxes
         ]
         write_frame(root, fid, np.concatenate(pts), boxes)
         ids.append(fid)
@@ -198,6 +198,30 @@ def test_gt_sampling_places_objects_on_sloped_ground(source_db, use_plane):
     else:  # the official flat paste: objects float over / sink into the slope
         assert worst_ground > 0.5
         assert np.all(pasted[:, 7:9] == 0)
+
+
+def test_gt_sampling_limit_whole_scene_and_min_points(source_db):
+    _, db = source_db
+    rng = np.random.default_rng(3)
+    pts, boxes, _ = sloped_scene(rng, np.deg2rad(-5.0), 0.0)
+    labels = np.ones(2, dtype=np.int64)
+    for limit, groups, most in ((True, ["Car:3"], 1), (False, ["Car:3"], 3), (True, ["Car:2"], 0)):
+        step = dict(GT_STEP, LIMIT_WHOLE_SCENE=limit, SAMPLE_GROUPS=groups)
+        a = AugmentorConfig.from_dict({"AUG_CONFIG_LIST": [step]}, ["Car"])
+        counts = {
+            len(a.apply(pts, boxes, labels, np.random.default_rng(k), db)[1]) - 2 for k in range(6)
+        }
+        assert max(counts) == most, (limit, groups, counts)
+    # objects with fewer points than filter_by_min_points are never drawn
+    few = int(np.sort(db.num_points)[len(db) // 2])
+    step = dict(GT_STEP, PREPARE={"filter_by_min_points": [f"Car:{few}"]}, SAMPLE_GROUPS=["Car:40"])
+    a = AugmentorConfig.from_dict({"AUG_CONFIG_LIST": [step]}, ["Car"])
+    pool = db.pool("Car", few)
+    assert 0 < len(pool) < len(db) and np.all(db.num_points[pool] >= few)
+    _, out, _ = a.apply(pts, boxes, labels, np.random.default_rng(0), db)
+    pasted_dims = {tuple(np.round(b[3:6], 6)) for b in out[2:]}
+    allowed = {tuple(np.round(b[3:6], 6)) for b in db.boxes[pool]}
+    assert pasted_dims and pasted_dims <= allowed
 
 
 def test_ground_fit_ignores_car_bodies_and_levels_unseen_slopes():
@@ -442,8 +466,16 @@ def test_sample_points_training_semantics(tmp_path):
     write_frame(tmp_path, "000000", np.r_[near, far], np.zeros((0, 9)))
     write_frame(tmp_path, "000001", far, np.zeros((0, 9)))
     write_split(tmp_path, ["000000", "000001"])
+    box = [30.0, 0.0, G + 0.75, 4.0, 1.8, 1.5, 0.3, 0.0, 0.0]
+    boxes = np.array(
+        [box, [75.0, *box[1:]], [72.0, *box[1:6], 0.0, 0.0, 0.0]]
+    )  # in, out, straddling
+    write_frame(tmp_path, "000002", near, boxes)
+    write_split(tmp_path, ["000000", "000001", "000002"])
     cfg = from_dict(config_dict([], num_train=2048))
     ds = KittiTrainDataset(tmp_path, "train", cfg)
+    np.testing.assert_allclose(ds[2]["gt_boxes"][:, 0], [30.0, 72.0], atol=1e-3)  # REMOVE_OUTSIDE
+    assert len(KittiTrainDataset(tmp_path, "train", cfg, training=False)[2]["gt_boxes"]) == 3
     it = ds[0]
     tags = it["points"][:, 3]
     assert it["points"].shape == (2048, 4) and it["gt_boxes"].shape == (0, 9)
@@ -573,6 +605,21 @@ def test_shipped_configs_parse():
         "random_world_scaling",
     )
     assert sasa.steps[3].prob == 0.5 and sasa.steps[4].scale == (0.9, 1.1)
+
+
+def test_disable_aug_list():
+    d = {
+        "DISABLE_AUG_LIST": ["random_world_flip", "random_image_flip"],
+        "AUG_CONFIG_LIST": [
+            {"NAME": "random_image_flip", "ALONG_AXIS_LIST": ["horizontal"]},  # not ours: disabled
+            {"NAME": "random_world_flip", "ALONG_AXIS_LIST": ["x"]},
+            {"NAME": "random_world_scaling", "WORLD_SCALE_RANGE": [0.95, 1.05]},
+        ],
+    }
+    assert AugmentorConfig.from_dict(d, ["Car"]).names == ("random_world_scaling",)
+    d["DISABLE_AUG_LIST"] = []
+    with pytest.raises(ConfigError, match=r"AUG_CONFIG_LIST\[0\]\.NAME: expected one of"):
+        AugmentorConfig.from_dict(d, ["Car"])
 
 
 def test_box_noise_keeps_points_in_tilted_boxes():

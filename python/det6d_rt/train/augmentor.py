@@ -537,9 +537,9 @@ def box_noise(
 ):
     """Move, scale and turn each box (and the points inside it grown by `extra_width`) by a random
     draw whose BEV footprint (grown by `extra_width`) overlaps no other box; a box without such a
-    draw in `num_try` stays. The translation is projected into the box's ground plane and the turn
-    is about the box's up axis (rz += δ), scaling is about the bottom centre — exact for tilted
-    boxes; for flat boxes this is the official ``box_noise``.
+    draw in `num_try` stays. The x, y noise moves the box in its own ground plane and the z noise
+    along its up axis, the turn is about its up axis (rz += δ), scaling is about the bottom centre —
+    so a tilted box stays on its slope; for flat boxes this is the official ``box_noise``.
     """
     from ..ops import iou_bev
 
@@ -553,8 +553,11 @@ def box_noise(
     rot = rng.uniform(rotation_range[0], rotation_range[1], size=(nb, num_try))
     rmat = rotation_matrices(b)
     up = rmat[:, :, 2]
-    # in-plane translation: keep (tx, ty), choose tz so that t ⟂ the box's up axis
+    # (tx, ty) move the box in its ground plane (tz chosen so that this part is ⟂ its up axis); the
+    # drawn z noise moves it along its up axis (for a flat box: exactly the official x, y, z noise)
+    along_up = loc[:, :, 2].copy()
     loc[:, :, 2] = -(up[:, None, 0] * loc[:, :, 0] + up[:, None, 1] * loc[:, :, 1]) / up[:, None, 2]
+    loc += along_up[:, :, None] * up[:, None, :]
     grown = b.copy()
     grown[:, 3:6] += extra_width
     owner = np.full(pts.shape[0], -1, dtype=np.int64)
