@@ -599,3 +599,105 @@ def test_eval_table_rows_are_aligned():
     assert any("9-DoF (l)" in l for l in rows) and any("AOS (l)" in l for l in rows)
     assert len({len(l) for l in rows}) == 1, rows  # header and every row the same width
     assert len({l.index("|") for l in rows}) == 1
+
+
+# ---- a new user's first hour: the command lines -----------------------------------------------
+
+
+def test_info_prints_versions_cpu_simd_threads(capsys):
+    import onnxruntime
+
+    from det6d_rt import _ext
+    from det6d_rt.cli import main
+
+    assert main(["info"]) == 0
+    out = dict(l.split(None, 1) for l in capsys.readouterr().out.strip().splitlines())
+    assert out["onnxruntime"].startswith(onnxruntime.__version__)
+    assert out["numpy"] == np.__version__
+    assert f"FPS {_ext._fps_vector_width()} lanes" in out["simd"] and "fused MLP" in out["simd"]
+    assert out["threads"].startswith(f"{_ext.hardware_threads()} hardware")
+    assert out["cpu"] and out["det6d_rt"].startswith(__import__("det6d_rt").__version__)
+
+
+def test_closed_pipe_ends_quietly():
+    """``det6d-rt info | head -0``: the reader is gone before the output is flushed."""
+    with subprocess.Popen(
+        [sys.executable, "-m", "det6d_rt.cli", "info"],
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    ) as p:
+        p.stdout.close()
+        err = p.stderr.read().decode()
+        assert p.wait(timeout=120) == 1
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_demo_cache_key_follows_the_sources(tmp_path):
+    from det6d_rt.cli import _demo_key, _demo_sources
+
+    src = _demo_sources()
+    names = {p.name for p in src}
+    assert {"exporter.py", "plan.py", "artifact.py", "config.py", "det6d_car.yaml"} <= names
+    copies = []
+    for i, f in enumerate(src):
+        c = tmp_path / str(i) / f.name
+        c.parent.mkdir()
+        c.write_bytes(f.read_bytes())
+        copies.append(c)
+    assert _demo_key(copies) == _demo_key() and len(_demo_key()) == 12
+    exporter = next(c for c in copies if c.name == "exporter.py")
+    exporter.write_bytes(exporter.read_bytes() + b"\n# a later commit\n")
+    assert _demo_key(copies) != _demo_key()
+
+
+def test_help_texts(capsys):
+    from det6d_rt.runtime.__main__ import main as run_main
+    from det6d_rt.sim.cli import main as sim_main
+
+    for fn, phrases in (
+        (sim_main, ("number of frames", "seed of the random worlds", "ground of the worlds")),
+        (run_main, ("artifact directory written by det6d-export", "KITTI velodyne .bin",
+                    "thread budget", "median latency", "detections to print")),
+    ):
+        with pytest.raises(SystemExit) as e:
+            fn(["--help"])
+        assert e.value.code == 0
+        text = " ".join(capsys.readouterr().out.split())
+        for ph in phrases:
+            assert ph in text, (fn.__module__, ph)
+
+
+def test_missing_optional_packages_are_one_line_before_any_work(tmp_path, monkeypatch, capsys):
+    from det6d_rt.data.sloped_kitti import main as sloped_main
+    from det6d_rt.sim.cli import main as sim_main
+
+    monkeypatch.setitem(sys.modules, "open3d", None)
+    out = tmp_path / "sim"
+    assert sim_main([str(out), "--frames", "2", "--quiet"]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [
+        'det6d-sim: det6d-sim (ray casting) needs open3d, which is not installed: pip install '
+        '".[sim]" (from a det6d_rt checkout)'
+    ]
+    assert not out.exists()
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(SystemExit) as e:
+        sloped_main([str(tmp_path / "src"), str(tmp_path / "sloped"), "--preview", "p.png"])
+    assert e.value.code == 2
+    assert '--preview needs matplotlib, which is not installed: pip install ".[viz]"' in (
+        capsys.readouterr().err
+    )
+    assert not (tmp_path / "sloped").exists()
+
+
+def test_runtime_cli_bad_scan_is_one_line(artifact, tmp_path, capsys):
+    from det6d_rt.runtime.__main__ import main
+
+    bad = tmp_path / "scan.bin"
+    bad.write_bytes(b"\0" * 6)
+    assert main([str(artifact), str(bad), "--repeats", "1"]) == 1
+    assert "scan.bin: " in capsys.readouterr().err
+    three = tmp_path / "three.npy"
+    np.save(three, np.zeros((10, 3), np.float32))
+    assert main([str(artifact), str(three), "--repeats", "1"]) == 1
+    assert "three.npy: points: expected shape (N, 4)" in capsys.readouterr().err

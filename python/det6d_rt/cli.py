@@ -68,20 +68,24 @@ def _cache_dir() -> Path:
     return Path(base) / "det6d_rt"
 
 
-def _demo_key() -> str:
-    """Content hash of what the demo artifact is made of: the sources of the exporter, the model
-    the random weights are drawn for, the runtime's manifest contract and the config code, plus
-    the shipped default config. A commit that changes any of them gets a fresh export instead of a
-    stale cached one (the package version alone does not change between commits)."""
+def _demo_sources() -> List[Path]:
+    """What the demo artifact is made of: the exporter, the model the random weights are drawn for,
+    the runtime's manifest contract, the config code and the shipped default config."""
     import det6d_export
 
     here = Path(__file__).resolve().parent
     files = sorted(Path(det6d_export.__file__).resolve().parent.glob("*.py"))
     files += sorted((here / "model").glob("*.py"))
     files += [here / "runtime" / "artifact.py", here / "config.py", here / "box_coder.py"]
-    files += [here / "configs" / "det6d_car.yaml"]
+    return files + [here / "configs" / "det6d_car.yaml"]
+
+
+def _demo_key(sources: Optional[List[Path]] = None) -> str:
+    """Content hash (12 hex digits) of the version and the demo's source files: a commit that
+    changes any of them gets a fresh export instead of a stale cached one (the package version
+    alone does not change between commits)."""
     h = hashlib.sha256(__version__.encode())
-    for f in files:
+    for f in _demo_sources() if sources is None else sources:
         h.update(f.name.encode())
         h.update(f.read_bytes())
     return h.hexdigest()[:12]

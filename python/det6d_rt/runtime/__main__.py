@@ -96,7 +96,8 @@ def _main(argv=None) -> int:
 
                 pts = read_velodyne(args.scan)
         except (ValueError, TypeError, OSError) as e:
-            print(f"error: {args.scan}: {e}", file=sys.stderr)
+            where = "" if str(args.scan) in str(e) else f"{args.scan}: "
+            print(f"error: {where}{e}", file=sys.stderr)
             return 1
         name = args.scan.name
     src = det.manifest.get("source", {})
