@@ -776,3 +776,31 @@ def test_real_kitti_frames(kitti_dir, tmp_path):
             np.fill_diagonal(iou, 0)
             assert iou.max(initial=0) == 0
     assert pasted_any
+
+
+def test_data_modules_do_not_import_torch(tmp_path):
+    """The data modules run in loader workers and data tools: numpy only. (The ``det6d_rt.train``
+    package itself imports torch, so the child stands in a bare package for it.)"""
+    import subprocess
+    import sys
+
+    from helpers import child_env
+
+    ids = _good_folder(tmp_path, n=2)
+    code = (
+        "import sys, types, det6d_rt\n"
+        "sys.modules['torch'] = None\n"
+        "pkg = types.ModuleType('det6d_rt.train')\n"
+        "pkg.__path__ = [det6d_rt.__path__[0] + '/train']\n"
+        "sys.modules['det6d_rt.train'] = pkg\n"
+        "from det6d_rt.train import augmentor, dataset, gt_database\n"
+        "from det6d_rt.config import default_config\n"
+        f"ds = dataset.KittiTrainDataset({str(tmp_path)!r}, 'train', default_config())\n"
+        "it = ds[1]\n"
+        "print(it['frame_id'], it['points'].shape, len(ds.gt_db))\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=child_env()
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[0] == ids[1] and "(16384, 4)" in r.stdout
