@@ -89,8 +89,10 @@ def _grads(model, points: "torch.Tensor", grouping: str):
     return {k: p.grad.detach().clone() for k, p in model.named_parameters()}, x.grad.detach()
 
 
-def test_segment_max_routes_gradient_to_argmax():
-    """Hand-built groups of two frames (an empty group, a tie, a full group) vs a numpy loop."""
+@pytest.mark.parametrize("tie", [False, True])
+def test_segment_max_routes_gradient_to_argmax(tie):
+    """Hand-built groups of two frames (an empty group, a full group; with `tie` two rows of a
+    group share the max: the first one gets the gradient) vs a numpy loop."""
     rng = np.random.default_rng(3)
     # frame 0: 3 centres over 6 source points, k = 3; frame 1: 2 centres, k = 3
     idx = [np.array([[4, 1, 2], [0, 0, 0], [5, 3, 3]]), np.array([[2, 0, 1], [1, 1, 1]])]
@@ -99,7 +101,9 @@ def test_segment_max_routes_gradient_to_argmax():
     np.testing.assert_array_equal(g.src.numpy(), [4, 1, 2, 5, 3, 8, 6, 7, 7])
     np.testing.assert_array_equal(g.seg.numpy(), [0, 0, 0, 2, 2, 3, 3, 3, 4])
     x = rng.normal(size=(9, 4)).astype(np.float32)
-    x[1, 2] = x[0, 2] = x[0:3, 2].max() + 1.0  # a tie: the first row (0) must get the gradient
+    if tie:
+        x[1, 2] = x[0, 2] = x[0:3, 2].max() + 1.0  # rows 0 and 1 (centre 0) tie in channel 2
+        x[7, 0] = x[6, 0] = x[5:8, 0].max() + 1.0  # rows 6 and 7 (centre 3) in channel 0
     xt = torch.from_numpy(x).requires_grad_(True)
     out = ragged.segment_max(xt, g)
     up = rng.normal(size=(5, 4)).astype(np.float32)
@@ -120,7 +124,8 @@ def test_segment_max_routes_gradient_to_argmax():
             want_grad[best, c] = up[s, c]
     np.testing.assert_array_equal(out.detach().numpy(), want)
     np.testing.assert_array_equal(xt.grad.numpy(), want_grad)
-    assert want_grad[0, 2] != 0 and want_grad[1, 2] == 0
+    if tie:
+        assert want_grad[0, 2] != 0 and want_grad[1, 2] == 0 and want_grad[7, 0] == 0
 
 
 def test_ragged_mlp_equals_padded_numpy():

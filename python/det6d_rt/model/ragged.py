@@ -130,34 +130,40 @@ class SegmentMax(torch.autograd.Function):
     """Per-centre, per-channel max over contiguous row segments; empty segments give 0.
 
     Forward: ``scatter_reduce(amax)`` into zeros (``include_self=False``: an empty segment keeps
-    its 0). When a gradient is needed, the arg-max row of each output is the first row of its
-    segment equal to the max (``scatter_reduce(amin)`` of the row numbers where equal), the
-    tie rule of ``max_pool2d``. Backward: each output's gradient goes to that row only (a
-    scatter; no two outputs share a (row, channel) since segments are disjoint).
+    its 0); the input rows are saved. Backward: each output's gradient goes to its arg-max row
+    only, the first row of the segment equal to the max (the tie rule of ``max_pool2d``). The
+    rows equal to their segment's max are found in one compare; when their number exceeds the
+    number of (non-empty segment, channel) pairs, some maxima are exact ties (rows whose ReLU
+    inputs were all zero, duplicated points) and the later rows of each tie are cleared.
     """
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, seg: torch.Tensor, nonempty: torch.Tensor,
                 n_seg: int) -> torch.Tensor:
         t, c = x.shape
-        seg_c = seg[:, None].expand(t, c)
-        out = x.new_zeros((n_seg, c)).scatter_reduce_(0, seg_c, x, "amax", include_self=False)
-        ctx.rows = t
-        if not ctx.needs_input_grad[0]:
-            return out
-        rows = torch.arange(t, device=x.device, dtype=torch.int32)[:, None].expand(t, c)
-        hit = torch.where(x == out.index_select(0, seg), rows, torch.iinfo(torch.int32).max)
-        arg = torch.full((n_seg, c), torch.iinfo(torch.int32).max, dtype=torch.int32,
-                         device=x.device).scatter_reduce_(0, seg_c, hit, "amin")
-        ctx.save_for_backward(nonempty, arg.index_select(0, nonempty).long())
+        out = x.new_zeros((n_seg, c)).scatter_reduce_(
+            0, seg[:, None].expand(t, c), x, "amax", include_self=False)
+        if ctx.needs_input_grad[0]:
+            ctx.save_for_backward(x, seg, nonempty, out)
         return out
 
     @staticmethod
     def backward(ctx, grad):
-        nonempty, arg = ctx.saved_tensors
-        g = grad.new_zeros((ctx.rows, grad.shape[1]))
-        if arg.numel():
-            g.scatter_(0, arg, grad.index_select(0, nonempty))
+        x, seg, nonempty, out = ctx.saved_tensors
+        t, c = x.shape
+        at_max = x == out.index_select(0, seg)
+        g = torch.where(at_max, grad.index_select(0, seg), 0.0)
+        if int(torch.count_nonzero(at_max)) > nonempty.shape[0] * c:
+            per_out = x.new_zeros((out.shape[0], c)).scatter_add_(
+                0, seg[:, None].expand(t, c), at_max.to(x.dtype))
+            r, ch = (at_max & (per_out > 1).index_select(0, seg)).nonzero(as_tuple=True)
+            key = seg[r] * c + ch  # (r, ch) come row-major: r ascends within each key
+            order = torch.argsort(key, stable=True)
+            ks = key[order]
+            later = torch.zeros_like(ks, dtype=torch.bool)
+            later[1:] = ks[1:] == ks[:-1]
+            drop = order[later]
+            g[r[drop], ch[drop]] = 0.0
         return g, None, None, None
 
 
@@ -175,8 +181,8 @@ def batch_norm_rows(bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
     average, running statistics in eval mode). A ``SyncBatchNorm`` (DDP) accepts 2-D input and is
     called as is, so its statistics stay synchronised.
     """
-    if isinstance(bn, nn.SyncBatchNorm):
-        return bn(x)
+    if isinstance(bn, nn.SyncBatchNorm) or getattr(bn, "takes_rows", False):
+        return bn(x)  # e.g. det6d_rt.train.distributed.RowSyncBatchNorm (CPU sync BN)
     if not isinstance(bn, nn.modules.batchnorm._BatchNorm):
         raise TypeError(f"bn: expected a BatchNorm module, got {type(bn).__name__}")
     factor = 0.0 if bn.momentum is None else bn.momentum
@@ -213,7 +219,8 @@ def rows_forward(seq: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
 def _check_mlp(seq: nn.Sequential) -> List[nn.Module]:
     mods = list(seq)
     if len(mods) % 3 or len(mods) == 0 or not all(
-            isinstance(mods[i], nn.Conv2d) and isinstance(mods[i + 1], nn.BatchNorm2d)
+            isinstance(mods[i], nn.Conv2d)
+            and isinstance(mods[i + 1], nn.modules.batchnorm._BatchNorm)  # Sync / RowSync too
             and isinstance(mods[i + 2], nn.ReLU) for i in range(0, len(mods), 3)):
         raise TypeError("seq: expected (Conv2d, BatchNorm2d, ReLU) blocks (the official shared "
                         f"MLP), got {[type(m).__name__ for m in mods]}")
