@@ -13,6 +13,9 @@ project(${SKBUILD_PROJECT_NAME} VERSION ${SKBUILD_PROJECT_VERSION} LANGUAGES CXX
 # loops get AVX2 / AVX-512 clones chosen at load time (DET6D_TARGET_CLONES in common.h).
 # DET6D_NATIVE_ARCH=ON is for local experiments only.
 option(DET6D_NATIVE_ARCH "Compile for the build machine's CPU (-march=native); never for wheels" OFF)
+# ASan + UBSan build of the core and the module, for tools/sanitize.sh (never for wheels: the module
+# then needs libasan preloaded into Python).
+option(DET6D_SANITIZE "Build with -fsanitize=address,undefined (see tools/sanitize.sh)" OFF)
 
 set(CMAKE_CXX_STANDARD 17)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)
@@ -59,6 +62,13 @@ if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   if(DET6D_NATIVE_ARCH)
     target_compile_options(det6d_core PUBLIC -march=native)
   endif()
+  if(DET6D_SANITIZE)
+    # -O1 -g after -O3: readable reports at a speed the op tests can afford; every UB report
+    # aborts (no recovery), so a finding fails the run instead of scrolling past.
+    set(_det6d_san -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
+    target_compile_options(det6d_core PUBLIC ${_det6d_san} -O1 -g)
+    target_link_options(det6d_core PUBLIC ${_det6d_san})
+  endif()
 elseif(MSVC)
   target_compile_options(det6d_core PUBLIC /O2 /fp:precise /W3)
 endif()
@@ -70,8 +80,9 @@ target_compile_definitions(_ext PRIVATE DET6D_VERSION="${PROJECT_VERSION}")
 
 install(TARGETS _ext LIBRARY DESTINATION det6d_rt)
 
-if(DET6D_DEV_BUILD)
-  # In-place module for PYTHONPATH=python:export development runs (the copy is git-ignored).
+if(DET6D_DEV_BUILD AND NOT DET6D_SANITIZE)
+  # In-place module for PYTHONPATH=python:export development runs (the copy is git-ignored). Not for
+  # the sanitizer build: tools/sanitize.sh stages its module elsewhere, so no plain Python loads it.
   add_custom_command(TARGET _ext POST_BUILD
     COMMAND ${CMAKE_COMMAND} -E copy $<TARGET_FILE:_ext> "${CMAKE_CURRENT_SOURCE_DIR}/python/det6d_rt/")
 endif()
