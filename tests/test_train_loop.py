@@ -189,8 +189,8 @@ def test_nan_loss_stops_naming_iteration_and_checkpoint(small_yaml, sim_data, tm
     real = L.compute_losses
     calls = {"n": 0}
 
-    def poisoned(out, tg, cfg):
-        loss, terms = real(out, tg, cfg)
+    def poisoned(out, tg, cfg, **kw):
+        loss, terms = real(out, tg, cfg, **kw)
         calls["n"] += 1
         return (loss * float("nan"), terms) if calls["n"] == 3 else (loss, terms)
 
@@ -221,8 +221,14 @@ _DDP_CHILD = r"""
 import json, os, sys
 import torch
 from det6d_rt.train import TrainArgs, Trainer
+# float64: in float32 the tiny differences of the BN statistics computed in one process or in two
+# move some segment-max arg-maxes, and Adam turns those gradients into full-size steps; in float64 the
+# two runs agree to ~1e-13 in the gradient, so any real difference (a normaliser, the BN sync) shows.
+torch.set_default_dtype(torch.float64)
 args = TrainArgs(**json.loads(sys.argv[1]))
 tr = Trainer(args)
+if tr.rank == 0 and len(sys.argv) > 3:
+    torch.save({k: v.detach().clone() for k, v in tr.model.state_dict().items()}, sys.argv[3])
 tr.fit()
 if tr.rank == 0:
     torch.save({k: v.detach().clone() for k, v in tr.model.state_dict().items()}, sys.argv[2])
@@ -253,16 +259,20 @@ def test_ddp_two_processes_equal_one_with_the_global_batch(small_yaml, sim_data,
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), "\n".join(outs)
     one = dict(base, batch_size=2, out=str(tmp_path / "one"))
-    r = subprocess.run([sys.executable, str(script), json.dumps(one), str(tmp_path / "one.pt")],
+    r = subprocess.run([sys.executable, str(script), json.dumps(one), str(tmp_path / "one.pt"),
+                        str(tmp_path / "init.pt")],
                        env=child_env(OMP_NUM_THREADS=1), capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     a, b = torch.load(tmp_path / "ddp.pt"), torch.load(tmp_path / "one.pt")
     assert a.keys() == b.keys()
-    worst = max(float((a[n].double() - b[n].double()).abs().max()) for n in a
-                if a[n].is_floating_point())
-    moved = max(float(a[n].double().abs().max()) for n in a if a[n].is_floating_point())
-    assert worst < 1e-4 * max(moved, 1.0), worst
+    assert all(a[n].dtype == torch.float64 for n in a if a[n].is_floating_point())
+    worst = max((float((a[n] - b[n]).abs().max()), n) for n in a if a[n].is_floating_point())
+    assert worst[0] < 1e-7, worst
+    # and the steps did move the weights (K Adam steps at the one-cycle start: ~K·LR/10 each)
+    init = torch.load(tmp_path / "init.pt")
+    moved = max(float((b[n] - init[n]).abs().max()) for n in b if b[n].is_floating_point())
+    assert moved > 1e-4, moved
 
 
 _SBN_CHILD = r"""

@@ -17,7 +17,7 @@ DATA_CONFIG:
         AUG_CONFIG_LIST:
             -   NAME: gt_sampling
                 USE_ROAD_PLANE: True
-                DB_INFO_PATH: [kitti_dbinfos_train.pkl]
+                DB_INFO_PATH: [gt_database_train/db_infos.json]   # det6d-gt-db index (OpenPCDet: kitti_dbinfos_train.pkl)
                 PREPARE: {filter_by_min_points: ['Car:5'], filter_by_difficulty: [-1]}
                 SAMPLE_GROUPS: ['Car:15']
                 NUM_POINT_FEATURES: 4

@@ -9,8 +9,9 @@ lose the variance of features with a large mean. With the loss normalisers summe
 (:func:`det6d_rt.train.losses.compute_losses` ``reduce_count``), N processes with batch B compute the
 gradient of one process with batch N·B (test: 2 gloo processes against one).
 
-It subclasses SyncBatchNorm so the model's channels-last rows path (``model.ragged.batch_norm_rows``)
-hands it its (R, C) rows, and it keeps the parameter and buffer names (``weight``, ``bias``,
+It is not a subclass of SyncBatchNorm (DistributedDataParallel refuses those off GPU); its
+``takes_rows`` flag makes the model's channels-last rows path (``model.ragged.batch_norm_rows``) hand
+it its (R, C) rows. It keeps the parameter and buffer names (``weight``, ``bias``,
 ``running_mean``, ``running_var``, ``num_batches_tracked``): checkpoints are unchanged.
 """
 
@@ -23,8 +24,11 @@ from torch import nn
 __all__ = ["RowSyncBatchNorm", "convert_sync_batchnorm"]
 
 
-class RowSyncBatchNorm(nn.SyncBatchNorm):
+class RowSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
     """BatchNorm over the rows of all processes of the default group (any device)."""
+
+    # model.ragged.batch_norm_rows hands such a module its (R, C) rows (not the local statistics)
+    takes_rows = True
 
     def _check_input_dim(self, x: torch.Tensor) -> None:
         if x.dim() < 2:

@@ -261,8 +261,10 @@ class Trainer:
     # -- one step -----------------------------------------------------------------------------------
     def step(self, batch: Dict[str, Any]) -> Dict[str, float]:
         dev = self.device
-        points = torch.from_numpy(np.ascontiguousarray(batch["points"])).to(dev)
-        gt_boxes = [torch.from_numpy(np.asarray(b, np.float32)).to(dev) for b in batch["gt_boxes"]]
+        dtype = next(self.model.parameters()).dtype  # float32; float64 in the DDP equality test
+        points = torch.from_numpy(np.ascontiguousarray(batch["points"])).to(dev, dtype)
+        gt_boxes = [torch.from_numpy(np.asarray(b, np.float32)).to(dev, dtype)
+                    for b in batch["gt_boxes"]]
         gt_labels = [torch.from_numpy(np.asarray(b, np.int64)).to(dev) for b in batch["gt_labels"]]
         if self.args.amp == "bf16":
             with torch.autocast(device_type=dev.type, dtype=torch.bfloat16):
