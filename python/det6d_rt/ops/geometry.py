@@ -164,7 +164,7 @@ def nms(
     scores : (N,) float array, finite
     iou_threshold : float in [0, 1]
     kind : "bev" or "3d"
-    pre_max_size, post_max_size : int >= 0 or None (no limit)
+    pre_max_size, post_max_size : int >= 0 or None (no limit); any value >= N means no limit
 
     Returns
     -------
@@ -218,6 +218,9 @@ def decode_boxes(codes, points, config=None) -> np.ndarray:
     (n, 9) float32 boxes ``[x, y, z, dx, dy, dz, rz, ry, rx]``; rz = (bin + residual) · 2π/B is not
     wrapped; ry follows the pitch gate (sigmoid(logit) >= 0.5 ⇒ pitched); rx = 0 unless the code
     carries roll. Float32 arithmetic in the official order (matches the official decoder to ~1 ulp).
+    Codes must be finite; sizes are exp(log size) as decoded, not clamped (the official decoder
+    does not clamp either), so a log size above ~88.7 gives an Inf size: callers that keep boxes
+    check ``np.isfinite`` (the Detector drops and counts them before NMS).
     """
     code = _DEFAULT_CODE if config is None else config
     if isinstance(code, BoxCoderConfig):

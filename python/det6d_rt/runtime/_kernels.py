@@ -1,8 +1,19 @@
-"""The point / box kernels the Detector calls: thin, check-free bindings of the C++ ops.
+"""The point / box kernels the Detector calls: thin bindings of the C++ ops.
 
 The Detector's own arrays are always well-formed (float32 C-contiguous, int64 indices), so the hot
-path calls ``det6d_rt._ext`` directly where the public :mod:`det6d_rt.ops` wrapper would only
-re-check them. Semantics (DESIGN.md §4-§5):
+path calls ``det6d_rt._ext`` directly where the public :mod:`det6d_rt.ops` wrapper would re-convert
+them. Nothing that keeps memory safe is skipped that way: shapes, sizes, index ranges, counts and
+offsets are checked in C++ (ValueError naming the argument), and every float value has a defined
+outcome there, because network outputs here may be NaN / Inf where ops would refuse them:
+
+* FPS: non-finite ``xyz`` is a ValueError (the Detector's xyz are input points, always finite);
+  S-FPS weights NaN count as 0, +Inf as the largest float; F-FPS: a NaN feature distance never
+  lowers a temp;
+* ball query: a NaN / Inf point is never a hit, a NaN / Inf centre has no hits;
+* decode: NaN propagates and large log sizes give Inf (the Detector drops such boxes and counts
+  them); ``nms_bev``: non-finite boxes or scores are a ValueError (the Detector never passes them).
+
+Semantics (DESIGN.md §4-§5):
 
 * ``fps(xyz, n, start, end)``, ``sfps(xyz, w, n, start, end)``, ``ffps(xyz, f, n, gamma, start,
 end)``
