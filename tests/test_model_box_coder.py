@@ -20,7 +20,8 @@ def _codes(rng, n, size):
     return c
 
 
-@pytest.mark.parametrize("extra", [{}, {"minus": True}, {"ground_aware": False}])
+@pytest.mark.parametrize("extra", [{}, {"minus": True}, {"ground_aware": False},
+                                   {"roll": "direct"}, {"ground_aware": False, "roll": "direct"}])
 def test_decode_matches_numpy_coder(rng, extra):
     from det6d_rt.box_coder import BoxCode, decode_boxes_numpy
 
@@ -92,3 +93,28 @@ def test_encode_matches_numpy_coder(rng, extra):
     got = encode_boxes(torch.from_numpy(boxes), torch.from_numpy(pts), section).numpy()
     want = encode_numpy(boxes, pts, section.to_code())
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
+def test_roll_column_round_trip_and_errors():
+    """``roll: direct`` (our extension): one more column after the pitch block, encoded and decoded
+    as the regressed roll; only on the 6D coder."""
+    d = C.default_config("det6d_car").to_dict()
+    bc = d["MODEL"]["POINT_HEAD"]["TARGET_CONFIG"]["BOX_CODER_CONFIG"]
+    bc.update(ground_aware=False, roll="direct")
+    coder = C.from_dict(d).coder
+    assert coder.code_size == 32 and coder.layout()["roll"] == (31, 32)
+    boxes = torch.tensor([[10.0, 2, -1, 4, 1.8, 1.5, 0.7, -0.2, 0.1],
+                          [30.0, -5, 1, 4.5, 1.9, 1.6, -2.5, 0.15, -0.08]])
+    pts = boxes[:, :3] + 0.3
+    codes = encode_boxes(boxes, pts, coder)
+    assert codes[:, 30].tolist() == pytest.approx([-0.2, 0.15]) and \
+        codes[:, 31].tolist() == pytest.approx([0.1, -0.08])
+    back = decode_boxes(codes, pts, coder)
+    torch.testing.assert_close(back[:, 7:9], boxes[:, 7:9])
+    bc["roll"] = "banked"
+    with pytest.raises(C.ConfigError, match=r"BOX_CODER_CONFIG\.roll: expected one of"):
+        C.from_dict(d)
+    s3 = C.default_config("3dssd_sasa_car").to_dict()
+    s3["MODEL"]["POINT_HEAD"]["TARGET_CONFIG"]["BOX_CODER_CONFIG"]["roll"] = "direct"
+    with pytest.raises(C.ConfigError, match=r"roll: a roll column needs the PointBinResidual6DCoder"):
+        C.from_dict(s3)

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
-from .box_coder import BoxCode
+from .box_coder import ROLL_MODES, BoxCode
 
 __all__ = [
     "ConfigError",
@@ -305,6 +305,8 @@ class BoxCoderConfig:
     threshold: float = _key("threshold", _float, 10.0, "6D coder: slope threshold, degrees")
     factor: float = _key("factor", _float, 45.0, "6D coder: pitch residual scale, degrees")
     minus: bool = _key("minus", _bool, False, "6D coder: |ry| > threshold, ry = factor·res variant")
+    roll: str = _key("roll", _str, "none", "6D coder, our extension: 'direct' adds one regressed "
+                     "roll column (radians) after the pitch block; the official coder has none")
     pred_velo: bool = _key(
         "pred_velo", _bool, False, "velocity outputs (not supported: must be false)")
 
@@ -338,7 +340,8 @@ class BoxCoderConfig:
     def _code(self) -> BoxCode:
         # The column layout, whatever use_mean_size (it scales values, not columns).
         return BoxCode(angle_bin_num=self.angle_bin_num, pitch=self.pitch,
-                       threshold_deg=self.threshold, factor_deg=self.factor)
+                       threshold_deg=self.threshold, factor_deg=self.factor,
+                       roll=self.roll if self.is_6d else "none")
 
     @property
     def code_size(self) -> int:
@@ -858,6 +861,11 @@ def _validate(cfg: Det6DConfig) -> None:
         raise _err(f"{T}.BOX_CODER_CONFIG.angle_bin_num", f"must be >= 1, got {c.angle_bin_num}")
     if c.pred_velo:
         raise _err(f"{T}.BOX_CODER_CONFIG.pred_velo", "velocity outputs are not supported")
+    if c.roll not in ROLL_MODES:
+        raise _err(f"{T}.BOX_CODER_CONFIG.roll", f"expected one of {ROLL_MODES}, got {c.roll!r}")
+    if c.roll != "none" and not c.is_6d:
+        raise _err(f"{T}.BOX_CODER_CONFIG.roll",
+                   f"a roll column needs the PointBinResidual6DCoder, got {c.name!r}")
     if c.use_mean_size:
         if c.mean_size is None or len(c.mean_size) != cfg.num_class:
             got = "none" if c.mean_size is None else len(c.mean_size)

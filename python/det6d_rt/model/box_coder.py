@@ -11,7 +11,7 @@ the ``use_mean_size`` scaling, selected by :class:`det6d_rt.config.BoxCoderConfi
 * rz = (b + res[b]) · 2π/B with b = argmax of the bin logits (first maximum), **not wrapped**;
 * Det6D ground-aware pitch: ry = −thr − factor·code[31] if sigmoid(code[30]) ≥ 0.5 else 0
   (``minus``: ry = factor·code[31]); not ground-aware: ry = code[30]; roll = 0 (the official
-  decoder).
+  decoder) unless ``roll: direct`` (our extension) adds a regressed roll column after the pitch.
 
 Output boxes are (N, 9) ``[x, y, z, dx, dy, dz, rz, ry, rx]``; the 3DSSD coder gives ry = rx = 0.
 """
@@ -69,7 +69,10 @@ def decode_boxes(codes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfi
         pitch = torch.where(torch.sigmoid(codes[:, c0]) < 0.5, torch.zeros_like(p), p)
     elif coder.pitch == "direct":
         pitch = codes[:, c0].clone()
-    roll = torch.zeros_like(rz)
+    if coder.is_6d and coder.roll == "direct":  # our extension: regressed roll after the pitch
+        roll = codes[:, coder.layout()["roll"][0]].clone()
+    else:
+        roll = torch.zeros_like(rz)
     return torch.cat([center, dims, rz[:, None], pitch[:, None], roll[:, None]], dim=1)
 
 
@@ -111,4 +114,6 @@ def encode_boxes(boxes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfi
             label.to(boxes.dtype)[:, None], torch.where(label, r, torch.zeros_like(r))[:, None]]
     elif coder.pitch == "direct":
         cols.append(ry[:, None])
+    if coder.is_6d and coder.roll == "direct":
+        cols.append((boxes[:, 8] if boxes.shape[1] > 8 else torch.zeros_like(a))[:, None])
     return torch.cat(cols, dim=1).to(torch.float32)
