@@ -244,3 +244,24 @@ def test_encoder_rejects_non_finite():
         encode_boxes(b, np.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"points: expected shape \(2, 3\), got \(3, 3\)"):
         encode_boxes(b[:2], np.zeros((3, 3)))
+
+
+def test_huge_log_sizes_decode_to_inf_and_any_float_is_safe():
+    # Sizes are exp(code) as in the official decoder (no clamp): Inf beyond ~88.7, which the
+    # Detector drops before NMS. The private decoder takes any floats without reading out of range.
+    from det6d_rt import _ext
+    from det6d_rt.ops.geometry import _coder_args
+
+    code = BoxCode()
+    codes = np.zeros((4, code.code_size), np.float32)
+    codes[:, 3:6] = [[88.0] * 3, [89.0] * 3, [100.0] * 3, [1e30] * 3]
+    out = ops.decode_boxes(codes, np.zeros((4, 3), np.float32))
+    assert np.isfinite(out[0]).all() and np.isinf(out[1:, 3:6]).all()
+    bad = np.full((3, code.code_size), np.nan, np.float32)
+    bad[1] = np.inf
+    bad[2, 6:18] = -np.inf  # every bin logit -Inf: the first bin wins the tie
+    bad[2, 18:30] = 0.25
+    got = _ext.decode_boxes(bad, np.zeros((3, 3), np.float32), *_coder_args(code))
+    assert got.shape == (3, 9) and got[2, 6] == np.float32(0.25) * np.float32(2 * np.pi / 12)
+    with pytest.raises(ValueError, match=r"codes: expected finite values, got nan at row \(0,\)"):
+        ops.decode_boxes(bad, np.zeros((3, 3), np.float32))
