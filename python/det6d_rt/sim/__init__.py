@@ -1,6 +1,6 @@
 """LiDAR simulator with sloped terrain and true 9-DoF labels (``det6d-sim``).
 
-numpy + Open3D's Embree ray caster (``pip install det6d-rt[sim]``); Open3D is imported only when a
+numpy + Open3D's Embree ray caster (``pip install ".[sim]"`` from a checkout); Open3D is imported only when a
 frame is rendered. Modules: :mod:`.sensor` (beam tables), :mod:`.meshes` (convex-part objects),
 :mod:`.terrain` (height field, overpass), :mod:`.scene` (random scenes as json-able dicts),
 :mod:`.render` (ray casting, noise, labels), :mod:`.output` (KITTI files), :mod:`.preview`,
