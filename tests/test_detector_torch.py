@@ -67,3 +67,28 @@ def test_variants_match_model(kitti_dir, tmp_path, name):
     ckpt = write_random_checkpoint(tmp_path / "r.pth", cfgmod.config_path(name), seed=2)
     art = export_artifact(ckpt, out=tmp_path / "art", log=lambda s: None)
     _check(compare_with_model(art, ckpt, None, load_kitti_scan(kitti_dir, "000004"), log=print))
+
+
+def test_direct_pitch_and_roll_code_matches_model(kitti_dir, tmp_path):
+    """Our box-code extension (direct pitch + a regressed roll column, 32 columns like the
+    official ground-aware code): the Detector decodes roll like the torch model."""
+    import yaml
+
+    from det6d_export.exporter import export_artifact
+    from det6d_export.random_checkpoint import write_random_checkpoint
+    from det6d_export.verify import compare_with_model
+
+    from det6d_rt import Detector
+    from det6d_rt import config as cfgmod
+
+    d = cfgmod.default_config("det6d_car").to_dict()
+    d["MODEL"]["POINT_HEAD"]["TARGET_CONFIG"]["BOX_CODER_CONFIG"].update(
+        ground_aware=False, roll="direct")
+    cfg = tmp_path / "roll.yaml"
+    cfg.write_text(yaml.safe_dump(d, sort_keys=False))
+    ckpt = write_random_checkpoint(tmp_path / "r.pth", cfg, seed=3)
+    art = export_artifact(ckpt, out=tmp_path / "art", log=lambda s: None)
+    scan = load_kitti_scan(kitti_dir, "000004")
+    _check(compare_with_model(art, ckpt, None, scan, log=print))
+    res = Detector(art, num_threads=2).run(scan)
+    assert len(res) and np.any(res.boxes[:, 8] != 0) and np.any(res.boxes[:, 7] != 0)

@@ -235,7 +235,7 @@ def test_cli_random_weights_and_demo(tmp_path):
         timeout=300,
     )
     assert r.returncode == 0, r.stderr
-    assert "RANDOM weights" in r.stdout and "detections; latency median" in r.stdout
+    assert "RANDOM weights" in r.stdout and "non-finite boxes dropped); latency median" in r.stdout
     r = subprocess.run(
         [sys.executable, "-m", "det6d_export"], env=ENV, capture_output=True, text=True, timeout=120
     )

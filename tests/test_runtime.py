@@ -311,14 +311,23 @@ def test_to_kitti(detector, scene_result, kitti_dir):
     from det6d_rt.data.calib import Calibration
 
     calib = Calibration.from_file(kitti_dir / "training" / "calib" / "000001.txt")
+    from det6d_rt.data.kitti import in_image
+
+    assert len(scene_result.to_kitti(calib)) == len(scene_result)  # no image: every box
     lines = scene_result.to_kitti(calib, image_shape=(375, 1242))
-    assert len(lines) == len(scene_result)
+    inside = np.flatnonzero(in_image(scene_result.boxes, calib, (375, 1242)))
+    assert 0 < len(inside) < len(scene_result)  # the scene has boxes outside the camera's view
+    assert len(lines) == len(inside)  # those are left out (KITTI evaluates the image only)
     cols = lines[0].split()
     assert cols[0] in detector.class_names and len(cols) == 18
     h, w, l = map(float, cols[8:11])
-    b = scene_result.boxes[0]
+    b = scene_result.boxes[inside[0]]
     np.testing.assert_allclose([l, h, w], [b[3], b[5], b[4]], atol=1e-3)
-    assert float(cols[15]) == pytest.approx(float(scene_result.scores[0]), abs=1e-4)
+    assert float(cols[15]) == pytest.approx(float(scene_result.scores[inside[0]]), abs=1e-4)
+    for line in lines:
+        c = [float(v) for v in line.split()[1:]]
+        assert c[5] > c[3] and c[6] > c[4]  # 2D box of positive width and height
+        assert -np.pi <= c[2] < np.pi and -np.pi <= c[13] < np.pi  # alpha, rotation_y wrapped
 
 
 def test_fov_crop(detector, scene, kitti_dir):

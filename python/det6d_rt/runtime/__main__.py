@@ -118,12 +118,13 @@ def _main(argv=None) -> int:
         res = det.run(pts)
         walls.append((time.perf_counter() - t0) * 1e3)
     print(
-        f"{name}: {res.num_input} points ({res.num_dropped} non-finite dropped, "
-        f"{res.num_in_range} in range) → {len(res)} detections; latency median "
+        f"{name}: {res.num_input} points ({res.num_dropped} non-finite or beyond 10 km dropped, "
+        f"{res.num_clamped} intensities clamped to [0, 1], {res.num_in_range} in range) → "
+        f"{len(res)} detections ({res.num_dropped_boxes} non-finite boxes dropped); latency median "
         f"{np.median(walls):.1f} ms "
         f"over {len(walls)} runs, {det.num_threads} threads"
     )
-    print("  " + "  ".join(f"{k} {v:.1f}" for k, v in res.timings.items() if k != "total"))
+    print("  " + "  ".join(f"{k} {v:.1f} ms" for k, v in res.timings.items() if k != "total"))
     print(
         f"{'class':8s} {'score':>6s}  {'x':>7s} {'y':>7s} {'z':>6s}  {'dx':>5s} {'dy':>5s} "
         f"{'dz':>5s}  "

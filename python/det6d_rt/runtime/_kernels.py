@@ -37,6 +37,7 @@ from typing import Dict, Tuple
 import numpy as np
 
 from .. import _ext
+from ..ops.geometry import _PITCH, _ROLL  # the C++ decoder's mode numbers: one table
 
 BACKENDS: Dict[str, str] = {}
 
@@ -92,28 +93,36 @@ def segment_max(values, offsets):
     return _ext.segment_max(values, offsets)
 
 
-_PITCH = {"ground_aware": 0, "ground_aware_minus": 1, "direct": 2, "none": 3}
 
 
-def pitch_mode(coder: Dict, width: int) -> int:
-    """C++ decoder pitch mode for `coder` and code width D (6 + 2B + 2 | 6 + 2B + 1 | 6 + 2B)."""
+def code_modes(coder: Dict, width: int):
+    """(pitch mode, roll mode) of the C++ decoder for the manifest's ``box_coder`` section, checked
+    against the code width D of the head's output (6 + 2B + pitch columns + roll columns)."""
     nb = int(coder["angle_bin_num"])
-    if width == 6 + 2 * nb + 2 and coder.get("ground_aware", True):
-        return _PITCH["ground_aware_minus" if coder.get("minus", False) else "ground_aware"]
-    if width == 6 + 2 * nb + 1:
-        return _PITCH["direct"]
-    if width == 6 + 2 * nb:  # 3DSSD / SASA PointBinResidualCoder: no pitch columns
-        return _PITCH["none"]
-    raise ValueError(f"box code width {width} does not fit angle_bin_num {nb}")
+    if coder.get("name", "PointBinResidual6DCoder") == "PointBinResidualCoder":
+        pitch, p_cols = "none", 0
+    elif coder.get("ground_aware", True):
+        pitch, p_cols = ("ground_aware_minus" if coder.get("minus", False) else "ground_aware"), 2
+    else:
+        pitch, p_cols = "direct", 1
+    roll = coder.get("roll", "none")
+    if roll not in _ROLL:
+        raise ValueError(f"box_coder.roll: expected one of {sorted(_ROLL)}, got {roll!r}")
+    want = 6 + 2 * nb + p_cols + (1 if roll == "direct" else 0)
+    if width != want:
+        raise ValueError(f"reg_codes: expected {want} columns for box_coder {coder} "
+                         f"(pitch {pitch}, roll {roll}), got {width}")
+    return _PITCH[pitch], _ROLL[roll]
 
 
 def decode(codes: np.ndarray, points: np.ndarray, coder: Dict) -> np.ndarray:
+    pitch, roll = code_modes(coder, codes.shape[1])
     return _ext.decode_boxes(
         codes,
         points,
         int(coder["angle_bin_num"]),
-        pitch_mode(coder, codes.shape[1]),
-        0,
+        pitch,
+        roll,
         float(np.deg2rad(coder["threshold_deg"])),
         float(np.deg2rad(coder["factor_deg"])),
     )

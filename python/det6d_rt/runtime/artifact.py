@@ -164,6 +164,8 @@ def plan_from_config(cfg) -> Dict[str, Any]:
             "threshold_deg": float(coder.threshold),
             "factor_deg": float(coder.factor),
             "minus": bool(coder.minus),
+            # our roll extension, written only when on (manifests of roll-free models unchanged)
+            **({"roll": str(coder.roll)} if coder.is_6d and coder.roll != "none" else {}),
         },
         "post_processing": {
             "score_thresh": float(post.score_thresh),

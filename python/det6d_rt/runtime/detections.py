@@ -71,36 +71,16 @@ class Detections:
 
         Columns: ``type truncated occluded alpha x1 y1 x2 y2 h w l x y z rotation_y score pitch
         roll`` — the KITTI result format plus the 9-DoF label convention's two extra columns (pitch
-        ry, roll rx) at the end. truncated / occluded are written -1 / -1 (unknown). The 2D box is
-        the bounding rectangle of the projected corners, clipped to `image_shape` (height, width)
-        when given.
-        `calib` is a :class:`det6d_rt.data.calib.Calibration`.
+        ry, roll rx) at the end; truncated / occluded are -1 (unknown), rotation_y and alpha
+        wrapped to [-π, π) as KITTI expects. The 2D box is the bounding rectangle of the projected
+        corners; with `image_shape` (height, width) it is clipped to the image and boxes outside
+        the image are left out (KITTI evaluates the camera's view only; their clipped box would
+        have zero width). `calib` is a :class:`det6d_rt.data.calib.Calibration`. The writer is
+        :func:`det6d_rt.data.kitti.result_lines`, the one det6d-eval reads back.
         """
-        from ..boxes import boxes_to_corners, lidar_boxes_to_camera
+        from ..data.kitti import result_lines
 
-        if len(self) == 0:
-            return []
-        b = self.boxes.astype(np.float64)
-        cam = lidar_boxes_to_camera(b, calib)
-        corners = boxes_to_corners(b).reshape(-1, 3)
-        uv, _ = calib.lidar_to_img(corners)
-        uv = uv.reshape(-1, 8, 2)
-        lo, hi = uv.min(axis=1), uv.max(axis=1)
-        if image_shape is not None:
-            h, w = image_shape
-            lo = np.clip(lo, 0, [w - 1, h - 1])
-            hi = np.clip(hi, 0, [w - 1, h - 1])
-        alpha = -np.arctan2(-b[:, 1], b[:, 0]) + cam[:, 6]
-        lines = []
-        for i in range(len(self)):
-            x, y, z, l, hh, ww, ry_cam, pitch, roll = cam[i]
-            lines.append(
-                f"{self.names[i]} -1 -1 {alpha[i]:.4f} {lo[i, 0]:.2f} {lo[i, 1]:.2f} "
-                f"{hi[i, 0]:.2f} "
-                f"{hi[i, 1]:.2f} {hh:.4f} {ww:.4f} {l:.4f} {x:.4f} {y:.4f} {z:.4f} {ry_cam:.4f} "
-                f"{self.scores[i]:.4f} {pitch:.4f} {roll:.4f}"
-            )
-        return lines
+        return result_lines(self.boxes, self.scores, self.names, calib, image_shape)
 
     def __repr__(self) -> str:
         t = self.timings.get("total")

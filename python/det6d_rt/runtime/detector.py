@@ -52,7 +52,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from . import _kernels as K
-from .artifact import ArtifactError, load_manifest
+from .artifact import ArtifactError, check_graph_widths, load_manifest, load_mlp_weights
 from .detections import Detections
 
 __all__ = ["Detector"]
@@ -271,25 +271,17 @@ class Detector:
                 )
             self._sessions[name] = sess
             self._outputs[name] = outs
+        # the head's static output widths against the config (a manifest whose config and
+        # pipeline were edited together still cannot disagree with its graphs)
+        check_graph_widths(self.manifest, self._sessions)
         self.backends = dict(K.BACKENDS)
-        self._arrays = self._load_weights()
+        self._arrays = load_mlp_weights(self.manifest)
         self._wx = self._load_center_weights()
         self._fused = self._load_fused(fused_mlp)
         for g in self._fused:
             self.backends[g] = "c++ fused"
 
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
-
-    def _load_weights(self) -> Dict[str, np.ndarray]:
-        mw = self.manifest.get("mlp_weights")
-        if mw is None:
-            return {}
-        file = self.path / mw["file"]
-        try:
-            with np.load(file, allow_pickle=False) as z:
-                return {k: z[k] for k in z.files}
-        except Exception as e:  # zipfile / numpy raise several types for a broken file
-            raise ArtifactError(f"{file}: cannot read the MLP weights ({e})") from e
 
     def _load_center_weights(self) -> Dict[str, List[np.ndarray]]:
         """{SA mlp graph: per scale W_xᵀ (3, C1)} where the graphs emit no ``xyz_terms``; checks
