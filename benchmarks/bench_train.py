@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -148,6 +149,7 @@ class Stepper:
         self.model.grouping = grouping
         _OPS_MS[0] = 0.0
         self._sync()
+        c0 = time.process_time()
         t0 = time.perf_counter()
         ctx = (torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16)
                if self.amp == "bf16" else torch.autocast(self.device.split(":")[0], enabled=False))
@@ -165,6 +167,7 @@ class Stepper:
         self.opt.step()
         self._sync()
         t4 = time.perf_counter()
+        ph_cpu = (time.process_time() - c0) * 1e3
         if not torch.isfinite(loss):
             raise SystemExit(f"{grouping}: non-finite loss {float(loss)}")
         ph = self.phases[grouping]
@@ -172,6 +175,7 @@ class Stepper:
                      ("optimiser step", t4 - t3), ("step", t4 - t0)):
             ph[k].append(v * 1e3)
         ph["  point ops (in forward)"].append(_OPS_MS[0])
+        ph["cpu"].append(ph_cpu)  # process CPU time (all threads): spin-waits under load show here
         return (t4 - t0) * 1e3
 
 
@@ -237,8 +241,10 @@ def main() -> None:
     dev_name = (torch.cuda.get_device_name(torch.device(args.device))
                 if args.device.startswith("cuda") else env.get("cpu", "?"))
     print(f"CPU: {env.get('cpu', '?')}, torch {torch.__version__} CPU capability "
-          f"{torch.backends.cpu.get_cpu_capability()} ({simd}), {args.threads} threads; "
-          f"device {args.device} ({dev_name}), amp {args.amp}")
+          f"{torch.backends.cpu.get_cpu_capability()} ({simd}), {args.threads} threads "
+          f"(OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}); "
+          f"device {args.device} ({dev_name}), amp {args.amp}; load average "
+          f"{os.getloadavg()[0]:.2f} (other processes share these cores)")
 
     rows, results = [], {}
     for b in batches:
@@ -262,6 +268,7 @@ def main() -> None:
                                     "samples_ms": {k: list(v) for k, v in ph.items()},
                                     "peak_rss_mb": rss}
             rows.append({"grouping": g, "batch": b, "step s/frame": med["step"] / b / 1e3,
+                         "cpu s/frame": med["cpu"] / b / 1e3,
                          "forward": med["forward"] / b / 1e3,
                          "point ops": med["  point ops (in forward)"] / b / 1e3,
                          "loss": med["loss"] / b / 1e3, "backward": med["backward"] / b / 1e3,
@@ -269,8 +276,9 @@ def main() -> None:
                          "frames/s": b * 1e3 / med["step"], "peak RSS MB": rss,
                          "n": len(ph["step"])})
         del st
-    print("per frame, seconds (medians over the interleaved repeats):")
-    print_table(rows, ["grouping", "batch", "step s/frame", "forward", "point ops", "loss",
+    print(f"per frame, seconds (medians over the interleaved repeats); load average now "
+          f"{os.getloadavg()[0]:.2f}:")
+    print_table(rows, ["grouping", "batch", "step s/frame", "cpu s/frame", "forward", "point ops", "loss",
                        "backward", "opt step", "frames/s", "peak RSS MB", "n"])
     if {"ragged", "padded"} <= set(groupings):
         for b in batches:
@@ -280,7 +288,7 @@ def main() -> None:
     path = write_json(f"bench_train_{args.device.split(':')[0]}_{args.amp}", {
         "threads": args.threads, "device": args.device, "device_name": dev_name, "amp": args.amp,
         "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "config": args.config, "results": results})
+        "config": args.config, "load_average_end": os.getloadavg()[0], "results": results})
     print(f"wrote {path}")
 
 

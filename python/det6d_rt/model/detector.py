@@ -443,6 +443,9 @@ class Det6DModel(nn.Module):
             raise ValueError(f"points: expected shape ({n_expected}, {n_feat}) or "
                              f"(B, {n_expected}, {n_feat}) (preprocessed), got {shape}")
         xyz, feats = self.split_points(points)
+        dev = self.global_step.device  # numpy input to a model on CUDA: its device
+        xyz = xyz.to(dev)
+        feats = feats.to(dev) if feats is not None else None
         if rec is not None:
             arr = _np(points) if torch.is_tensor(points) else np.asarray(points)
             rec["input_points"] = arr.astype(np.float32, copy=True)

@@ -130,40 +130,41 @@ class SegmentMax(torch.autograd.Function):
     """Per-centre, per-channel max over contiguous row segments; empty segments give 0.
 
     Forward: ``scatter_reduce(amax)`` into zeros (``include_self=False``: an empty segment keeps
-    its 0); the input rows are saved. Backward: each output's gradient goes to its arg-max row
-    only, the first row of the segment equal to the max (the tie rule of ``max_pool2d``). The
-    rows equal to their segment's max are found in one compare; when their number exceeds the
-    number of (non-empty segment, channel) pairs, some maxima are exact ties (rows whose ReLU
-    inputs were all zero, duplicated points) and the later rows of each tie are cleared.
+    its 0). When a gradient is needed, the arg-max row of each output is also found: the first
+    row of the segment equal to the max (the tie rule of ``max_pool2d``; exact ties occur, e.g.
+    rows whose ReLU inputs were all zero). With d = max − x ≥ 0 (0 exactly where x equals the
+    max), the key ``sign(d)·2²⁴ + row`` is the row number at a maximum and ≥ 2²⁴ elsewhere, so
+    ``scatter_reduce(amin)`` of the keys is the first arg-max row (all float ops, no bool
+    masks: those run several times slower on CPU). Backward: each output's gradient goes to
+    that row only (a scatter; no two outputs share a (row, channel): segments are disjoint).
     """
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, seg: torch.Tensor, nonempty: torch.Tensor,
                 n_seg: int) -> torch.Tensor:
         t, c = x.shape
-        out = x.new_zeros((n_seg, c)).scatter_reduce_(
-            0, seg[:, None].expand(t, c), x, "amax", include_self=False)
-        if ctx.needs_input_grad[0]:
-            ctx.save_for_backward(x, seg, nonempty, out)
+        seg_c = seg[:, None].expand(t, c)
+        out = x.new_zeros((n_seg, c)).scatter_reduce_(0, seg_c, x, "amax", include_self=False)
+        ctx.rows = t
+        if not ctx.needs_input_grad[0]:
+            return out
+        # float32 keys hold row numbers exactly below 2^24 rows, float64 beyond
+        kdt = torch.float32 if t < 2 ** 24 else torch.float64
+        big = float(2 ** 24) if kdt == torch.float32 else float(2 ** 53)
+        rows = torch.arange(t, device=x.device, dtype=kdt)[:, None]
+        key = (out.index_select(0, seg) - x).sign_().to(kdt).mul_(big).add_(rows)
+        first = torch.full((n_seg, c), float("inf"), dtype=kdt, device=x.device)
+        first.scatter_reduce_(0, seg_c, key, "amin")
+        arg = torch.nan_to_num(first.index_select(0, nonempty), nan=0.0).clamp_(max=t - 1)
+        ctx.save_for_backward(nonempty, arg.long())  # NaN rows: clamped, never a real max
         return out
 
     @staticmethod
     def backward(ctx, grad):
-        x, seg, nonempty, out = ctx.saved_tensors
-        t, c = x.shape
-        at_max = x == out.index_select(0, seg)
-        g = torch.where(at_max, grad.index_select(0, seg), 0.0)
-        if int(torch.count_nonzero(at_max)) > nonempty.shape[0] * c:
-            per_out = x.new_zeros((out.shape[0], c)).scatter_add_(
-                0, seg[:, None].expand(t, c), at_max.to(x.dtype))
-            r, ch = (at_max & (per_out > 1).index_select(0, seg)).nonzero(as_tuple=True)
-            key = seg[r] * c + ch  # (r, ch) come row-major: r ascends within each key
-            order = torch.argsort(key, stable=True)
-            ks = key[order]
-            later = torch.zeros_like(ks, dtype=torch.bool)
-            later[1:] = ks[1:] == ks[:-1]
-            drop = order[later]
-            g[r[drop], ch[drop]] = 0.0
+        nonempty, arg = ctx.saved_tensors
+        g = grad.new_zeros((ctx.rows, grad.shape[1]))
+        if arg.numel():
+            g.scatter_(0, arg, grad.index_select(0, nonempty))
         return g, None, None, None
 
 
