@@ -272,6 +272,7 @@ def test_mlp_weights_not_an_npz(artifact, tmp_path):
 
 NAN_KEY = "backbone_3d.SA_modules.1.mlps.0.0.weight"
 VAR_KEY = "point_head.shared_fc_layer.1.running_var"
+SHAPE_KEY = "backbone_3d.SA_modules.0.mlps.0.0.weight"
 
 
 def _set_nan(obj):
@@ -312,6 +313,16 @@ def _set_negative_var(obj):
         (
             lambda o: o.update(det6d_config=[1, 2]),
             r"bad\.pth: field 'det6d_config' must be a config dict, got list",
+        ),
+        (
+            lambda o: o["model_state"].update(
+                {SHAPE_KEY: o["model_state"][SHAPE_KEY][:15].clone()}),
+            rf"bad\.pth \(config: .*\): checkpoint tensor '{SHAPE_KEY}' has shape \(15, 4, 1, 1\), "
+            r"the config's model expects \(16, 4, 1, 1\)",
+        ),
+        (
+            lambda o: o["model_state"].pop("point_head.reg_layers.3.bias"),
+            r"checkpoint tensor 'point_head\.reg_layers\.3\.bias' is missing",
         ),
     ],
 )

@@ -251,6 +251,31 @@ def _move_into_place(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _check_shapes(ckpt, cfg, cfg_source: str) -> None:
+    """Every tensor of the checkpoint has the shape the config's model has (the same rule as
+    ``det6d_rt.model.load_model``: only the ``global_step`` counter may be missing), so a wrong
+    width is reported with its key instead of surfacing later as a numpy broadcast error."""
+    from det6d_rt import config as cfgmod
+    from det6d_rt.model import Det6DModel
+
+    model = Det6DModel(cfgmod.from_dict(cfg) if isinstance(cfg, dict) else cfg)
+    want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    have = {k: tuple(np.shape(v)) for k, v in ckpt.state.items()}
+    where = f"{ckpt.path} (config: {cfg_source})"
+    missing = sorted(set(want) - set(have) - {"global_step"})
+    if missing:
+        raise ValueError(f"{where}: checkpoint tensor '{missing[0]}' is missing "
+                         f"({len(missing)} missing in all)")
+    extra = sorted(set(have) - set(want))
+    if extra:
+        raise ValueError(f"{where}: checkpoint tensor '{extra[0]}' is not in the model "
+                         f"({len(extra)} unexpected in all)")
+    for k in sorted(want):
+        if k in have and have[k] != want[k]:
+            raise ValueError(f"{where}: checkpoint tensor '{k}' has shape {have[k]}, the config's "
+                             f"model expects {want[k]}")
+
+
 def export_artifact(
     checkpoint,
     config: Optional[Path] = None,
@@ -281,6 +306,7 @@ def export_artifact(
     ckpt = load_checkpoint(checkpoint)
     cfg, cfg_source = load_config(config, ckpt)
     log(f"      config: {cfg_source}")
+    _check_shapes(ckpt, cfg, cfg_source)
     plan = make_plan(cfg)
     if plan["box_coder"]["use_mean_size"]:
         raise ValueError(
