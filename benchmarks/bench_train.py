@@ -1,10 +1,13 @@
 """Training step of det6d_rt.model: ragged (default) vs padded NCHW grouping, in the same run.
 
 A full step per batch (forward with the point ops, the loss, backward, Adam step) in train mode,
-timed per frame at batch 1 and 2 (and ``--batch-size B``), the two formulations interleaved repeat
-by repeat on one model so that both see the same machine load; a per-phase split (forward / loss
-/ backward / optimiser step, and the point ops inside the forward) and the peak RSS of a fresh
-process running each configuration (``VmHWM``; ``--no-rss`` skips it).
+timed per frame at batch 1 and 2 (and ``--batch-size B``), the two formulations interleaved step
+by step on one model so that both see the same machine load and the same frames; successive steps
+cycle through the sample frames (the ragged work depends on the scene: the distinct hits per group
+vary 2.5x between them) and the figure is the mean over whole cycles. Also a per-phase split
+(forward / loss / backward / optimiser step, the point ops inside the forward), the process CPU
+time, and the peak RSS of a fresh process running each configuration on the first frames
+(``VmHWM``; ``--no-rss`` skips it).
 
 Input: real KITTI frames 000000.. of the shared samples, preprocessed (range crop, seeded sampling
 to 16384); without them the built-in synthetic scene. Loss: ``det6d_rt.train.losses`` on
@@ -12,10 +15,12 @@ to 16384); without them the built-in synthetic scene. Loss: ``det6d_rt.train.los
 of squares of cls_logits + reg_codes + vote offsets + the SASA confidence logits (every parameter
 gets a gradient); the printout says which. Weights: a fresh init (seed 0).
 
-    PYTHONPATH=python python benchmarks/bench_train.py [--threads 2] [--repeats 3]
+    PYTHONPATH=python python benchmarks/bench_train.py [--threads 2] [--cycles 1]
         [--batch-size 4] [--groupings ragged,padded] [--device cpu|cuda] [--amp bf16]
 
-Machines here are shared: report medians, and compare the two formulations of the same run.
+Machines here are shared: compare the two formulations of the same run, and read the load average
+and the CPU time printed with them (2 threads under load lose much of their time to OpenMP
+waits: the CPU time then exceeds the wall time by far).
 """
 
 from __future__ import annotations
@@ -50,7 +55,8 @@ def load_frames(cfg, n: int):
         if have_kitti:
             raw = np.fromfile(vel / f"{j:06d}.bin", dtype=np.float32).reshape(-1, 4)
             boxes.append(_kitti_cars(j))
-            source = f"KITTI training {', '.join(f'{k:06d}' for k in range(min(n, N_FRAMES)))}"
+            source = f"KITTI training {', '.join(f'{k:06d}' for k in range(min(n, N_FRAMES)))}" \
+                     " (preprocessed, seed = frame number)"
         else:
             raw = synthetic_scene(seed=j)
             boxes.append(np.zeros((0, 9), np.float32))
@@ -133,12 +139,19 @@ class Stepper:
         torch.manual_seed(0)
         self.model = build_model(cfg).to(device).train()
         self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-4)
-        frames, self.gt, self.source = load_frames(cfg, batch)
-        self.points = torch.from_numpy(np.stack(frames)).to(device)
+        # all sample frames: the ragged work depends on the scene (distinct hits per group vary
+        # 2.5x between these frames), so successive steps cycle through them
+        frames, self.gt_all, self.source = load_frames(cfg, max(N_FRAMES, batch))
+        self.all_points = [torch.from_numpy(f).to(device) for f in frames]
+        self.cursor = 0
         self.loss_fn, self.loss_name = make_loss(cfg)
         self.device, self.amp, self.batch = device, amp, batch
         self.phases = defaultdict(lambda: defaultdict(list))
         _wrap_point_ops()
+
+    def advance(self) -> None:
+        """Next batch of frames (every formulation of a repeat sees the same frames)."""
+        self.cursor = (self.cursor + self.batch) % len(self.all_points)
 
     def _sync(self):
         if self.device.startswith("cuda"):
@@ -147,6 +160,10 @@ class Stepper:
     def step(self, grouping: str) -> float:
         torch = self.torch
         self.model.grouping = grouping
+        n = len(self.all_points)
+        sel = [(self.cursor + i) % n for i in range(self.batch)]
+        points = torch.stack([self.all_points[i] for i in sel])
+        gt = [self.gt_all[i] for i in sel]
         _OPS_MS[0] = 0.0
         self._sync()
         c0 = time.process_time()
@@ -154,10 +171,10 @@ class Stepper:
         ctx = (torch.autocast(device_type=self.device.split(":")[0], dtype=torch.bfloat16)
                if self.amp == "bf16" else torch.autocast(self.device.split(":")[0], enabled=False))
         with ctx:
-            out = self.model(self.points)
+            out = self.model(points)
             self._sync()
             t1 = time.perf_counter()
-            loss = self.loss_fn(out, self.gt)
+            loss = self.loss_fn(out, gt)
         self._sync()
         t2 = time.perf_counter()
         self.opt.zero_grad(set_to_none=True)
@@ -214,7 +231,9 @@ def _setup(args):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3, help="timed steps per configuration")
+    ap.add_argument("--cycles", type=int, default=1,
+                    help="timed passes over the sample frames per configuration (batch b: "
+                         "ceil(6 / b) steps per pass)")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=None, help="also time this batch size")
@@ -255,16 +274,22 @@ def main() -> None:
             for g in groupings:
                 st.step(g)
         st.phases.clear()
-        for _ in range(args.repeats):  # interleaved: both formulations see the same load
+        st.cursor = 0
+        repeats = args.cycles * -(-N_FRAMES // b)  # every sample frame `cycles` times
+        for _ in range(repeats):  # interleaved: both formulations see the same load and frames
             for g in groupings:
                 st.step(g)
+            st.advance()
         for g in groupings:
             ph = st.phases[g]
-            med = {k: float(np.median(v)) for k, v in ph.items()}
+            # the mean over a whole pass of the sample frames is the throughput figure (a median
+            # would pick one scene); medians are kept in the json
+            med = {k: float(np.mean(v)) for k, v in ph.items()}
             rss = None
             if not args.no_rss:
                 rss = _child_rss(args, g, b)
-            results[f"{g}_b{b}"] = {"batch": b, "grouping": g, "median_ms": med,
+            results[f"{g}_b{b}"] = {"batch": b, "grouping": g, "mean_ms": med,
+                                    "median_ms": {k: float(np.median(v)) for k, v in ph.items()},
                                     "samples_ms": {k: list(v) for k, v in ph.items()},
                                     "peak_rss_mb": rss}
             rows.append({"grouping": g, "batch": b, "step s/frame": med["step"] / b / 1e3,
@@ -276,7 +301,8 @@ def main() -> None:
                          "frames/s": b * 1e3 / med["step"], "peak RSS MB": rss,
                          "n": len(ph["step"])})
         del st
-    print(f"per frame, seconds (medians over the interleaved repeats); load average now "
+    print(f"per frame, seconds (means over the interleaved steps, every sample frame once per "
+          f"cycle); load average now "
           f"{os.getloadavg()[0]:.2f}:")
     print_table(rows, ["grouping", "batch", "step s/frame", "cpu s/frame", "forward", "point ops", "loss",
                        "backward", "opt step", "frames/s", "peak RSS MB", "n"])
@@ -284,7 +310,7 @@ def main() -> None:
         for b in batches:
             r, p = results[f"ragged_b{b}"], results[f"padded_b{b}"]
             print(f"batch {b}: padded / ragged step time = "
-                  f"{p['median_ms']['step'] / r['median_ms']['step']:.2f}x")
+                  f"{p['mean_ms']['step'] / r['mean_ms']['step']:.2f}x")
     path = write_json(f"bench_train_{args.device.split(':')[0]}_{args.amp}", {
         "threads": args.threads, "device": args.device, "device_name": dev_name, "amp": args.amp,
         "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),

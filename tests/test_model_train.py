@@ -309,3 +309,18 @@ def test_eval_ragged_equals_padded_case_a(case_a_dir):
         compared += 1
     assert compared >= 20
     assert_same_indices(rag["final_point_indices"], pad["final_point_indices"], name="kept boxes")
+
+
+def test_autocast_bf16_forward_backward(small):
+    """``--amp bf16`` (torch.autocast on CPU): the ragged step runs and every gradient is finite
+    (the S-FPS weights are taken in float32, numpy has no bfloat16)."""
+    model, frames = small
+    m = copy.deepcopy(model).train()
+    m.grouping = "ragged"
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(torch.from_numpy(frames[:1]))
+        loss = _training_loss(out)
+    loss.backward()
+    assert torch.isfinite(loss)
+    for k, p in m.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), k

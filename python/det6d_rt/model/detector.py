@@ -73,7 +73,10 @@ def _prediction_mlp(c_in: int, hidden, c_out: int) -> nn.Sequential:
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
-    return t.detach().cpu().numpy()
+    t = t.detach()
+    if t.dtype in (torch.bfloat16, torch.float16):  # autocast outputs: numpy has no bfloat16
+        t = t.float()
+    return t.cpu().numpy()
 
 
 def _frames(t: torch.Tensor) -> List[np.ndarray]:
@@ -193,7 +196,7 @@ class SAModule(nn.Module):
             elif s.method == "s-fps":
                 if scores is None:
                     raise ValueError(f"{name}: s-fps needs the previous layer's confidence logits")
-                w = scores[s.start:s.stop].sigmoid() ** self.weight_gamma
+                w = scores[s.start:s.stop].float().sigmoid() ** self.weight_gamma
                 if rec is not None:
                     rec.setdefault(f"{name}_sample{j}_sfps_weights", []).append(_np(w))
                 loc = point_ops.weighted_furthest_point_sample(
