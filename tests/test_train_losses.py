@@ -26,14 +26,6 @@ DEG = math.pi / 180.0
 # config helpers
 
 
-@dataclasses.dataclass(frozen=True)
-class _RollCoder(C.BoxCoderConfig):
-    """The Det6D coder with BoxCode's direct roll column (no yaml key selects it yet)."""
-
-    def _code(self):
-        return dataclasses.replace(super()._code(), roll="direct")
-
-
 def _replace_head(cfg, **kw):
     head = dataclasses.replace(cfg.head, **kw)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, point_head=head))
@@ -62,9 +54,8 @@ def _coder_cfg(mode):
             cfg = _with_coder(cfg, dataclasses.replace(base, minus=True))
         elif mode == "direct":
             cfg = _with_coder(cfg, dataclasses.replace(base, ground_aware=False))
-        elif mode == "roll":
-            cfg = _with_coder(cfg, _RollCoder(**{f.name: getattr(base, f.name)
-                                                 for f in dataclasses.fields(base)}))
+        elif mode == "roll":  # the BOX_CODER_CONFIG roll key (our extension)
+            cfg = _with_coder(cfg, dataclasses.replace(base, roll="direct"))
     code = cfg.coder._code()
     return cfg, code
 

@@ -160,26 +160,18 @@ def centerness(points: torch.Tensor, boxes: torch.Tensor, eps: float = 1e-6) -> 
     return ratio.prod(dim=1).clamp_min(eps).pow(1.0 / 3.0)
 
 
-def _roll_mode(coder: BoxCoderConfig) -> str:
-    # BoxCode has a direct roll column; BoxCoderConfig cannot select it yet (it always resolves
-    # to roll "none"). Reading the resolved layout keeps this right once it can.
-    return "direct" if "roll" in coder.layout() else "none"
-
-
 def encode_box_targets(boxes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfig,
                        gt_classes: Optional[torch.Tensor] = None) -> torch.Tensor:
     """GT boxes (N, 7 | 9) at points (N, 3) → codes (N, coder.code_size) float32.
 
     The torch encoder of :mod:`det6d_rt.model.box_coder` (the inverse of its decoder and of the
-    numpy / C++ decoders of :mod:`det6d_rt.box_coder`), plus the direct roll column when the
-    resolved code has one (``BoxCode.roll == "direct"``: rx in radians, the last column).
+    numpy / C++ decoders of :mod:`det6d_rt.box_coder`), which also writes the direct roll column
+    when the config has ``roll: direct`` (rx in radians, the last column).
     """
     b = _boxes9(boxes)
     if points.shape != (b.shape[0], 3):
         raise ValueError(f"points: expected shape ({b.shape[0]}, 3), got {tuple(points.shape)}")
     code = _encode_codes(b, points, coder, gt_classes)
-    if _roll_mode(coder) == "direct":
-        code = torch.cat([code, b[:, 8:9].to(code.dtype)], dim=1)
     if code.shape[1] != coder.code_size:
         raise ValueError(f"coder: the encoder wrote {code.shape[1]} columns, the code has "
                          f"{coder.code_size} ({coder.layout()})")
