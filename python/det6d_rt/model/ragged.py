@@ -146,17 +146,8 @@ class SegmentMax(torch.autograd.Function):
         seg_c = seg[:, None].expand(t, c)
         out = x.new_zeros((n_seg, c)).scatter_reduce_(0, seg_c, x, "amax", include_self=False)
         ctx.rows = t
-        if not ctx.needs_input_grad[0]:
-            return out
-        # float32 keys hold row numbers exactly below 2^24 rows, float64 beyond
-        kdt = torch.float32 if t < 2 ** 24 else torch.float64
-        big = float(2 ** 24) if kdt == torch.float32 else float(2 ** 53)
-        rows = torch.arange(t, device=x.device, dtype=kdt)[:, None]
-        key = (out.index_select(0, seg) - x).sign_().to(kdt).mul_(big).add_(rows)
-        first = torch.full((n_seg, c), float("inf"), dtype=kdt, device=x.device)
-        first.scatter_reduce_(0, seg_c, key, "amin")
-        arg = torch.nan_to_num(first.index_select(0, nonempty), nan=0.0).clamp_(max=t - 1)
-        ctx.save_for_backward(nonempty, arg.long())  # NaN rows: clamped, never a real max
+        if ctx.needs_input_grad[0]:
+            ctx.save_for_backward(nonempty, _first_arg(out, x, seg, nonempty))
         return out
 
     @staticmethod
@@ -166,6 +157,22 @@ class SegmentMax(torch.autograd.Function):
         if arg.numel():
             g.scatter_(0, arg, grad.index_select(0, nonempty))
         return g, None, None, None
+
+
+def _first_arg(m: torch.Tensor, x: torch.Tensor, seg: torch.Tensor,
+               nonempty: torch.Tensor) -> torch.Tensor:
+    """(S', C) int64: per non-empty segment and channel the first row whose x equals the
+    segment's max m, from float keys (see SegmentMax)."""
+    t, c = x.shape
+    kdt = torch.float32 if t < 2 ** 24 else torch.float64  # row numbers exact in the key
+    big = float(2 ** 24) if kdt == torch.float32 else float(2 ** 53)
+    rows = torch.arange(t, device=x.device, dtype=kdt)[:, None]
+    # one (T, C) temporary, updated in place (big temporaries are fresh mmaps: page faults)
+    key = m.index_select(0, seg).sub_(x).sign_().to(kdt).mul_(big).add_(rows)
+    first = torch.full((m.shape[0], c), float("inf"), dtype=kdt, device=x.device)
+    first.scatter_reduce_(0, seg[:, None].expand(t, c), key, "amin")
+    arg = torch.nan_to_num(first.index_select(0, nonempty), nan=0.0).clamp_(max=t - 1)
+    return arg.long()  # NaN rows: clamped, never a real max
 
 
 def segment_max(x: torch.Tensor, groups: RaggedGroups) -> torch.Tensor:
@@ -241,7 +248,8 @@ def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tenso
     w1 = _weight(mods[0])
     p = x_src @ w1.t()                      # per source point: W_x p + W_f f
     q = centres @ w1[:, :3].t()             # per centre: W_x c
-    h = p.index_select(0, groups.src) - q.index_select(0, groups.seg)
+    # in place on the gathered rows (index_select's backward does not need its output)
+    h = p.index_select(0, groups.src).sub_(q.index_select(0, groups.seg))
     n_blocks = len(mods) // 3
     for i in range(n_blocks):
         conv, bn = mods[3 * i], mods[3 * i + 1]
