@@ -302,10 +302,9 @@ def main() -> None:
                          "n": len(ph["step"])})
         del st
     print(f"per frame, seconds (means over the interleaved steps, every sample frame once per "
-          f"cycle); load average now "
-          f"{os.getloadavg()[0]:.2f}:")
-    print_table(rows, ["grouping", "batch", "step s/frame", "cpu s/frame", "forward", "point ops", "loss",
-                       "backward", "opt step", "frames/s", "peak RSS MB", "n"])
+          f"cycle); load average now {os.getloadavg()[0]:.2f}:")
+    print_table(rows, ["grouping", "batch", "step s/frame", "cpu s/frame", "forward", "point ops",
+                       "loss", "backward", "opt step", "frames/s", "peak RSS MB", "n"])
     if {"ragged", "padded"} <= set(groupings):
         for b in batches:
             r, p = results[f"ragged_b{b}"], results[f"padded_b{b}"]
@@ -322,7 +321,7 @@ def _child_rss(args, grouping: str, batch: int):
     cmd = [sys.executable, __file__, "--rss-grouping", grouping, "--rss-batch", str(batch),
            "--threads", str(args.threads), "--config", args.config, "--device", args.device,
            "--amp", args.amp]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         print(f"RSS run {grouping} batch {batch} failed:\n{res.stderr[-2000:]}")
         return None

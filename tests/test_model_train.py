@@ -74,14 +74,14 @@ def small(kitti_dir):
     return model, np.stack(frames)
 
 
-def _training_loss(out) -> "torch.Tensor":
+def _training_loss(out):
     """Sum of squares of every head output and SASA logit (every parameter gets a gradient)."""
     terms = [out["cls_logits"], out["reg_codes"], out["vote_offsets"]]
     terms += [c for c in out["sa_conf_logits"] if c is not None]
     return sum((t.double() ** 2).sum() for t in terms)
 
 
-def _grads(model, points: "torch.Tensor", grouping: str):
+def _grads(model, points, grouping: str):
     model.grouping = grouping
     model.zero_grad(set_to_none=True)
     x = points.clone().requires_grad_(True)
@@ -129,7 +129,8 @@ def test_segment_max_routes_gradient_to_argmax(tie):
 
 
 def test_ragged_mlp_equals_padded_numpy():
-    """One scale (hoisted first layer, BN eval, segment max, empty group) vs the padded numpy loop."""
+    """One scale (hoisted first layer, BN eval, segment max, empty group) vs the padded numpy
+    loop."""
     rng = np.random.default_rng(4)
     pts = rng.uniform(-1, 1, (20, 3)).astype(np.float32) + np.float32(30.0)  # far from the origin
     feat = rng.normal(size=(20, 2)).astype(np.float32)
@@ -204,7 +205,7 @@ def test_batch_equals_single_frames(small):
     m = out_b["vote_xyz"].shape[1]
     assert out_b["cls_logits"].shape == (2 * m, 1) and out_b["boxes"].shape == (2 * m, 9)
     for b, (out, rec) in enumerate(singles):
-        for key in [k for k in rec if k.endswith("_idx") or k.endswith("_cnt")]:
+        for key in [k for k in rec if k.endswith(("_idx", "_cnt"))]:
             assert_same_indices(rec_b[key][b], rec[key][0], name=f"frame {b} {key}")
         rows = slice(b * m, (b + 1) * m)
         for key in ("cls_logits", "reg_codes", "boxes", "cls_scores"):

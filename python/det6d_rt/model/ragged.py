@@ -1,8 +1,8 @@
 """Ragged grouping for the per-neighbour MLPs: DESIGN §7 applied to training (and inference).
 
-The official SA layer gathers every group padded to k neighbours (``(B, 3 + C, M, K)``, cyclic repeats
-of the hits), runs the 1×1-conv MLP on all M·K columns and max-pools over K. Max over a multiset
-equals max over its set, so the same output comes from the ``cnt`` distinct hits alone:
+The official SA layer gathers every group padded to k neighbours (``(B, 3 + C, M, K)``, cyclic
+repeats of the hits), runs the 1×1-conv MLP on all M·K columns and max-pools over K. Max over a
+multiset equals max over its set, so the same output comes from the ``cnt`` distinct hits alone:
 
 * **ragged rows**: the hits of every centre of every frame, concatenated (``T = Σ cnt`` rows, those
   of one centre contiguous, in hit order), channels-last ``(T, C)``;
@@ -18,12 +18,13 @@ equals max over its set, so the same output comes from the ``cnt`` distinct hits
 
 BatchNorm in train mode uses the statistics of the **distinct rows** (T per channel). The official
 padded formulation counts every padded column (M·K per channel): a hit repeated by the cyclic
-padding is counted as often as it is repeated (a centre with 2 hits and k = 32 counts each 16 times),
-and an empty group contributes k copies of the point at index 0, which are masked out of the
-output but not out of the statistics. So in train mode the batch statistics (and the running
+padding is counted as often as it is repeated (a centre with 2 hits and k = 32 counts each 16
+times), and an empty group contributes k copies of the point at index 0, which are masked out of
+the output but not out of the statistics. So in train mode the batch statistics (and the running
 averages they feed) weight dense and sparse neighbourhoods differently from the official code
-(distinct-row statistics weight every real neighbour once); in eval mode (running statistics)
-both formulations compute the same function. Gradients are equal when BN is frozen (a test).
+(distinct-row statistics weight every real neighbour once, whatever the group's fill); in eval
+mode (running statistics) both formulations compute the same function. Gradients are equal when
+BN is frozen (tests/test_model_train.py).
 """
 
 from __future__ import annotations
