@@ -270,7 +270,7 @@ def _check_shapes(ckpt, cfg, cfg_source: str) -> None:
     if extra:
         raise ValueError(f"{where}: checkpoint tensor '{extra[0]}' is not in the model "
                          f"({len(extra)} unexpected in all)")
-    for k in sorted(want):
+    for k in want:  # network order: the first layer that disagrees
         if k in have and have[k] != want[k]:
             raise ValueError(f"{where}: checkpoint tensor '{k}' has shape {have[k]}, the config's "
                              f"model expects {want[k]}")
