@@ -196,6 +196,25 @@ class Stepper:
         return (t4 - t0) * 1e3
 
 
+def retain_malloc() -> str:
+    """glibc: keep freed memory for reuse (mmap threshold at its 32 MiB maximum, trim threshold
+    1 GiB, top pad 256 MiB). A training step allocates and frees hundreds of MB of temporaries;
+    with the defaults each large one is a fresh mmap and every page faults in again (measured
+    here: ~10^5 minor faults and 0.2-0.4 s of system time per dense frame at 1 thread, ~10-25 %
+    of the step). Returns what was done, for the printout."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError as e:
+        return f"default allocator (no glibc: {e})"
+    m_trim, m_top_pad, m_mmap = -1, -2, -3  # <malloc.h>
+    ok = [libc.mallopt(m_mmap, 32 << 20), libc.mallopt(m_trim, 1 << 30),
+          libc.mallopt(m_top_pad, 256 << 20)]
+    return ("glibc mallopt: mmap threshold 32 MiB, trim threshold 1 GiB, top pad 256 MiB"
+            if all(ok) else f"glibc mallopt failed ({ok})")
+
+
 def vm_hwm_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -206,6 +225,8 @@ def vm_hwm_mb() -> float:
 
 def rss_child(args) -> None:
     """Child mode: 2 steps of one configuration, then print the process's peak RSS as json."""
+    if args.malloc == "retain":
+        retain_malloc()
     cfg, _ = _setup(args)
     st = Stepper(cfg, args.rss_batch, args.device, args.amp, args.threads)
     for _ in range(2):
@@ -242,12 +263,16 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:i]")
     ap.add_argument("--amp", default="none", choices=["none", "bf16"])
     ap.add_argument("--no-rss", action="store_true", help="skip the per-configuration RSS runs")
+    ap.add_argument("--malloc", default="retain", choices=["retain", "default"],
+                    help="retain: glibc keeps freed memory (fewer page faults; see retain_malloc)")
     ap.add_argument("--rss-grouping", help=argparse.SUPPRESS)
     ap.add_argument("--rss-batch", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.rss_grouping:
         rss_child(args)
         return
+
+    malloc = retain_malloc() if args.malloc == "retain" else "default glibc malloc settings"
 
     import torch
 
@@ -269,7 +294,7 @@ def main() -> None:
     for b in batches:
         st = Stepper(cfg, b, args.device, args.amp, args.threads)
         if b == batches[0]:
-            print(f"input: {st.source}; loss: {st.loss_name}")
+            print(f"input: {st.source}; loss: {st.loss_name}; allocator: {malloc}")
         for _ in range(args.warmup):
             for g in groupings:
                 st.step(g)
@@ -313,14 +338,14 @@ def main() -> None:
     path = write_json(f"bench_train_{args.device.split(':')[0]}_{args.amp}", {
         "threads": args.threads, "device": args.device, "device_name": dev_name, "amp": args.amp,
         "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "config": args.config, "load_average_end": os.getloadavg()[0], "results": results})
+        "config": args.config, "malloc": malloc, "load_average_end": os.getloadavg()[0], "results": results})
     print(f"wrote {path}")
 
 
 def _child_rss(args, grouping: str, batch: int):
     cmd = [sys.executable, __file__, "--rss-grouping", grouping, "--rss-batch", str(batch),
            "--threads", str(args.threads), "--config", args.config, "--device", args.device,
-           "--amp", args.amp]
+           "--amp", args.amp, "--malloc", args.malloc]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         print(f"RSS run {grouping} batch {batch} failed:\n{res.stderr[-2000:]}")
