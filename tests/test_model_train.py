@@ -191,10 +191,11 @@ def test_gradients_ragged_equal_padded(small):
                      name=f"{name} d loss / d points")
 
 
-def test_batch_equals_single_frames(small):
+@pytest.mark.parametrize("grouping", ["ragged", "padded"])
+def test_batch_equals_single_frames(small, grouping):
     """Eval mode: a batch of 2 frames gives each frame's outputs, rows frame-major."""
     model, frames = small
-    model.grouping = "ragged"
+    model.grouping = grouping
     rec_b: dict = {}
     with torch.no_grad():
         out_b = model(torch.from_numpy(frames), rec=rec_b)
@@ -221,6 +222,7 @@ def test_batch_equals_single_frames(small):
             if cb is not None:
                 assert_close(cb[b].numpy(), c1[0].numpy(), rtol=1e-5, atol=1e-5,
                              name=f"frame {b} sa_conf_logits[{i}]")
+    model.grouping = "ragged"
 
 
 def test_output_keys_and_shapes(small):
