@@ -161,34 +161,19 @@ def side_view(
     boxes_after: np.ndarray,
     title: str = "",
 ) -> None:
-    """PNG of the x–z side view of a frame before and after (matplotlib, imported here)."""
-    import matplotlib
+    """PNG of the x–z side view of a frame before and after (drawn by :mod:`det6d_rt.viz`)."""
+    from .. import viz
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ..boxes import boxes_to_corners
-
-    fig, ax = plt.subplots(figsize=(11, 3.6))
-    for pts, col, lab in ((before, "0.7", "before"), (after, "tab:blue", "after")):
-        sel = pts[(np.abs(pts[:, 1]) < 10) & (pts[:, 0] > 0)]
-        sel = sel[:: max(1, len(sel) // 30000)]
-        ax.scatter(sel[:, 0], sel[:, 2], s=0.3, c=col, label=lab, rasterized=True)
-    for bx, col in ((boxes_before, "0.4"), (boxes_after, "tab:red")):
-        if len(bx):
-            for c in boxes_to_corners(bx):
-                ring = c[[0, 3, 7, 4, 0]]  # the left face: the side outline of a box seen along y
-                ax.plot(ring[:, 0], ring[:, 2], c=col, lw=0.8)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
-    ax.set_xlim(0, 70)
-    ax.set_ylim(-4, 16)
-    ax.set_aspect("equal", adjustable="box")
-    ax.legend(loc="upper left", markerscale=20)
+    fig = viz.new_figure(figsize=(11, 3.6))
+    ax = fig.add_subplot()
+    for pts, bx, pc, bc, lab in ((before, boxes_before, "0.7", "0.4", "before"),
+                                 (after, boxes_after, "tab:blue", "tab:red", "after")):
+        viz.side_view(ax, pts, gt_boxes=bx, plane="xz", band=10.0, horizontal=(0.0, 70.0),
+                      vertical=(-4.0, 16.0), point_colour=pc, box_colour=bc, label=lab,
+                      max_points=30_000)
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _range(text: str, name: str):
@@ -242,11 +227,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     p.add_argument("--preview", help="write a side-view PNG of the first frame here")
     a = p.parse_args(argv)
     if a.preview:  # checked before the data set is written, not after
-        try:
-            import matplotlib  # noqa: F401
-        except ImportError:
-            p.error('--preview needs matplotlib, which is not installed: pip install ".[viz]" '
-                    "(from a det6d_rt checkout)")
+        from ..sim.cli import missing_package
+
+        msg = missing_package("matplotlib", "det6d-make-sloped --preview")
+        if msg:
+            p.error(msg)
 
     try:
         src_dir = resolve_split_dir(Path(a.src))

@@ -165,7 +165,8 @@ class Detector:
 
     Parameters
     ----------
-    artifact : directory written by ``det6d-export`` (or its ``manifest.json``)
+    artifact : directory written by ``det6d-export`` (or its ``manifest.json``), or the name of a
+        model of :mod:`det6d_rt.zoo` (``det6d_rt.zoo.list()``)
     num_threads : thread budget shared by onnxruntime and the C++ ops (default: the CPUs this
         process may run on). More than the machine's hardware threads is capped to that number with
         a RuntimeWarning. The C++ op budget is process-wide (``det6d_rt.ops.set_num_threads``).
@@ -204,8 +205,11 @@ class Detector:
     ):
         import onnxruntime as ort
 
+        from .. import zoo
         from ..ops import _validate as V
 
+        # A string that is no existing path may name a model of det6d_rt.zoo.
+        artifact = zoo.resolve(artifact)
         self.manifest = load_manifest(artifact, verify_checksums=verify_checksums)
         self.path = Path(self.manifest["_dir"])
         plan = self.plan = self.manifest["pipeline"]
