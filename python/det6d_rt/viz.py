@@ -21,22 +21,22 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional, Sequence, Union
+from typing import Optional, Union
 
 import numpy as np
 
 from .boxes import as_boxes9, boxes_to_corners
 
 __all__ = [
-    "require_matplotlib",
-    "bev_view",
-    "side_view",
-    "camera_view",
-    "save_frame",
-    "new_figure",
-    "score_colours",
-    "EDGES",
     "CLASS_COLOURS",
+    "EDGES",
+    "bev_view",
+    "camera_view",
+    "new_figure",
+    "require_matplotlib",
+    "save_frame",
+    "score_colours",
+    "side_view",
 ]
 
 # The 12 edges of a box in the corner order of det6d_rt.boxes (0-3 bottom, 4-7 top, 0 1 4 5 front).
@@ -126,8 +126,9 @@ def _thin(p: np.ndarray, max_points: int) -> np.ndarray:
 def bev_view(ax, points=None, boxes=None, scores=None, gt_boxes=None, gt_names=None, *,
              extent: float = 60.0, colorbar: bool = True, max_points: int = 200_000,
              title: Optional[str] = "bird's-eye view"):
-    """Bird's-eye view on `ax`: points (coloured by z), detections (colour = score), ground truth
-    (dashed, class colour). `extent`: half-width of the square shown (m). Returns `ax`."""
+    """Bird's-eye view on `ax`: points (grey, darker = higher), detections (colour = score),
+    ground truth (dashed, class colour). `extent`: half-width of the square shown (m). Returns
+    `ax`."""
     from matplotlib.patches import Polygon
 
     p = _points(points)
@@ -136,11 +137,11 @@ def bev_view(ax, points=None, boxes=None, scores=None, gt_boxes=None, gt_names=N
     if len(p):
         m = (np.abs(p[:, 0]) < extent) & (np.abs(p[:, 1]) < extent)
         q = _thin(p[m], max_points)
-        ax.scatter(q[:, 0], q[:, 1], s=0.3, c=q[:, 2], cmap="Greys_r", vmin=-3, vmax=3,
+        ax.scatter(q[:, 0], q[:, 1], s=0.3, c=q[:, 2], cmap="Greys", vmin=-4, vmax=2,
                    linewidths=0, rasterized=True)
     for corners, colours, kw in (
-        (boxes_to_corners(gt), _gt_colours(gt_names, len(gt)), dict(ls="--", lw=1.4)),
-        (boxes_to_corners(det), score_colours(s), dict(ls="-", lw=1.2)),
+        (boxes_to_corners(gt), _gt_colours(gt_names, len(gt)), {"ls": "--", "lw": 1.4}),
+        (boxes_to_corners(det), score_colours(s), {"ls": "-", "lw": 1.2}),
     ):
         for c, col in zip(corners, colours):
             ax.add_patch(Polygon(c[:4, :2], closed=True, fill=False, edgecolor=col, **kw))
@@ -288,7 +289,7 @@ def save_frame(path: PathLike, points=None, boxes=None, scores=None, gt_boxes=No
              extent=extent)
     side_view(fig.add_subplot(grid[row, 1]), points, boxes, scores, gt_boxes, gt_names,
               plane="yz", band=extent / 4, horizontal=(0, extent), exaggerate=1.0,
-              title="front view, 0 < x < %g m (roll)" % extent, colorbar=False)
+              title=f"front view, 0 < x < {extent:g} m (roll)", colorbar=False)
     side_view(fig.add_subplot(grid[row + 1, :]), points, boxes, scores, gt_boxes, gt_names,
               plane="xz", band=12.0, horizontal=(-extent, extent), exaggerate=2.5,
               title="side view, |y| < 12 m (pitch)", colorbar=False)

@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 from typing import Dict, List, Union
 
-__all__ = ["list", "path", "resolve", "search_dirs", "ENV_VAR", "PACKAGE_DIR"]
+__all__ = ["ENV_VAR", "PACKAGE_DIR", "list", "path", "resolve", "search_dirs"]
 
 ENV_VAR = "DET6D_ZOO_PATH"
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -54,7 +54,7 @@ def _models() -> Dict[str, Path]:
     return found
 
 
-def list() -> List[str]:  # noqa: A001 - the zoo's public name (``det6d_rt.zoo.list()``)
+def list() -> List[str]:
     """Sorted names of the models in the zoo (folders holding a valid artifact)."""
     return sorted(_models())
 
