@@ -18,7 +18,8 @@ over the R3DM true positives. Beside each, the *ceiling*: the ground truth itsel
 detections (score 1) — what a perfect detector reaches under the KITTI threshold sampling (≥ 99
 moderate AP needs ~40 frames; the real KITTI sample frames are far too few). ``--kitti DIR`` adds
 the real frames of ``DIR/training`` that have labels and a scan, with the found / missed car
-counts at BEV IoU 0.5 (greedy by score, cars inside the model's x / y range).
+counts at BEV IoU 0.5 (greedy by score, cars inside the model's x / y range), and the same frames
+warped as SlopedKITTI (``det6d-make-sloped`` defaults, seed 7204; set ``kitti_sloped``).
 
 The AP-vs-slope curve: ``sim_flat`` warped by ``det6d-make-sloped`` at each fixed angle of
 ``--angles`` (hinge distance U[14, 30] m as SlopedKITTI, seed 7204, cached under ``--cache``,
@@ -81,9 +82,9 @@ def _scan(folder: Path, fid: str) -> Optional[Path]:
     return None
 
 
-def run_frames(det, folder: Path, ids: Sequence[str]):
+def run_frames(det, folder: Path, ids: Sequence[str], image_dir: Optional[Path] = None):
     """({fid: gt anno}, {fid: dt anno}, [Detector ms per frame], {fid: Calibration}) of `det`
-    on `ids` of `folder`."""
+    on `ids` of `folder` (image sizes from `image_dir`, default ``folder/image_2``)."""
     from det6d_rt.data.calib import Calibration
     from det6d_rt.data.kitti import in_image, lidar_boxes_to_anno, read_label, read_velodyne
     from det6d_rt.eval.io import png_shape
@@ -97,7 +98,7 @@ def run_frames(det, folder: Path, ids: Sequence[str]):
             raise FileNotFoundError(f"{folder}: frame {fid} has no velodyne/ or "
                                     "velodyne_reduced/ scan")
         calib = calibs[fid] = Calibration.from_file(folder / "calib" / f"{fid}.txt")
-        img = folder / "image_2" / f"{fid}.png"
+        img = (image_dir or folder / "image_2") / f"{fid}.png"
         shape = (png_shape(img) if img.is_file() else None) or KITTI_IMAGE_SHAPE
         d = det.run(read_velodyne(scan), calib=calib if fov else None,
                     image_shape=shape if fov else None)
@@ -192,14 +193,14 @@ def _labels(folder: Path, ids: Sequence[str]):
 
 
 def evaluate_folder(det, folder: Path, ids: Sequence[str], *, counts: bool = False,
-                    pc_range=None) -> dict:
+                    pc_range=None, image_dir: Optional[Path] = None) -> dict:
     """Model and ceiling figures of one folder (``counts``: also found / missed cars). `det`
     None: the ceiling only (no model run; `pc_range` bounds the counted cars then)."""
     from det6d_rt.eval import evaluate
 
     t0 = time.perf_counter()
     if det is not None:
-        gts, dts, ms, calibs = run_frames(det, folder, ids)
+        gts, dts, ms, calibs = run_frames(det, folder, ids, image_dir)
         pc_range = det.plan["point_cloud_range"]
     else:
         (gts, calibs), dts, ms = _labels(folder, ids), None, []
@@ -217,23 +218,27 @@ def evaluate_folder(det, folder: Path, ids: Sequence[str], *, counts: bool = Fal
     return out
 
 
-def _warp_angles(flat: Path, cache: Path, ids: Sequence[str], angles: Sequence[float]) -> None:
-    """Fixed-angle warps of `flat` under `cache`/angle_<deg>/, kept when they hold `ids`."""
+def _warp(src: Path, cache: Path, ids: Sequence[str], angles: Sequence[float]) -> None:
+    """``det6d-make-sloped`` of `src`'s `ids` (seed 7204): fixed-angle variants under
+    `cache`/angle_<deg>/, or with no `angles` the SlopedKITTI defaults into `cache` itself. A
+    variant whose ``split.txt`` already lists `ids` is kept."""
     from det6d_rt.cli_eval import main_make_sloped
     from det6d_rt.eval.io import read_split
 
-    def ok(a):
-        f = cache / f"angle_{float(a):g}" / "split.txt"
+    def ok(folder: Path) -> bool:
+        f = folder / "split.txt"
         return f.is_file() and read_split(f) == list(ids)
 
-    todo = [a for a in angles if not ok(a)]
-    if not todo:
+    todo = [a for a in angles if not ok(cache / f"angle_{float(a):g}")]
+    if (not todo if angles else ok(cache)):
         return
     cache.mkdir(parents=True, exist_ok=True)
     split = cache / "frames.txt"
     split.write_text("".join(f"{i}\n" for i in ids))
-    rc = main_make_sloped([str(flat), str(cache), "--split", str(split), "--seed", str(WARP_SEED),
-                           "--angles=" + ",".join(f"{float(a):g}" for a in todo)])
+    argv = [str(src), str(cache), "--split", str(split), "--seed", str(WARP_SEED)]
+    if todo:
+        argv.append("--angles=" + ",".join(f"{float(a):g}" for a in todo))
+    rc = main_make_sloped(argv)
     if rc != 0:
         raise RuntimeError(f"det6d-make-sloped failed (exit {rc}) writing {cache}")
 
@@ -241,7 +246,7 @@ def _warp_angles(flat: Path, cache: Path, ids: Sequence[str], angles: Sequence[f
 def slope_curve(det, flat: Path, ids: Sequence[str], angles: Sequence[float],
                 cache: Path) -> List[dict]:
     """Model / ceiling figures of `flat` warped at each angle (deg); `det` None: ceiling only."""
-    _warp_angles(flat, cache, ids, angles)
+    _warp(flat, cache, ids, angles)
     rows = []
     for a in angles:
         r = evaluate_folder(det, cache / f"angle_{float(a):g}", ids)
@@ -310,19 +315,20 @@ def format_markdown(res: dict) -> str:
         if r["model"]:
             lines.append(_row(name, r["frames"], "model", r["model"]))
         lines.append(_row(name, r["frames"], "ceiling", r["ceiling"]))
-    lines.append("")
-    lines.append("Detector p50 per frame: " + ", ".join(
-        f"{n} {_f(r['detector_ms_p50'], 0)} ms" for n, r in res["sets"].items()))
-    k = res["sets"].get("kitti")
-    if k:
-        cc = k["ceiling"]["counts"]
-        c = k["model"]["counts"] if k["model"] else {key: "–" for key in cc}
+    if res["threads"]:
+        lines += ["", "Detector p50 per frame: " + ", ".join(
+            f"{n} {_f(r['detector_ms_p50'], 0)} ms" for n, r in res["sets"].items())]
+    kitti = [(n, r) for n, r in res["sets"].items() if "counts" in r["ceiling"]]
+    if kitti:
         lines += ["", ("Real KITTI frames: labelled cars inside the model's x / y range, found "
                        "at BEV IoU 0.5 (greedy by score)"), "",
-                  "| frames | cars | found | missed | ceiling found | outside range |",
-                  "|---|---|---|---|---|---|",
-                  (f"| {k['frames']} | {cc['cars']} | {c['found']} | {c['missed']} | "
-                   f"{cc['found']} | {cc['outside_range']} |")]
+                  "| set | frames | cars | found | missed | ceiling found | outside range |",
+                  "|---|---|---|---|---|---|---|"]
+        for n, k in kitti:
+            cc = k["ceiling"]["counts"]
+            c = k["model"]["counts"] if k["model"] else {key: "–" for key in cc}
+            lines.append(f"| {n} | {k['frames']} | {cc['cars']} | {c['found']} | {c['missed']} "
+                         f"| {cc['found']} | {cc['outside_range']} |")
     if res.get("slope"):
         lines += ["", (f"AP vs slope: sim_flat warped at fixed angles ({res['slope_frames']} "
                        "frames, hinge U[14, 30] m); picture: " + res.get("curve", "–")), "",
@@ -418,6 +424,12 @@ def main(argv=None) -> int:
                if _scan(tr, f) is not None and (tr / "calib" / f"{f}.txt").is_file()]
         ids = ids[: a.max_frames] if a.max_frames else ids
         res["sets"]["kitti"] = evaluate_folder(det, tr, ids, counts=True, pc_range=pcr)
+        # The same frames warped as SlopedKITTI (det6d-make-sloped defaults: hinge U[14, 30] m,
+        # angle U[10°, 20°] uphill), cached beside the fixed-angle warps.
+        warped = (a.cache or a.data / "sim_flat_angles") / "kitti_sloped"
+        _warp(tr, warped, ids, [])
+        res["sets"]["kitti_sloped"] = evaluate_folder(det, warped, ids, counts=True,
+                                                      pc_range=pcr, image_dir=tr / "image_2")
     if curve:
         ids = ids_of(folders["sim_flat"])
         cache = a.cache or a.data / "sim_flat_angles"

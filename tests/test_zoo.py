@@ -5,13 +5,13 @@ and the smoke test of benchmarks/eval_zoo.py on a 2-frame simulated set."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
 from det6d_rt import zoo
 from det6d_rt.runtime import ArtifactError
 
@@ -70,7 +70,7 @@ def test_list_and_path_with_an_extra_folder(in_zoo):
 def test_first_search_folder_wins(zoo_dir, tmp_path, monkeypatch):
     other = tmp_path / "other"
     shutil.copytree(zoo_dir / NAME, other / NAME)
-    monkeypatch.setenv(zoo.ENV_VAR, f"{other}{__import__('os').pathsep}{zoo_dir}")
+    monkeypatch.setenv(zoo.ENV_VAR, f"{other}{os.pathsep}{zoo_dir}")
     assert zoo.path(NAME) == other / NAME
     assert zoo.list().count(NAME) == 1
 
