@@ -263,11 +263,19 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:i]")
     ap.add_argument("--amp", default="none", choices=["none", "bf16"])
     ap.add_argument("--no-rss", action="store_true", help="skip the per-configuration RSS runs")
+    ap.add_argument("--omp-wait", default="env", choices=["env", "passive", "active"],
+                    help="OMP_WAIT_POLICY for torch's OpenMP threads, set before torch loads "
+                         "(env: as the environment has it). On a loaded machine the default "
+                         "spinning threads lose most of the time waiting for each other "
+                         "(measured here at load 5, 2 threads: 3-14 s per dense-frame step "
+                         "spinning, 1.9-2.9 s passive)")
     ap.add_argument("--malloc", default="retain", choices=["retain", "default"],
                     help="retain: glibc keeps freed memory (fewer page faults; see retain_malloc)")
     ap.add_argument("--rss-grouping", help=argparse.SUPPRESS)
     ap.add_argument("--rss-batch", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.omp_wait != "env":
+        os.environ["OMP_WAIT_POLICY"] = args.omp_wait.upper()  # read when libgomp loads
     if args.rss_grouping:
         rss_child(args)
         return
@@ -345,7 +353,7 @@ def main() -> None:
 def _child_rss(args, grouping: str, batch: int):
     cmd = [sys.executable, __file__, "--rss-grouping", grouping, "--rss-batch", str(batch),
            "--threads", str(args.threads), "--config", args.config, "--device", args.device,
-           "--amp", args.amp, "--malloc", args.malloc]
+           "--amp", args.amp, "--malloc", args.malloc, "--omp-wait", args.omp_wait]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         print(f"RSS run {grouping} batch {batch} failed:\n{res.stderr[-2000:]}")
