@@ -2,8 +2,8 @@
 
 numpy + matplotlib (the ``viz`` extra, imported on first use, never at ``import det6d_rt.viz``);
 torch-free. Detections are coloured by score (viridis, 0 → 1, with a colour bar), ground truth is
-outlined in a dashed line of its class colour. Every box is drawn as exactly one artist, so a test
-or a caller can count what was drawn:
+outlined in a dashed line of its class colour. Every box is drawn with a fixed set of artists, so a
+test or a caller can count what was drawn:
 
 * :func:`bev_view` — one ``Polygon`` patch per box (its footprint: the bottom face seen from above)
   plus one heading line per box (centre → middle of the front face);
