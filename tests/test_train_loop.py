@@ -203,12 +203,18 @@ def test_nan_loss_stops_naming_iteration_and_checkpoint(small_yaml, sim_data, tm
     assert names == ["checkpoint_epoch1.pth", "latest.pth"], names
 
 
-def test_plot_and_cli_errors(small_yaml, sim_data, tmp_path):
+def test_eval_plot_and_cli_errors(small_yaml, sim_data, tmp_path):
     from det6d_rt.train import train
     from det6d_rt.train.cli import main
 
+    from det6d_rt.train.logging import read_log
+
     out = tmp_path / "run"
-    train(_args(small_yaml, sim_data, out, epochs=1, max_iters=2))
+    train(_args(small_yaml, sim_data, out, epochs=1, val_split="all", eval_every=1))
+    evals = [r for r in read_log(out) if r.get("event") == "eval"]
+    assert len(evals) == 1 and evals[0]["frames"] == 4 and evals[0]["epoch"] == 1
+    for k in ("Car_3d_R40_moderate", "Car_bev_R40_easy", "Car_RODS_R40", "Car_AOS"):
+        assert 0.0 <= evals[0][k] <= 100.0, (k, evals[0])
     assert main(["--plot", str(out)]) == 0
     assert (out / "curves.png").stat().st_size > 1000
     assert main(["--plot", str(tmp_path / "nothing")]) == 2
@@ -329,3 +335,48 @@ def test_row_sync_batchnorm_equals_one_process(tmp_path):
     torch.testing.assert_close(a["gw"], ref.weight.grad, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(a["rm"], ref.running_mean, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(a["rv"], ref.running_var, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_overfit_four_frames_finds_every_car(small_yaml, sim_data, tmp_path):
+    """Overfit (no augmentation): 300 iterations on the 4 simulated frames; predict then finds
+    every labelled car with ≥ 5 points at BEV IoU ≥ 0.5 and score ≥ 0.3 (slow: a few minutes; run
+    with ``pytest -m slow``)."""
+    import yaml
+
+    from det6d_rt import ops
+    from det6d_rt.data.augment import points_in_boxes_mask
+    from det6d_rt.model import predict
+    from det6d_rt.train import train
+    from det6d_rt.train.dataset import KittiTrainDataset
+
+    d = small_config_dict()
+    d["DATA_CONFIG"]["DATA_AUGMENTOR"]["DISABLE_AUG_LIST"] = [
+        s["NAME"] for s in d["DATA_CONFIG"]["DATA_AUGMENTOR"]["AUG_CONFIG_LIST"]]
+    cfg_path = tmp_path / "overfit.yaml"
+    cfg_path.write_text(yaml.safe_dump(d, sort_keys=False))
+    out = tmp_path / "run"
+    hist = train(_args(cfg_path, sim_data, out, epochs=150, batch_size=2, max_iters=300,
+                       lr=0.003))
+    assert len(hist) == 300
+    from det6d_rt.model import load_model
+
+    model = load_model(out / "checkpoints" / "latest.pth")
+    ds = KittiTrainDataset(sim_data, "all", model.config, training=False)
+    found = missed = 0
+    for i in range(len(ds)):
+        item = ds[i]
+        det = predict(model, item["points"], preprocessed=True)
+        gt = item["gt_boxes"]
+        npts = points_in_boxes_mask(item["points"], gt).sum(0)
+        gt = gt[npts >= 5]
+        keep = det["scores"] >= 0.3
+        boxes = det["boxes"][keep]
+        for g in gt:
+            iou = ops.iou_bev(g[None].astype(np.float32), boxes.astype(np.float32)) \
+                if len(boxes) else np.zeros((1, 0))
+            if iou.size and iou.max() >= 0.5:
+                found += 1
+            else:
+                missed += 1
+    assert found > 0 and missed == 0, (found, missed, hist[-1])

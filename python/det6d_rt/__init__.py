@@ -13,7 +13,8 @@ from ._ext import __version__
 
 __all__ = ["__version__", "ops", "reference", "boxes", "Detector", "Detections"]
 
-_LAZY_MODULES = {"ops", "reference", "boxes", "config", "preprocess", "data", "eval", "sim", "runtime"}
+_LAZY_MODULES = {"ops", "reference", "boxes", "config", "preprocess", "data", "eval", "sim", "runtime",
+                 "zoo", "viz"}
 _LAZY_ATTRS = {"Detector": "runtime", "Detections": "runtime"}
 
 

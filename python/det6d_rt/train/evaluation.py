@@ -18,6 +18,8 @@ import torch
 
 __all__ = ["evaluate_split", "summarize"]
 
+KITTI_IMAGE_SHAPE = (375, 1242)  # image 2 (height, width) where a frame has no image_2 file
+
 
 def summarize(result: dict) -> Dict[str, float]:
     """Flat ``{"Car_3d_R40_moderate": …, "Car_RODS_R40": …}`` from :func:`det6d_rt.eval.evaluate`."""
@@ -39,7 +41,7 @@ def evaluate_split(model, data_root, split: str, cfg, *, max_frames: Optional[in
                    return_raw: bool = False):
     """Score `model` on `split` of the KITTI-layout folder `data_root` (see the module docstring)."""
     from ..data.calib import Calibration
-    from ..data.kitti import lidar_boxes_to_anno, read_label
+    from ..data.kitti import in_image, lidar_boxes_to_anno, read_label
     from ..eval import evaluate
     from ..eval.io import png_shape
     from ..model import predict
@@ -58,12 +60,16 @@ def evaluate_split(model, data_root, split: str, cfg, *, max_frames: Optional[in
             fid = item["frame_id"]
             calib = Calibration.from_file(root / "calib" / f"{fid}.txt")
             img = root / "image_2" / f"{fid}.png"
-            shape = png_shape(img) if img.is_file() else None
+            shape = (png_shape(img) if img.is_file() else None) or KITTI_IMAGE_SHAPE
             with torch.no_grad():
                 det = predict(model, item["points"], preprocessed=True)
             gts[fid] = read_label(root / "label_2" / f"{fid}.txt")
-            dts[fid] = lidar_boxes_to_anno(det["boxes"], calib, names[det["labels"] - 1],
-                                           det["scores"], image_shape=shape)
+            # KITTI evaluates the camera's view: a box outside image 2 has no 2-D box to filter
+            # by difficulty (det6d_rt.data.kitti.result_lines leaves them out the same way)
+            inside = in_image(det["boxes"], calib, shape)
+            dts[fid] = lidar_boxes_to_anno(det["boxes"][inside], calib,
+                                           names[det["labels"][inside] - 1],
+                                           det["scores"][inside], image_shape=shape)
     finally:
         model.train(was_training)
     result = evaluate(gts, dts, classes=tuple(cfg.class_names))
