@@ -196,25 +196,6 @@ class Stepper:
         return (t4 - t0) * 1e3
 
 
-def retain_malloc() -> str:
-    """glibc: keep freed memory for reuse (mmap threshold at its 32 MiB maximum, trim threshold
-    1 GiB, top pad 256 MiB). A training step allocates and frees hundreds of MB of temporaries;
-    with the defaults each large one is a fresh mmap and every page faults in again (measured
-    here: ~10^5 minor faults and 0.2-0.4 s of system time per dense frame at 1 thread, ~10-25 %
-    of the step). Returns what was done, for the printout."""
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError as e:
-        return f"default allocator (no glibc: {e})"
-    m_trim, m_top_pad, m_mmap = -1, -2, -3  # <malloc.h>
-    ok = [libc.mallopt(m_mmap, 32 << 20), libc.mallopt(m_trim, 1 << 30),
-          libc.mallopt(m_top_pad, 256 << 20)]
-    return ("glibc mallopt: mmap threshold 32 MiB, trim threshold 1 GiB, top pad 256 MiB"
-            if all(ok) else f"glibc mallopt failed ({ok})")
-
-
 def vm_hwm_mb() -> float:
     with open("/proc/self/status") as f:
         for line in f:
@@ -226,6 +207,8 @@ def vm_hwm_mb() -> float:
 def rss_child(args) -> None:
     """Child mode: 2 steps of one configuration, then print the process's peak RSS as json."""
     if args.malloc == "retain":
+        from det6d_rt.train._process import retain_malloc
+
         retain_malloc()
     cfg, _ = _setup(args)
     st = Stepper(cfg, args.rss_batch, args.device, args.amp, args.threads)
@@ -279,6 +262,8 @@ def main() -> None:
     if args.rss_grouping:
         rss_child(args)
         return
+
+    from det6d_rt.train._process import retain_malloc
 
     malloc = retain_malloc() if args.malloc == "retain" else "default glibc malloc settings"
 

@@ -50,7 +50,8 @@ def _run(model: Det6DModel, points: np.ndarray, rec, force, score_thresh: Option
 
         post = dataclasses.replace(cfg.post, score_thresh=float(score_thresh))
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, post_processing=post))
-    return post_process(out["cls_scores"].numpy(), out["boxes"].numpy(), cfg)
+    return post_process(out["cls_scores"].float().cpu().numpy(), out["boxes"].float().cpu().numpy(),
+                        cfg)
 
 
 def predict(
