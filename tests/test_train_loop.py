@@ -355,7 +355,8 @@ def test_overfit_four_frames_finds_every_car(small_yaml, sim_data, tmp_path):
     cfg_path = tmp_path / "overfit.yaml"
     cfg_path.write_text(yaml.safe_dump(d, sort_keys=False))
     out = tmp_path / "run"
-    hist = train(_args(cfg_path, sim_data, out, epochs=150, batch_size=2, max_iters=300,
+    # batch 4 = the 4 frames every step: 300 looks at each frame
+    hist = train(_args(cfg_path, sim_data, out, epochs=300, batch_size=4, max_iters=300,
                        lr=0.003))
     assert len(hist) == 300
     from det6d_rt.model import load_model
