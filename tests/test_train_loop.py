@@ -380,3 +380,33 @@ def test_overfit_four_frames_finds_every_car(small_yaml, sim_data, tmp_path):
             else:
                 missed += 1
     assert found > 0 and missed == 0, (found, missed, hist[-1])
+
+
+def test_sigterm_writes_a_checkpoint_and_resumes(small_yaml, sim_data, tmp_path):
+    """`kill` (SIGTERM) of a running det6d-train: exit 130 after writing a checkpoint at the last
+    finished iteration, from which --resume continues."""
+    import signal
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "det6d_rt.train", str(small_yaml), "--data", str(sim_data),
+           "--split", "all", "--out", str(out), "--epochs", "50", "--batch-size", "1",
+           "--ckpt-every", "0", "--threads", "1", "--no-progress"]
+    p = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    log = out / "log.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        if log.is_file() and sum(1 for ln in log.read_text().splitlines() if '"it"' in ln) >= 2:
+            break
+        time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    text = p.communicate(timeout=240)[0]
+    assert p.returncode == 130, text
+    assert "interrupted; a checkpoint was written" in text
+    from det6d_rt.model.checkpoint import read_checkpoint
+    from det6d_rt.train.logging import read_log
+
+    _, meta = read_checkpoint(out / "checkpoints" / "latest.pth")
+    events = [r for r in read_log(out) if r.get("event") == "interrupted"]
+    assert len(events) == 1 and meta["it"] == events[0]["it"] >= 2

@@ -15,7 +15,7 @@ losses of 2K uninterrupted iterations (tested on CPU).
 Checkpoints (``RUN_DIR/checkpoints/``) are the OpenPCDet dict plus our resolved config
 (:func:`det6d_rt.model.save_checkpoint`) and ``scheduler_state`` / ``rng_state`` / ``it_in_epoch`` /
 ``train_args``; written atomically (temp file + rename) every ``ckpt_every`` iterations, at each
-epoch end and on Ctrl-C. A non-finite loss or gradient stops the run with :class:`TrainingDiverged`
+epoch end and on Ctrl-C / SIGTERM. A non-finite loss or gradient stops the run with :class:`TrainingDiverged`
 naming the iteration and the last good checkpoint; a non-finite state is never written.
 """
 
@@ -318,6 +318,7 @@ class Trainer:
                        "resumed_from": str(self.args.resume) if self.args.resume else None})
         history: List[Dict[str, float]] = []
         self.model.train()
+        restore = _terminate_as_interrupt()
         try:
             while self.epoch < self.epochs:
                 t_load = time.perf_counter()
@@ -355,8 +356,26 @@ class Trainer:
             log.event({"event": "interrupted", "it": self.it, "checkpoint": str(path)})
             raise
         finally:
+            restore()
             log.close()
         return history
+
+
+def _terminate_as_interrupt():
+    """SIGTERM (``kill``, a batch scheduler's notice) and SIGINT — which a shell leaves ignored for
+    background jobs — end the run like Ctrl-C: a checkpoint first. Main thread only; returns the
+    function that puts the previous handlers back."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    return lambda: [signal.signal(sig, h) for sig, h in old.items()]
 
 
 def _np_state():
