@@ -86,16 +86,17 @@ def load_checkpoint(path) -> Checkpoint:
 
 
 def _check_finite(state: Dict[str, np.ndarray], key: str) -> np.ndarray:
+    from det6d_rt.ops._validate import first_non_finite
+
     v = state[key]
-    if v.dtype.kind == "f":
-        bad = ~np.isfinite(v)
-        if bad.any():
-            at = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(
-                f"checkpoint tensor '{key}': expected finite values, got {int(bad.sum())} NaN/Inf "
-                f"of {v.size} (first at {at}: {v[at]}); the training diverged or the file is "
-                "corrupt — nothing was exported"
-            )
+    hit = first_non_finite(v)
+    if hit is not None:
+        n, at, value = hit
+        raise ValueError(
+            f"checkpoint tensor '{key}': expected finite values, got {n} NaN/Inf "
+            f"of {v.size} (first at {at}: {value}); the training diverged or the file is "
+            "corrupt — nothing was exported"
+        )
     return v
 
 

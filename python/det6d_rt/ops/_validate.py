@@ -18,6 +18,7 @@ import numpy as np
 __all__ = [
     "as_array",
     "check_finite",
+    "first_non_finite",
     "check_int",
     "check_float",
     "shape_str",
@@ -81,16 +82,27 @@ def as_array(
     return out
 
 
+def first_non_finite(arr: np.ndarray):
+    """None when a float array holds only finite values (or is not float), else
+    ``(count of NaN/Inf, index of the first one, its value)`` — what every "expected finite values"
+    message (ops arguments, checkpoint tensors, artifact weights) reports."""
+    if arr.dtype.kind != "f" or arr.size == 0:
+        return None
+    bad = ~np.isfinite(arr)
+    if not bad.any():
+        return None
+    at = tuple(int(i) for i in np.argwhere(bad)[0])
+    return int(bad.sum()), at, arr[at]
+
+
 def check_finite(arr: np.ndarray, name: str) -> None:
     """Raise ValueError naming the first row (leading index) that holds NaN or Inf."""
-    if arr.dtype.kind != "f" or arr.size == 0:
+    hit = first_non_finite(arr)
+    if hit is None:
         return
-    ok = np.isfinite(arr)
-    if ok.all():
-        return
-    bad = np.argwhere(~ok)[0]
+    _, bad, value = hit
     where = shape_str(bad[:-1]) if arr.ndim > 1 else shape_str(bad)
-    raise ValueError(f"{name}: expected finite values, got {arr[tuple(bad)]} at row {where}")
+    raise ValueError(f"{name}: expected finite values, got {value} at row {where}")
 
 
 def check_int(value, name: str, *, low: Optional[int] = None, high: Optional[int] = None) -> int:

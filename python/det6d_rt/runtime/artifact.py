@@ -46,6 +46,8 @@ from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from ..ops._validate import first_non_finite
+
 __all__ = [
     "SCHEMA_VERSION",
     "FORMAT",
@@ -279,12 +281,12 @@ def load_mlp_weights(manifest: Dict[str, Any]) -> Dict[str, np.ndarray]:
                 f"{file}: array '{k}': expected a 1-D or 2-D float32 array, got dtype {v.dtype} "
                 f"shape {v.shape}"
             )
-        bad = ~np.isfinite(v)
-        if bad.any():
-            at = tuple(int(i) for i in np.argwhere(bad)[0])
+        hit = first_non_finite(v)
+        if hit is not None:
+            n, at, value = hit
             raise ArtifactError(
-                f"{file}: array '{k}': expected finite values, got {int(bad.sum())} NaN/Inf "
-                f"(first at {at}: {v[at]}); the file is corrupt or the model diverged"
+                f"{file}: array '{k}': expected finite values, got {n} NaN/Inf "
+                f"(first at {at}: {value}); the file is corrupt or the model diverged"
             )
     return arrays
 
