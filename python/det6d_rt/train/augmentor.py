@@ -139,6 +139,11 @@ def _range(
     return lo, hi
 
 
+def _angle_range(v, path):
+    """An angle range in radians within ±2π; a scalar a means [-a, a]."""
+    return _range(v, path, symmetric_scalar=True, low=-2 * math.pi, high=2 * math.pi)
+
+
 def _name_counts(v, path: str) -> Tuple[Tuple[str, int], ...]:
     """['Car:15', 'Pedestrian: 8'] → (('Car', 15), ('Pedestrian', 8))."""
     out = []
@@ -420,14 +425,7 @@ class RotationStep:
     def parse(cls, d, path: str) -> "RotationStep":
         k = _Keys(d, path, ("NAME", "WORLD_ROT_ANGLE", "ENABLE_PROB"))
         return cls(
-            angle=k.get(
-                "WORLD_ROT_ANGLE",
-                _range,
-                required=True,
-                symmetric_scalar=True,
-                low=-2 * math.pi,
-                high=2 * math.pi,
-            ),
+            angle=k.get("WORLD_ROT_ANGLE", _angle_range, required=True),
             prob=k.get("ENABLE_PROB", _num, 1.0, low=0.0, high=1.0),
         )
 
@@ -487,14 +485,7 @@ class BoxNoiseStep:
         return cls(
             loc_noise=loc3,  # type: ignore[arg-type]
             scale=scale,
-            rotation=k.get(
-                "ROTATION_RANGE",
-                _range,
-                (0.0, 0.0),
-                symmetric_scalar=True,
-                low=-2 * math.pi,
-                high=2 * math.pi,
-            ),
+            rotation=k.get("ROTATION_RANGE", _angle_range, (0.0, 0.0)),
             prob=k.get("ENABLE_PROB", _num, 1.0, low=0.0, high=1.0),
         )
 
