@@ -644,24 +644,6 @@ def test_closed_pipe_ends_quietly():
     assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
-def test_demo_cache_key_follows_the_sources(tmp_path):
-    from det6d_rt.cli import _demo_key, _demo_sources
-
-    src = _demo_sources()
-    names = {p.name for p in src}
-    assert {"exporter.py", "plan.py", "artifact.py", "config.py", "det6d_car.yaml"} <= names
-    copies = []
-    for i, f in enumerate(src):
-        c = tmp_path / str(i) / f.name
-        c.parent.mkdir()
-        c.write_bytes(f.read_bytes())
-        copies.append(c)
-    assert _demo_key(copies) == _demo_key() and len(_demo_key()) == 12
-    exporter = next(c for c in copies if c.name == "exporter.py")
-    exporter.write_bytes(exporter.read_bytes() + b"\n# a later commit\n")
-    assert _demo_key(copies) != _demo_key()
-
-
 def test_help_texts(capsys):
     from det6d_rt.runtime.__main__ import main as run_main
     from det6d_rt.sim.cli import main as sim_main

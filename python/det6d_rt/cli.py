@@ -1,9 +1,11 @@
 """``det6d-rt`` command line: ``demo`` (the main job on built-in data) and ``info``.
 
-``det6d-rt demo`` exports the bundled demo model (the default Det6D config with seeded RANDOM weights —
-a trained model replaces it in a later release) once into a cache folder, then runs the torch-free
-detector on the built-in scan and prints the detections and the latency per stage. Exporting needs the
-``export`` extra (torch, onnx); running the artifact afterwards needs neither.
+``det6d-rt demo [SCAN]`` runs the shipped model (the zoo's ``det6d_car_sim``) on the built-in simulated
+sloped scene, or on SCAN (a KITTI ``.bin`` or an (N, 4) ``.npy``; ``--calib`` / ``--label`` add the
+camera crop and the ground truth), and prints the detections with yaw / pitch / roll in degrees beside
+the ground truth, the latency of each stage in milliseconds, and the path of a picture
+(:mod:`det6d_rt.demo`). Without a shipped model it falls back to a RANDOM-weight artifact exported
+once into a cache folder (the ``export`` extra) and says so.
 ``det6d-rt demo --ops`` times the SA1 point ops alone (no torch, no model).
 ``det6d-rt info`` prints the versions, the CPU, the SIMD paths the C++ kernels take and the threads.
 """
@@ -11,7 +13,6 @@ detector on the built-in scan and prints the detections and the latency per stag
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import platform
 import sys
@@ -61,57 +62,6 @@ def demo_ops(threads: int) -> int:
     for name, ms, what in rows:
         print(f"  {name:<{width}}  {ms:8.3f} ms   {what}")
     return 0
-
-
-def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "det6d_rt"
-
-
-def _demo_sources() -> List[Path]:
-    """What the demo artifact is made of: the exporter, the model the random weights are drawn for,
-    the runtime's manifest contract, the config code and the shipped default config."""
-    import det6d_export
-
-    here = Path(__file__).resolve().parent
-    files = sorted(Path(det6d_export.__file__).resolve().parent.glob("*.py"))
-    files += sorted((here / "model").glob("*.py"))
-    files += [here / "runtime" / "artifact.py", here / "config.py", here / "box_coder.py"]
-    return files + [here / "configs" / "det6d_car.yaml"]
-
-
-def _demo_key(sources: Optional[List[Path]] = None) -> str:
-    """Content hash (12 hex digits) of the version and the demo's source files: a commit that
-    changes any of them gets a fresh export instead of a stale cached one (the package version
-    alone does not change between commits)."""
-    h = hashlib.sha256(__version__.encode())
-    for f in _demo_sources() if sources is None else sources:
-        h.update(f.name.encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
-
-
-def demo_detector(artifact: Optional[Path], threads: Optional[int], repeats: int) -> int:
-    """Export the bundled random-weight model if needed, then detect on the built-in scan."""
-    if artifact is None:
-        try:
-            from det6d_export.cli import main as export_main
-        except ImportError as e:  # the export package ships in the wheel; torch / onnx may not
-            print(f"det6d-rt demo: cannot export the demo model ({e})", file=sys.stderr)
-            return 2
-        artifact = _cache_dir() / f"demo_det6d_car_seed0_{_demo_key()}.det6d"
-        if not (artifact / "manifest.json").is_file():
-            print(f"exporting the bundled demo model (random weights, seed 0) to {artifact} ...")
-            code = export_main(
-                ["--random-weights", "0", "-o", str(artifact), "--no-verify", "--quiet"])
-            if code != 0:
-                return code
-    from .runtime.__main__ import main as run_main
-
-    args = [str(artifact), "--repeats", str(repeats)]
-    if threads is not None:
-        args += ["--threads", str(threads)]
-    return run_main(args)
 
 
 def _cpu_model() -> str:
@@ -187,11 +137,24 @@ def _main(argv: Optional[List[str]] = None) -> int:
         prog="det6d-rt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    p_demo = sub.add_parser("demo", help="run the detector on the built-in scan and print timings")
-    p_demo.add_argument("--artifact", type=Path, default=None,
-                        help="an exported artifact (default: the bundled random-weight demo model)")
+    p_demo = sub.add_parser(
+        "demo", help="run the shipped model on the built-in sloped scene (or SCAN), print the "
+                     "detections and timings, draw a picture")
+    p_demo.add_argument("scan", type=Path, nargs="?", default=None,
+                        help="KITTI velodyne .bin or (N, 4) .npy (default: the built-in simulated "
+                             "sloped scene, with its ground truth)")
+    p_demo.add_argument("--calib", type=Path, default=None,
+                        help="KITTI calibration of SCAN (the camera crop the model was trained on)")
+    p_demo.add_argument("--label", type=Path, default=None,
+                        help="KITTI label of SCAN (needs --calib): the ground truth beside the boxes")
+    p_demo.add_argument("--artifact", default=None,
+                        help="an exported artifact folder or zoo name (default: det6d_car_sim)")
+    p_demo.add_argument("--picture", type=Path, default=None,
+                        help="PNG to write (default: ~/.cache/det6d_rt/demo/<scan>.png)")
+    p_demo.add_argument("--no-picture", action="store_true", help="do not draw the picture")
     p_demo.add_argument("--threads", type=int, default=None, help="thread budget (default: all cores)")
-    p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (median is printed)")
+    p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (medians are printed)")
+    p_demo.add_argument("--top", type=int, default=15, help="detections to print")
     p_demo.add_argument("--ops", action="store_true", help="time the SA1 point ops only (no model)")
     sub.add_parser(
         "info", help="print versions (numpy, onnxruntime), CPU model, SIMD paths and threads")
@@ -199,7 +162,15 @@ def _main(argv: Optional[List[str]] = None) -> int:
     if args.command == "demo":
         if args.ops:
             return demo_ops(args.threads or 2)
-        return demo_detector(args.artifact, args.threads, args.repeats)
+        for flag, v in (("--threads", args.threads), ("--repeats", args.repeats),
+                        ("--top", args.top)):
+            if v is not None and v < 1:
+                parser.error(f"{flag}: expected >= 1, got {v}")
+        from .demo import run_demo
+
+        return run_demo(args.scan, artifact=args.artifact, calib=args.calib, label=args.label,
+                        picture=args.picture, threads=args.threads, repeats=args.repeats,
+                        top=args.top, no_picture=args.no_picture)
     if args.command == "info":
         info()
         return 0
