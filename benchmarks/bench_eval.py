@@ -79,14 +79,11 @@ def main() -> None:
     gts, dts = [f[0] for f in frames], [f[1] for f in frames]
     rows = []
     g9, d9 = ov._pseudo(gts[0]), ov._pseudo(dts[0])
-    if ov._iou_fn("iou_bev") is not None:
-        t = timeit(lambda: ov._bev_inter(g9, d9), repeats=200)
-        rows.append(
-            {"item": f"BEV overlap {len(g9)}x{len(d9)} compiled", "median_ms": t["median_ms"]}
-        )
+    t = timeit(lambda: ov._bev_inter(g9, d9), repeats=200)
+    rows.append({"item": f"BEV overlap {len(g9)}x{len(d9)} compiled", "median_ms": t["median_ms"]})
     t = timeit(lambda: ov._bev_inter(g9, d9, use_ops=False), repeats=200)
     rows.append(
-        {"item": f"BEV overlap {len(g9)}x{len(d9)} numpy fallback", "median_ms": t["median_ms"]}
+        {"item": f"BEV overlap {len(g9)}x{len(d9)} numpy reference", "median_ms": t["median_ms"]}
     )
     metrics = ["bbox", "bev", "3d"] + (["9dof"] if full_pose_iou_available() else [])
     t0 = time.perf_counter()

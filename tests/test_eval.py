@@ -1,6 +1,5 @@
 """KITTI AP / R3DM / 9-DoF AP from first principles: hand-computed matching, ignore rules,
-thresholds,
-both interpolations, and the R3DM numbers of a hand-built case."""
+thresholds, both interpolations, and the R3DM numbers of a hand-built case."""
 
 from __future__ import annotations
 
@@ -10,16 +9,12 @@ import numpy as np
 import pytest
 from helpers import assert_close
 
+from det6d_rt import reference
 from det6d_rt.data.kitti import empty_anno, read_label, write_label
-from det6d_rt.eval import evaluate, format_table, full_pose_iou_available, rods, to_json
+from det6d_rt.eval import evaluate, format_table, rods, to_json
 from det6d_rt.eval import kitti as ke
 from det6d_rt.eval import overlaps as ov
 from det6d_rt.eval.io import fill_missing_bboxes, load_eval_inputs
-
-needs_iou3d = pytest.mark.skipif(
-    not full_pose_iou_available(), reason="compiled iou_3d not available"
-)
-
 
 def anno(
     n,
@@ -84,17 +79,16 @@ def _shapely_inter(a, b):
     return np.array([[poly(x).intersection(poly(y)).area for y in b] for x in a])
 
 
-def test_rect_intersection_matches_shapely(rng):
+def test_reference_bev_intersection_matches_shapely(rng):
     a = np.c_[rng.uniform(-2, 2, (40, 2)), rng.uniform(0.3, 4, (40, 2)), rng.uniform(-4, 4, 40)]
     b = np.c_[rng.uniform(-2, 2, (30, 2)), rng.uniform(0.3, 4, (30, 2)), rng.uniform(-4, 4, 30)]
     b[0] = a[0]  # identical pair
     b[1] = a[1] + [0, 0, 0, 0, np.pi / 2]  # crossed
-    assert_close(ov.rect_intersection_area(a, b), _shapely_inter(a, b), atol=1e-9, name="area")
+    got = reference.bev_intersection_areas(a, b)
+    assert_close(got, _shapely_inter(a, b), atol=1e-9, name="area")
 
 
-def test_bev_fallback_agrees_with_compiled(rng):
-    if ov._iou_fn("iou_bev") is None:
-        pytest.skip("compiled iou_bev not available")
+def test_compiled_bev_overlap_agrees_with_reference(rng):
     g = anno(6, x=rng.uniform(-3, 3, 6), z=rng.uniform(18, 22, 6), ry=rng.uniform(-3, 3, 6))
     d = anno(5, x=rng.uniform(-3, 3, 5), z=rng.uniform(18, 22, 5), ry=rng.uniform(-3, 3, 5))
     a9, b9 = ov._pseudo(g), ov._pseudo(d)
@@ -124,7 +118,6 @@ def test_official_3d_iou_heights_are_camera_y_down():
     assert_close(ov.bev_overlap(g, d2), [[4 / 12]])
 
 
-@needs_iou3d
 def test_full_pose_iou_reduces_to_official_when_upright(rng):
     g = anno(
         5,
@@ -372,7 +365,6 @@ def test_rods_formula():
     assert_close(rods(100.0, 100.0, 100.0, 100.0), 100.0)
 
 
-@needs_iou3d
 def test_9dof_ap_sees_pitch_errors_that_7dof_misses():
     # heading along the camera z axis (LiDAR x): pitch tilts the 4 m length about the bottom centre
     gts = [anno(4, ry=-np.pi / 2, pitch=np.deg2rad(15)) for _ in range(20)]

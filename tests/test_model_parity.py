@@ -177,15 +177,15 @@ def test_layer_by_layer_head(case):
         res0["indices"], ref["final_thr0_point_indices"], name="final_thr0_point_indices")
 
 
-def test_exact_nms_fallback_matches(case):
-    """The numpy float64 polygon NMS (used without the compiled NMS) gives case_a's keep list."""
-    from det6d_rt.model.postprocess import _nms_numpy
+def test_exact_nms_reference_matches(case):
+    """The numpy float64 polygon NMS (det6d_rt.reference.nms_bev) gives case_a's keep list."""
+    from det6d_rt.reference import nms_bev
 
     _, _, ref = case
     s = ref["head_cls_scores"][:, 0]
     cand = np.flatnonzero(s >= np.float32(0.1))
     order = cand[np.argsort(-s[cand], kind="stable")]
-    keep = order[_nms_numpy(ref["head_box_preds"][order], s[order], 0.01)]
+    keep = order[nms_bev(ref["head_box_preds"][order], s[order], 0.01)]
     assert_same_indices(keep, ref["final_point_indices"], name="nms keep")
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import assert_same_indices
+from helpers import assert_close, assert_same_indices
 
-from det6d_rt import ops
+from det6d_rt import ops, reference
 
 
 def ref_nms(iou, scores, thr, pre=None, post=None):
@@ -41,6 +41,15 @@ def test_matches_plain_greedy(rng, thr, kind):
     got = ops.nms(b, s, thr, kind=kind)
     assert_same_indices(got, ref_nms(iou, s, thr))
     assert got.dtype == np.int64
+
+
+@pytest.mark.parametrize("thr", [0.01, 0.1, 0.5])
+def test_matches_exact_polygon_reference(rng, thr):
+    """The compiled NMS keeps what det6d_rt.reference.nms_bev (float64 polygon clipping) keeps."""
+    b, s = detections(rng, 200)
+    assert_same_indices(ops.nms(b, s, thr), reference.nms_bev(b, s, thr))
+    want = np.array([[reference.bev_iou(x, y) for y in b[:40]] for x in b[:40]])
+    assert_close(ops.iou_bev(b[:40], b[:40]), want, atol=1e-5, name="iou_bev")
 
 
 def test_pre_and_post_max_size(rng):

@@ -1,13 +1,18 @@
-"""Plain-numpy reference implementations of the point ops: slow, simple, and the definition of "exact".
+"""Plain-numpy reference implementations of the ops: slow, simple, and the definition of "exact".
 
-Each function mirrors one op of :mod:`det6d_rt.ops` for a single cloud (no batch axis) and follows
-DESIGN.md §4 literally, in float32 where the official CUDA kernels compute in float32:
+Point ops. Each function mirrors one op of :mod:`det6d_rt.ops` for a single cloud (no batch axis)
+and follows DESIGN.md §4 literally, in float32 where the official CUDA kernels compute in float32:
 
 * squared distance = ``(dx*dx + dy*dy) + dz*dz`` rounded after every operation (no FMA), with
   ``d = neighbour - centre``; radii are squared in float32 (``float32(r) * float32(r)``);
 * arg-max ties go to the lowest index (``np.argmax`` semantics);
 * ball / shell query accepts ``r_in² <= d² < r_out²``, keeps the first ``k`` hits in index order, pads
   cyclically with the hits, and gives all-zero indices with count 0 for an empty group.
+
+Rotated BEV rectangles (:func:`bev_intersection_areas`, :func:`bev_iou`, :func:`nms_bev`): exact
+float64 polygon clipping (Sutherland–Hodgman) of the footprints (x, y, dx, dy, rz); the greedy NMS
+visits boxes by descending score (stable) and drops a box whose BEV IoU with a kept box is > thr.
+With exact IoUs it keeps case A's official lists (the compiled ``ops.nms`` is checked against it).
 
 Tests and benchmarks compare the C++ ops against these element for element. They are shipped in the
 package (numpy only) so that tests need no path tricks, as pytorch3d ships its naive FPS.
@@ -29,6 +34,12 @@ __all__ = [
     "group_points_ragged",
     "segment_max",
     "group_ragged_hoisted",
+    "bev_rectangle",
+    "clip_convex_polygon",
+    "polygon_area",
+    "bev_intersection_areas",
+    "bev_iou",
+    "nms_bev",
 ]
 
 _F32 = np.float32
@@ -212,3 +223,98 @@ def group_ragged_hoisted(
             rows[t] = point_terms[indices[i, j]] - center_terms[i]
             t += 1
     return rows, offsets
+
+
+# ---- rotated BEV rectangles ------------------------------------------------------------------
+
+
+def bev_rectangle(rect) -> np.ndarray:
+    """(4, 2) float64 counter-clockwise corners of the rectangle ``(cx, cy, length, width, angle)``.
+
+    Length runs along the rotated x axis, width along the rotated y axis (angle counter-clockwise).
+    """
+    x, y, dx, dy, rz = (float(v) for v in rect[:5])
+    c, s = np.cos(rz), np.sin(rz)
+    local = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]]) * (dx, dy)
+    return local @ np.array([[c, s], [-s, c]]) + (x, y)
+
+
+def clip_convex_polygon(subject: np.ndarray, clipper: np.ndarray) -> np.ndarray:
+    """Sutherland–Hodgman: the part of convex polygon `subject` (P, 2) inside convex CCW `clipper`.
+
+    A point on a clipping edge counts as inside. Returns (Q, 2); Q < 3 means no area.
+    """
+    out = subject
+    n = len(clipper)
+    for i in range(n):
+        if len(out) == 0:
+            break
+        a, b = clipper[i], clipper[(i + 1) % n]
+        e = b - a
+        side = e[0] * (out[:, 1] - a[1]) - e[1] * (out[:, 0] - a[0])  # >= 0: inside (left of a→b)
+        new = []
+        m = len(out)
+        for j in range(m):
+            p, q = out[j], out[(j + 1) % m]
+            sp, sq = side[j], side[(j + 1) % m]
+            if sp >= 0:
+                new.append(p)
+            if (sp >= 0) != (sq >= 0):
+                t = sp / (sp - sq)
+                new.append(p + t * (q - p))
+        out = np.array(new) if new else np.zeros((0, 2))
+    return out
+
+
+def polygon_area(poly: np.ndarray) -> float:
+    """Area of a simple polygon (P, 2) by the shoelace formula; 0 for fewer than 3 vertices."""
+    if len(poly) < 3:
+        return 0.0
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def bev_intersection_areas(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, M) float64 intersection areas of rectangles (N, 5) and (M, 5) ``cx, cy, l, w, angle``."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 5)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 5)
+    ra = [bev_rectangle(r) for r in a]
+    rb = [bev_rectangle(r) for r in b]
+    out = np.zeros((len(a), len(b)))
+    for i, p in enumerate(ra):
+        for j, q in enumerate(rb):
+            out[i, j] = polygon_area(clip_convex_polygon(p, q))
+    return out
+
+
+def bev_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Exact float64 BEV IoU of two boxes (rows ``x, y, z, dx, dy, dz, rz, ...``; z, dz unused)."""
+    ra, rb = bev_rectangle(a[[0, 1, 3, 4, 6]]), bev_rectangle(b[[0, 1, 3, 4, 6]])
+    inter = polygon_area(clip_convex_polygon(ra, rb))
+    union = float(a[3] * a[4]) + float(b[3] * b[4]) - inter
+    return inter / max(union, 1e-8)
+
+
+def nms_bev(boxes: np.ndarray, scores: np.ndarray, thr: float) -> np.ndarray:
+    """(K,) int64 rows kept by greedy rotated-BEV NMS, in descending score order (stable ties).
+
+    `boxes` (N, >= 7); a box is dropped when its :func:`bev_iou` with a kept box is > `thr`.
+    """
+    boxes = np.asarray(boxes, dtype=np.float64)
+    order = np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+    # circumscribed-circle test: boxes whose circles do not meet cannot overlap
+    radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    suppressed = np.zeros(len(boxes), dtype=bool)
+    keep = []
+    for pos, i in enumerate(order):
+        if suppressed[i]:
+            continue
+        keep.append(int(i))
+        rest = order[pos + 1 :]
+        rest = rest[~suppressed[rest]]
+        dist = np.hypot(boxes[rest, 0] - boxes[i, 0], boxes[rest, 1] - boxes[i, 1])
+        near = rest[dist < radius[rest] + radius[i]]
+        for j in near:
+            if bev_iou(boxes[i], boxes[j]) > thr:
+                suppressed[j] = True
+    return np.asarray(keep, dtype=np.int64)

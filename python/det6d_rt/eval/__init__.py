@@ -36,10 +36,9 @@ Annos = Union[Sequence[dict], Dict[str, dict]]
 
 
 def full_pose_iou_available() -> bool:
-    """True when the compiled full-pose 3D IoU (``det6d_rt.ops.iou_3d``) needed by the 9-DoF AP
-    loads.
-    """
-    return overlaps._iou_fn("iou_3d") is not None
+    """True: the full-pose 3D IoU of the 9-DoF AP (``det6d_rt.ops.iou_3d``) is compiled into the
+    package, which does not import without it. Kept for callers that still branch on it."""
+    return True
 
 
 def _align(gt: Annos, dt: Annos):
@@ -80,11 +79,10 @@ def evaluate(
     Parameters
     ----------
     gt, dt : lists of annos (same length and order) or {frame id: anno} dicts (a detection frame
-    with
-        no ground-truth frame is an error; a ground-truth frame without detections has none).
+        with no ground-truth frame is an error; a ground-truth frame without detections has none).
     classes : classes to evaluate (names of :data:`CLASS_NAMES`).
-    metrics : subset of ("bbox", "bev", "3d", "9dof"); "auto" = all four, "9dof" only when
-        :func:`full_pose_iou_available`. "bbox" includes AOS when the detections carry alphas.
+    metrics : subset of ("bbox", "bev", "3d", "9dof"); "auto" = all four. "bbox" includes AOS when
+        the detections carry alphas.
     r3dm : also the centre-distance metrics (AP_cd, ATS, ASS, AOS, RODS).
     sources : optional (gt names, dt names), one per frame (e.g. the label / result file paths):
         what error messages call the frames; default ``gt[<frame>]`` / ``dt[<frame>]``.
@@ -128,7 +126,7 @@ def evaluate(
     for a in gts + dts:
         a["_name_lower"] = np.char.lower(a["name"])
     if metrics == "auto":
-        metrics = ["bbox", "bev", "3d"] + (["9dof"] if full_pose_iou_available() else [])
+        metrics = ["bbox", "bev", "3d", "9dof"]
     metrics = list(metrics)
     for m in metrics:
         if m not in ("bbox", "bev", "3d", "9dof"):

@@ -10,23 +10,21 @@ rectified camera frame onto LiDAR-style axes ("pseudo-LiDAR", x = z_cam, y = -x_
 no calibration needed, and the 9-DoF boxes built there reduce exactly to the official 7-DoF boxes
 when pitch = roll = 0.
 
-Which IoU code runs. Rotated BEV overlaps use the compiled ``iou_bev`` and the full-pose 3D IoU the
-compiled ``iou_3d`` (the public ``det6d_rt.ops`` wrappers when present, else the ``_ext`` bindings);
-the BEV overlap falls back to the exact numpy polygon clipping below
-(:func:`rect_intersection_area`) when the extension is missing. ``iou_3d`` has no fallback (the
-9-DoF AP is then unavailable).
+Which IoU code runs. Rotated BEV overlaps use the compiled ``ops.iou_bev`` and the full-pose 3D IoU
+the compiled ``ops.iou_3d``; :func:`det6d_rt.reference.bev_intersection_areas` (exact numpy polygon
+clipping) is the reference the BEV path is tested against.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .. import ops, reference
 from ..boxes import rotation_matrices
 
 __all__ = [
     "image_box_overlap",
     "camera_to_pseudo_lidar",
-    "rect_intersection_area",
     "bev_overlap",
     "official_3d_overlap",
     "center_distance_score",
@@ -83,107 +81,21 @@ def camera_to_pseudo_lidar(location, dimensions, rotation_y, pitch=None, roll=No
     return np.concatenate([centre, np.stack([l, w, h, rz, ry, rx], axis=1)], axis=1)
 
 
-def _rect_corners(r: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) counter-clockwise corners of rectangles (N, 5) ``cx, cy, length, width, angle``."""
-    c, s = np.cos(r[:, 4]), np.sin(r[:, 4])
-    hx = np.array([0.5, -0.5, -0.5, 0.5])[None] * r[:, 2:3]
-    hy = np.array([0.5, 0.5, -0.5, -0.5])[None] * r[:, 3:4]
-    x = r[:, 0:1] + c[:, None] * hx - s[:, None] * hy
-    y = r[:, 1:2] + s[:, None] * hx + c[:, None] * hy
-    return np.stack([x, y], axis=-1)
-
-
-def _inside(pts: np.ndarray, poly: np.ndarray, eps: float) -> np.ndarray:
-    """pts (P, K, 2) inside convex CCW quads poly (P, 4, 2) (boundary counts as inside)."""
-    e0 = poly
-    e1 = np.roll(poly, -1, axis=1)
-    ex = (e1 - e0)[:, None]  # (P, 1, 4, 2)
-    d = pts[:, :, None] - e0[:, None]  # (P, K, 4, 2)
-    cross = ex[..., 0] * d[..., 1] - ex[..., 1] * d[..., 0]
-    return np.all(cross >= -eps[:, :, None], axis=2)
-
-
-def rect_intersection_area(a: np.ndarray, b: np.ndarray, *, chunk: int = 4096) -> np.ndarray:
-    """(N, M) exact intersection areas of rotated rectangles (N, 5) and (M, 5) ``cx, cy, l, w,
-    angle``.
-
-    Numpy fallback of the C++ BEV IoU: the intersection polygon's vertices are the corners of each
-    rectangle inside the other plus the edge-edge crossings; they are sorted by angle about their
-    mean and summed with the shoelace formula (repeated vertices add zero area).
-    """
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 5)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 5)
-    n, m = a.shape[0], b.shape[0]
-    out = np.zeros((n, m))
-    if n == 0 or m == 0:
-        return out
-    ca, cb = _rect_corners(a), _rect_corners(b)
-    ia, ib = np.repeat(np.arange(n), m), np.tile(np.arange(m), n)
-    flat = out.reshape(-1)
-    for s in range(0, n * m, chunk):
-        pa, pb = ca[ia[s : s + chunk]], cb[ib[s : s + chunk]]
-        scale = np.maximum(np.abs(pa).max(axis=(1, 2)), np.abs(pb).max(axis=(1, 2)))[:, None] + 1.0
-        eps = 1e-9 * scale**2
-        in_a = _inside(pb, pa, eps)  # corners of b inside a
-        in_b = _inside(pa, pb, eps)
-        # Edge-edge crossings: a-edge i (p, p + r) and b-edge j (q, q + t).
-        p = pa[:, :, None]
-        r = (np.roll(pa, -1, axis=1) - pa)[:, :, None]
-        q = pb[:, None]
-        t = (np.roll(pb, -1, axis=1) - pb)[:, None]
-        rxt = r[..., 0] * t[..., 1] - r[..., 1] * t[..., 0]
-        qp = q - p
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = (qp[..., 0] * t[..., 1] - qp[..., 1] * t[..., 0]) / rxt
-            v = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / rxt
-        ok = (np.abs(rxt) > 1e-12) & (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1)
-        u = np.where(ok, u, 0.0)  # parallel edges give inf / nan: never used
-        cross_pts = (p + u[..., None] * r).reshape(-1, 16, 2)
-        pts = np.concatenate([pa, pb, cross_pts], axis=1)  # (P, 24, 2)
-        valid = np.concatenate([in_b, in_a, ok.reshape(-1, 16)], axis=1)
-        cnt = valid.sum(axis=1)
-        pts = np.where(valid[..., None], pts, 0.0)
-        centre = pts.sum(axis=1) / np.maximum(cnt, 1)[:, None]
-        rel = pts - centre[:, None]
-        ang = np.where(valid, np.arctan2(rel[..., 1], rel[..., 0]), np.inf)
-        order = np.argsort(ang, axis=1, kind="stable")
-        rel = np.take_along_axis(rel, order[..., None], axis=1)
-        valid = np.take_along_axis(valid, order, axis=1)
-        rel = np.where(valid[..., None], rel, rel[:, :1])  # pad with the first vertex
-        nxt = np.roll(rel, -1, axis=1)
-        area = 0.5 * np.sum(rel[..., 0] * nxt[..., 1] - rel[..., 1] * nxt[..., 0], axis=1)
-        flat[s : s + chunk] = np.where(cnt >= 3, np.abs(area), 0.0)
-    return out
-
-
-def _iou_fn(name: str):
-    """The public ``det6d_rt.ops.<name>`` when present, else the compiled binding, else None."""
-    try:
-        from .. import ops
-    except ImportError:  # compiled extension missing: numpy paths only
-        return None
-    fn = getattr(ops, name, None)
-    if fn is None:
-        try:
-            from .. import _ext
-        except ImportError:
-            return None
-        fn = getattr(_ext, name, None)
-    return fn
-
-
 def _bev_inter(a9: np.ndarray, b9: np.ndarray, use_ops: bool = True) -> np.ndarray:
-    """(N, M) BEV intersection areas of pseudo-LiDAR boxes (yaw only)."""
-    fn = _iou_fn("iou_bev") if use_ops else None
-    if fn is not None and len(a9) and len(b9):
-        iou = np.asarray(
-            fn(np.ascontiguousarray(a9[:, :7]), np.ascontiguousarray(b9[:, :7])), dtype=np.float64
-        )
-        area_a = a9[:, 3] * a9[:, 4]
-        area_b = b9[:, 3] * b9[:, 4]
-        # iou = I / (A + B - I)  ⇒  I = iou (A + B) / (1 + iou)
-        return iou * (area_a[:, None] + area_b[None, :]) / (1.0 + iou)
-    return rect_intersection_area(a9[:, [0, 1, 3, 4, 6]], b9[:, [0, 1, 3, 4, 6]])
+    """(N, M) BEV intersection areas of pseudo-LiDAR boxes (yaw only); ``use_ops=False``: the
+    numpy reference (tests and benchmarks compare the two)."""
+    if not use_ops:
+        return reference.bev_intersection_areas(a9[:, [0, 1, 3, 4, 6]], b9[:, [0, 1, 3, 4, 6]])
+    if len(a9) == 0 or len(b9) == 0:
+        return np.zeros((len(a9), len(b9)))
+    iou = np.asarray(
+        ops.iou_bev(np.ascontiguousarray(a9[:, :7]), np.ascontiguousarray(b9[:, :7])),
+        dtype=np.float64,
+    )
+    area_a = a9[:, 3] * a9[:, 4]
+    area_b = b9[:, 3] * b9[:, 4]
+    # iou = I / (A + B - I)  ⇒  I = iou (A + B) / (1 + iou)
+    return iou * (area_a[:, None] + area_b[None, :]) / (1.0 + iou)
 
 
 def _pseudo(anno: dict, full_pose: bool = False) -> np.ndarray:
@@ -244,12 +156,9 @@ def full_pose_3d_overlap(gt: dict, dt: dict) -> np.ndarray:
     a, b = _pseudo(gt, True), _pseudo(dt, True)
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)))
-    fn = _iou_fn("iou_3d")
-    if fn is None:
-        raise RuntimeError(
-            "the 9-DoF AP needs det6d_rt.ops.iou_3d (compiled extension not available)"
-        )
-    return np.asarray(fn(np.ascontiguousarray(a), np.ascontiguousarray(b)), dtype=np.float64)
+    return np.asarray(
+        ops.iou_3d(np.ascontiguousarray(a), np.ascontiguousarray(b)), dtype=np.float64
+    )
 
 
 def aligned_box_iou(dims_a: np.ndarray, dims_b: np.ndarray) -> np.ndarray:
