@@ -265,3 +265,40 @@ def test_huge_log_sizes_decode_to_inf_and_any_float_is_safe():
     assert got.shape == (3, 9) and got[2, 6] == np.float32(0.25) * np.float32(2 * np.pi / 12)
     with pytest.raises(ValueError, match=r"codes: expected finite values, got nan at row \(0,\)"):
         ops.decode_boxes(bad, np.zeros((3, 3), np.float32))
+
+
+def test_box_code_is_a_leaf():
+    """det6d_rt.box_code imports neither the config nor the ops (every coder reads it)."""
+    import subprocess
+    import sys
+
+    from helpers import child_env
+
+    code = ("import sys, det6d_rt.box_code; "
+            "print(sorted(m for m in sys.modules if m.startswith('det6d_rt.')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=child_env(), check=True).stdout
+    # the package itself loads the compiled _ext (its __version__); nothing else comes in
+    assert eval(out) == ["det6d_rt._ext", "det6d_rt.box_code"]
+
+
+def test_from_keys_is_the_one_pitch_rule():
+    from det6d_rt import config as C
+
+    assert BoxCode.from_keys().pitch == "ground_aware"
+    assert BoxCode.from_keys(minus=True).pitch == "ground_aware_minus"
+    assert BoxCode.from_keys(ground_aware=False, roll="direct").code_size == 32
+    assert BoxCode.from_keys("PointBinResidualCoder", minus=True) == BoxCode(pitch="none")
+    with pytest.raises(ValueError, match="name: expected one of"):
+        BoxCode.from_keys("ResidualCoder")
+    with pytest.raises(ValueError, match="roll: a roll column needs"):
+        BoxCode.from_openpcdet({"name": "PointBinResidualCoder", "use_mean_size": False,
+                                "roll": "direct"})
+    # the yaml section reads the same rule, mean sizes or not (they scale values, not columns)
+    section = C.BoxCoderConfig(ground_aware=False, roll="direct", use_mean_size=True,
+                               mean_size=((3.9, 1.6, 1.56),))
+    assert section.code == BoxCode(pitch="direct", roll="direct")
+    assert section.pitch == "direct" and section.code_size == 32
+    # the C++ decoder's mode numbers (det6d::BoxCode): one table, one place
+    assert BoxCode(pitch="none", roll="direct").cpp_args()[1:3] == (3, 1)
+    assert BoxCode().cpp_args() == (12, 0, 0, np.deg2rad(10.0), np.deg2rad(45.0))

@@ -437,11 +437,14 @@ def _kernel_case(K, rng):
             sc = _poison(rng, sc, 0.1)
         kw = {"boxes": bx, "scores": sc, "thr": 0.1, "pre_max": 100, "post_max": 50}
         return KCase(K.nms_bev, kw, lambda r: _idx_ok(r, 0, n) and len(set(r.tolist())) == len(r))
-    code = {"angle_bin_num": 12, "ground_aware": True, "threshold_deg": 10.0, "factor_deg": 45.0}
     codes = rng.normal(0, 1, (n, 32)).astype(np.float32)
     codes = _poison(rng, codes, frac if frac else 0.05)
-    kw = {"codes": codes, "points": xyz, "coder": code}
-    return KCase(K.decode, kw, lambda r: r.shape == (n, 9))
+    # the Detector's decode: the official code, non-finite network outputs decoded (NaN propagates)
+    from det6d_rt import ops
+    from det6d_rt.box_code import BoxCode
+
+    kw = {"codes": codes, "points": xyz, "config": BoxCode(), "check_finite": False}
+    return KCase(ops.decode_boxes, kw, lambda r: r.shape == (n, 9))
 
 
 _DETECTOR = {}

@@ -2,7 +2,8 @@
 
 This is the official ``PointBinResidual6DCoder`` of De6D with ``use_mean_size = False`` (the only
 mode the Det6D config uses), plus the variants the official class offers and one extension (roll),
-all selected by :class:`BoxCode`. The compiled decoder :func:`det6d_rt.ops.decode_boxes` is
+all selected by :class:`~det6d_rt.box_code.BoxCode` (the leaf module every coder reads its
+layout from). The compiled decoder :func:`det6d_rt.ops.decode_boxes` is
 the fast path; :func:`decode_boxes_numpy` here is its plain mirror (same float32 arithmetic) and
 :func:`encode_boxes` builds targets. The torch head (branch ``model``) mirrors this module.
 
@@ -50,11 +51,11 @@ ry = 0 ("none"); rx only with roll "direct".
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
-from typing import Dict, Mapping, Optional, Tuple
+from typing import Optional
 
 import numpy as np
+
+from .box_code import MIN_DIM, PITCH_MODES, ROLL_MODES, BoxCode
 
 __all__ = [
     "MIN_DIM",
@@ -66,142 +67,7 @@ __all__ = [
     "decode_boxes_numpy",
 ]
 
-MIN_DIM = 1e-5  # metres: the official clamp before log(dims) in the encoder
 TARGET_LOGIT = 10.0  # |logit| written for the gate label by encode_boxes(as_logits=True)
-PITCH_MODES = ("ground_aware", "ground_aware_minus", "direct", "none")
-ROLL_MODES = ("none", "direct")
-
-
-@dataclass(frozen=True)
-class BoxCode:
-    """A resolved box code: its column layout and decode rule (see the module docstring).
-
-    This is the form the numpy coders here and the C++ decoder take. A model config states the code
-    in OpenPCDet's yaml vocabulary (:class:`det6d_rt.config.BoxCoderConfig`: coder name,
-    ``ground_aware``, ``minus``, ``threshold``, ``factor``, mean sizes); its
-    :meth:`~det6d_rt.config.BoxCoderConfig.to_code` resolves it to a ``BoxCode``, the one place
-    where those keys map to a pitch rule. :meth:`from_openpcdet` does the same for a raw
-    ``BOX_CODER_CONFIG`` dict.
-    """
-
-    angle_bin_num: int = 12
-    pitch: str = "ground_aware"
-    roll: str = "none"
-    threshold_deg: float = 10.0
-    factor_deg: float = 45.0
-
-    def __post_init__(self):
-        nb = self.angle_bin_num
-        if isinstance(nb, bool) or not isinstance(nb, (int, np.integer)):
-            raise TypeError(f"angle_bin_num: expected an integer, got {self.angle_bin_num!r}")
-        if self.angle_bin_num < 1:
-            raise ValueError(f"angle_bin_num: expected an integer >= 1, got {self.angle_bin_num}")
-        if self.pitch not in PITCH_MODES:
-            raise ValueError(f"pitch: expected one of {PITCH_MODES}, got {self.pitch!r}")
-        if self.roll not in ROLL_MODES:
-            raise ValueError(f"roll: expected one of {ROLL_MODES}, got {self.roll!r}")
-        for name in ("threshold_deg", "factor_deg"):
-            v = getattr(self, name)
-            if not np.isfinite(v):
-                raise ValueError(f"{name}: expected a finite number, got {v}")
-
-    @classmethod
-    def from_openpcdet(cls, box_coder_config: Mapping) -> "BoxCode":
-        """From an OpenPCDet ``BOX_CODER_CONFIG`` dict of ``PointBinResidual6DCoder``.
-
-        Keys (official defaults): ``angle_bin_num`` (12), ``ground_aware`` (True), ``minus``
-        (False), ``threshold`` (10, degrees), ``factor`` (45, degrees), ``use_mean_size`` (must be
-        given and False: a missing key is refused; ``mean_size`` is then ignored),
-        ``pred_velo`` (must be False). ``name`` is the ``BOX_CODER`` (default
-        ``PointBinResidual6DCoder``; ``PointBinResidualCoder``, the 3DSSD / SASA coder, has no
-        pitch columns: pitch "none"). Our extension: ``roll`` ("none" | "direct"). Unknown keys
-        raise ValueError. The keys map to a code through
-        :meth:`det6d_rt.config.BoxCoderConfig.to_code`.
-        """
-        from .config import BoxCoderConfig  # here: det6d_rt.config imports this module
-
-        c = {str(k).lower(): v for k, v in dict(box_coder_config).items()}
-        known = {
-            "angle_bin_num", "ground_aware", "minus", "threshold", "factor", "use_mean_size",
-            "mean_size", "pred_velo", "name", "roll",
-        }
-        unknown = sorted(set(c) - known)
-        if unknown:
-            raise ValueError(
-                f"box_coder_config: expected keys from {sorted(known)}, got unknown keys {unknown}"
-            )
-        if c.get("use_mean_size", True):
-            raise ValueError(
-                "box_coder_config: use_mean_size: expected False (Det6D uses False), got "
-                f"{c.get('use_mean_size', 'no key')}"
-            )
-        if c.get("pred_velo", False):
-            raise ValueError("box_coder_config: pred_velo: expected False, got True")
-        name = str(c.get("name", "PointBinResidual6DCoder"))
-        if name not in ("PointBinResidual6DCoder", "PointBinResidualCoder"):
-            raise ValueError(
-                "box_coder_config: name: expected 'PointBinResidual6DCoder' or "
-                f"'PointBinResidualCoder', got {name!r}"
-            )
-        section = BoxCoderConfig(
-            name=name,
-            angle_bin_num=int(c.get("angle_bin_num", 12)),
-            ground_aware=bool(c.get("ground_aware", True)),
-            minus=bool(c.get("minus", False)),
-            threshold=float(c.get("threshold", 10.0)),
-            factor=float(c.get("factor", 45.0)),
-        )
-        return dataclasses.replace(section.to_code(), roll=str(c.get("roll", "none")))
-
-    @property
-    def pitch_columns(self) -> int:
-        return {"direct": 1, "none": 0}.get(self.pitch, 2)
-
-    @property
-    def roll_columns(self) -> int:
-        return 1 if self.roll == "direct" else 0
-
-    @property
-    def pitch_start(self) -> int:
-        """First column of the pitch block (30 for the official code)."""
-        return 6 + 2 * self.angle_bin_num
-
-    @property
-    def roll_start(self) -> int:
-        return self.pitch_start + self.pitch_columns
-
-    @property
-    def code_size(self) -> int:
-        return self.roll_start + self.roll_columns
-
-    @property
-    def bin_size(self) -> float:
-        """Yaw bin width δ = 2π / B, radians."""
-        return 2.0 * np.pi / self.angle_bin_num
-
-    def layout(self) -> Dict[str, Tuple[int, int]]:
-        """Column slices of the code: name → (start, stop)."""
-        b, p0, r0 = self.angle_bin_num, self.pitch_start, self.roll_start
-        out = {
-            "center": (0, 3), "log_size": (3, 6), "bin_logits": (6, 6 + b),
-            "bin_residuals": (6 + b, 6 + 2 * b),
-        }
-        if self.pitch in ("ground_aware", "ground_aware_minus"):
-            out["pitch_logit"] = (p0, p0 + 1)
-            out["pitch_residual"] = (p0 + 1, p0 + 2)
-        elif self.pitch == "direct":
-            out["pitch"] = (p0, p0 + 1)
-        if self.roll == "direct":
-            out["roll"] = (r0, r0 + 1)
-        return out
-
-    @property
-    def threshold_rad(self) -> float:
-        return float(np.deg2rad(self.threshold_deg))
-
-    @property
-    def factor_rad(self) -> float:
-        return float(np.deg2rad(self.factor_deg))
 
 
 def _check_pair(a: np.ndarray, an: str, width, points: np.ndarray) -> None:
@@ -244,7 +110,7 @@ def encode_boxes(
     c0 = cfg.pitch_start
     if cfg.pitch == "direct":
         code[:, c0] = ry
-    elif cfg.pitch != "none":
+    elif cfg.has_pitch_gate:
         if cfg.pitch == "ground_aware":
             label = ry < -thr
             pres = np.where(label, (-thr - ry) / factor, 0.0)
@@ -279,7 +145,7 @@ def decode_boxes_numpy(codes, points, config: Optional[BoxCode] = None) -> np.nd
     c0 = cfg.pitch_start
     if cfg.pitch == "direct":
         out[:, 7] = c[:, c0]
-    elif cfg.pitch != "none":
+    elif cfg.has_pitch_gate:
         # exp in float64 rounded once to float32 = a correctly rounded float32 exp (numpy's own
         # float32 exp may be 1 ulp off, which moves the gate boundary); exp(-g) = inf for g << 0
         # gives gate 0, as intended.

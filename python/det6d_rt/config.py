@@ -19,7 +19,7 @@ The runtime uses the resolved helpers: :meth:`Det6DConfig.samplers` (method, sli
 layer), :meth:`Det6DConfig.scales` (r_in, r_out, k, MLP widths per scale),
 :meth:`Det6DConfig.channels`, :meth:`Det6DConfig.head_scales` and :class:`BoxCoderConfig`
 (``code_size``, bin width, pitch rule; :meth:`BoxCoderConfig.to_code` gives the decoder's
-:class:`det6d_rt.box_coder.BoxCode`). pyyaml is imported only when yaml text is parsed.
+:class:`det6d_rt.box_code.BoxCode`). pyyaml is imported only when yaml text is parsed.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Dict, List, Optional, Tuple, Union
 
-from .box_coder import ROLL_MODES, BoxCode
+from .box_code import ROLL_MODES, BoxCode
 
 __all__ = [
     "ConfigError",
@@ -68,7 +68,6 @@ CONFIG_NAMES = ("det6d_car", "3dssd_sasa_car", "3dssd_car")
 SAMPLE_METHODS = ("d-fps", "s-fps", "f-fps")
 MODEL_NAMES = ("Det6D", "3DSSD")
 HEAD_NAMES = ("PointHeadBox6DVote", "PointHeadVote")
-CODER_NAMES = ("PointBinResidual6DCoder", "PointBinResidualCoder")
 NMS_TYPES = ("nms_gpu",)
 
 
@@ -286,7 +285,7 @@ class HeadSAConfig:
 class BoxCoderConfig:
     """``MODEL.POINT_HEAD.TARGET_CONFIG.BOX_CODER_CONFIG`` (with the coder name), in yaml keys.
 
-    :meth:`to_code` resolves it to the :class:`det6d_rt.box_coder.BoxCode` the decoders take;
+    :meth:`to_code` resolves it to the :class:`det6d_rt.box_code.BoxCode` the decoders take;
     ``code_size`` and :meth:`layout` come from that resolved form.
 
     PointBinResidualCoder (3DSSD / SASA): ``[dxyz 3, log dims 3, bin logits B, bin residuals B]``.
@@ -316,15 +315,11 @@ class BoxCoderConfig:
 
     @property
     def pitch(self) -> str:
-        """The pitch rule these keys select (:data:`det6d_rt.box_coder.PITCH_MODES`)."""
-        if not self.is_6d:
-            return "none"
-        if self.ground_aware:
-            return "ground_aware_minus" if self.minus else "ground_aware"
-        return "direct"
+        """The pitch rule these keys select (:data:`det6d_rt.box_code.PITCH_MODES`)."""
+        return self.code.pitch
 
     def to_code(self) -> BoxCode:
-        """This section resolved to a :class:`det6d_rt.box_coder.BoxCode`, the form the numpy and
+        """This section resolved to a :class:`det6d_rt.box_code.BoxCode`, the form the numpy and
         C++ decoders take (columns and decode rule; threshold / factor stay in degrees).
 
         A BoxCode has no mean-size scaling and no velocity: ValueError if either is on (the torch
@@ -335,26 +330,32 @@ class BoxCoderConfig:
                              "got True")
         if self.pred_velo:
             raise ValueError("pred_velo: expected False (velocity is not supported), got True")
-        return self._code()
+        return self.code
+
+    @property
+    def code(self) -> BoxCode:
+        """The resolved columns and pitch / roll rules, whatever ``use_mean_size`` (it scales
+        values, not columns): what the torch coder reads, with the mean sizes from here. The keys
+        map to the rules in :meth:`BoxCode.from_keys` (the one mapping)."""
+        return BoxCode.from_keys(
+            self.name, angle_bin_num=self.angle_bin_num, ground_aware=self.ground_aware,
+            minus=self.minus, threshold=self.threshold, factor=self.factor, roll=self.roll)
 
     def _code(self) -> BoxCode:
-        # The column layout, whatever use_mean_size (it scales values, not columns).
-        return BoxCode(angle_bin_num=self.angle_bin_num, pitch=self.pitch,
-                       threshold_deg=self.threshold, factor_deg=self.factor,
-                       roll=self.roll if self.is_6d else "none")
+        return self.code
 
     @property
     def code_size(self) -> int:
-        return self._code().code_size
+        return self.code.code_size
 
     @property
     def bin_size(self) -> float:
         """Yaw bin width, radians."""
-        return self._code().bin_size
+        return self.code.bin_size
 
     def layout(self) -> Dict[str, Tuple[int, int]]:
         """Column slices of the code: name → (start, stop)."""
-        return self._code().layout()
+        return self.code.layout()
 
 
 def _coder_cfg(v, path):

@@ -2,9 +2,9 @@
 
 Mirrors the numpy coder of :mod:`det6d_rt.box_coder` (and the C++ ``ops.decode_boxes``) for the
 Det6D code, and also covers the 3DSSD / SASA ``PointBinResidualCoder`` (30 columns, no pitch) and
-the ``use_mean_size`` scaling, selected by :class:`det6d_rt.config.BoxCoderConfig` (its
-``pitch`` property is the one mapping of the yaml keys to a pitch rule, shared with
-:meth:`~det6d_rt.config.BoxCoderConfig.to_code`):
+the ``use_mean_size`` scaling. The coder is given as its :class:`det6d_rt.config.BoxCoderConfig`
+(the mean sizes live there); the columns and the pitch / roll rules are read from its resolved
+:class:`det6d_rt.box_code.BoxCode`, as every coder reads them:
 
 * centre = point + code[0:3] (× mean diagonal / height with mean sizes); dims = exp(code[3:6]) (×
   mean);
@@ -23,11 +23,10 @@ from typing import Optional
 
 import torch
 
+from ..box_code import MIN_DIM, BoxCode
 from ..config import BoxCoderConfig
 
 __all__ = ["decode_boxes", "encode_boxes"]
-
-MIN_DIM = 1e-5  # the official clamp before log(dims)
 
 
 def _mean_sizes(
@@ -41,11 +40,12 @@ def _mean_sizes(
 def decode_boxes(codes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfig,
                  pred_classes: Optional[torch.Tensor] = None) -> torch.Tensor:
     """codes (N, code_size) float32, points (N, 3) → boxes (N, 9) float32."""
-    if codes.ndim != 2 or codes.shape[1] != coder.code_size:
-        raise ValueError(f"codes: expected shape (N, {coder.code_size}), got {tuple(codes.shape)}")
+    code = coder.code  # columns and rules (use_mean_size scales values, here below)
+    if codes.ndim != 2 or codes.shape[1] != code.code_size:
+        raise ValueError(f"codes: expected shape (N, {code.code_size}), got {tuple(codes.shape)}")
     if points.shape != (codes.shape[0], 3):
         raise ValueError(f"points: expected shape ({codes.shape[0]}, 3), got {tuple(points.shape)}")
-    nb = coder.angle_bin_num
+    nb = code.angle_bin_num
     off, log_dims = codes[:, 0:3], codes[:, 3:6]
     if coder.use_mean_size:
         ms = _mean_sizes(coder, pred_classes, codes)
@@ -61,16 +61,16 @@ def decode_boxes(codes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfi
     res = codes[:, 6 + nb:6 + 2 * nb].gather(1, b[:, None])[:, 0]
     rz = (b.to(codes.dtype) + res) * (math.pi * 2.0 / float(nb))
     pitch = torch.zeros_like(rz)
-    c0 = 6 + 2 * nb
-    if coder.pitch in ("ground_aware", "ground_aware_minus"):
-        thr, factor = math.radians(coder.threshold), math.radians(coder.factor)
+    c0 = code.pitch_start
+    if code.has_pitch_gate:
+        thr, factor = code.threshold_rad, code.factor_rad
         r = codes[:, c0 + 1]
-        p = r * factor if coder.pitch == "ground_aware_minus" else -thr - r * factor
+        p = r * factor if code.pitch == "ground_aware_minus" else -thr - r * factor
         pitch = torch.where(torch.sigmoid(codes[:, c0]) < 0.5, torch.zeros_like(p), p)
-    elif coder.pitch == "direct":
+    elif code.pitch == "direct":
         pitch = codes[:, c0].clone()
-    if coder.is_6d and coder.roll == "direct":  # our extension: regressed roll after the pitch
-        roll = codes[:, coder.layout()["roll"][0]].clone()
+    if code.roll == "direct":  # our extension: regressed roll after the pitch
+        roll = codes[:, code.roll_start].clone()
     else:
         roll = torch.zeros_like(rz)
     return torch.cat([center, dims, rz[:, None], pitch[:, None], roll[:, None]], dim=1)
@@ -84,7 +84,8 @@ def encode_boxes(boxes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfi
     the Det6D slope columns hold the 0/1 label and the residual (0 where unlabelled), as the
     official encoder.
     """
-    nb = coder.angle_bin_num
+    code: BoxCode = coder.code
+    nb = code.angle_bin_num
     boxes = boxes.clone()
     boxes[:, 3:6] = torch.clamp_min(boxes[:, 3:6], MIN_DIM)
     if coder.use_mean_size:
@@ -105,15 +106,15 @@ def encode_boxes(boxes: torch.Tensor, points: torch.Tensor, coder: BoxCoderConfi
     onehot.scatter_(1, b.long()[:, None], 1.0)
     cols = [off, log_dims, onehot, onehot * res[:, None]]
     ry = boxes[:, 7] if boxes.shape[1] > 7 else torch.zeros_like(a)
-    if coder.pitch in ("ground_aware", "ground_aware_minus"):
-        minus = coder.pitch == "ground_aware_minus"
-        thr, factor = math.radians(coder.threshold), math.radians(coder.factor)
+    if code.has_pitch_gate:
+        minus = code.pitch == "ground_aware_minus"
+        thr, factor = code.threshold_rad, code.factor_rad
         label = ry.abs() > thr if minus else ry < -thr
         r = ry / factor if minus else (-thr - ry) / factor
         cols += [
             label.to(boxes.dtype)[:, None], torch.where(label, r, torch.zeros_like(r))[:, None]]
-    elif coder.pitch == "direct":
+    elif code.pitch == "direct":
         cols.append(ry[:, None])
-    if coder.is_6d and coder.roll == "direct":
+    if code.roll == "direct":
         cols.append((boxes[:, 8] if boxes.shape[1] > 8 else torch.zeros_like(a))[:, None])
     return torch.cat(cols, dim=1).to(torch.float32)

@@ -23,7 +23,7 @@ from typing import Optional, Tuple
 import numpy as np
 
 from .. import _ext
-from ..box_coder import BoxCode
+from ..box_code import BoxCode
 from ..config import BoxCoderConfig
 from ._validate import as_array, check_float, check_int, shape_str
 
@@ -186,22 +186,15 @@ def nms(
     return _ext.nms(b, s, thr, _NMS_KINDS[kind], pre, post)
 
 
-_PITCH = {"ground_aware": 0, "ground_aware_minus": 1, "direct": 2, "none": 3}
-_ROLL = {"none": 0, "direct": 1}
-
-
 @lru_cache(maxsize=32)
 def _coder_args(code: BoxCode) -> tuple:
-    return (
-        code.angle_bin_num, _PITCH[code.pitch], _ROLL[code.roll], code.threshold_rad,
-        code.factor_rad,
-    )
+    return code.cpp_args()
 
 
 _DEFAULT_CODE = BoxCode()
 
 
-def decode_boxes(codes, points, config=None) -> np.ndarray:
+def decode_boxes(codes, points, config=None, *, check_finite: bool = True) -> np.ndarray:
     """Decode the Det6D point-wise box code (layout in :mod:`det6d_rt.box_coder`).
 
     Parameters
@@ -209,16 +202,19 @@ def decode_boxes(codes, points, config=None) -> np.ndarray:
     codes : (n, code_size) float array (32 columns for the official default)
     points : (n, 3) float array, the vote points the codes are relative to
     config : BoxCode or det6d_rt.config.BoxCoderConfig, optional
-        The code; a model config's yaml section is resolved with its ``to_code()``. Default: the
-        official ``PointBinResidual6DCoder`` (12 bins, ground aware, threshold 10°, factor 45°,
-        no roll).
+        The code (:mod:`det6d_rt.box_code`); a model config's yaml section is resolved with its
+        ``to_code()``. Default: the official ``PointBinResidual6DCoder`` (12 bins, ground aware,
+        threshold 10°, factor 45°, no roll).
+    check_finite : refuse NaN / Inf codes or points (ValueError naming the first). ``False``
+        decodes them: NaN propagates (the Detector's network outputs; it drops and counts the
+        non-finite boxes).
 
     Returns
     -------
     (n, 9) float32 boxes ``[x, y, z, dx, dy, dz, rz, ry, rx]``; rz = (bin + residual) · 2π/B is not
     wrapped; ry follows the pitch gate (sigmoid(logit) >= 0.5 ⇒ pitched); rx = 0 unless the code
     carries roll. Float32 arithmetic in the official order (matches the official decoder to ~1 ulp).
-    Codes must be finite; sizes are exp(log size) as decoded, not clamped (the official decoder
+    Sizes are exp(log size) as decoded, not clamped (the official decoder
     does not clamp either), so a log size above ~88.7 gives an Inf size: callers that keep boxes
     check ``np.isfinite`` (the Detector drops and counts them before NMS).
     """
@@ -230,8 +226,13 @@ def decode_boxes(codes, points, config=None) -> np.ndarray:
             f"config: expected a BoxCode or a config.BoxCoderConfig, got {type(code).__name__}"
         )
     width = code.code_size
-    c = as_array(codes, "codes", np.float32, ndims=(2,), last=width, expected=f"(n, {width})")
-    p = as_array(points, "points", np.float32, ndims=(2,), last=3, expected="(n, 3)")
+    c = as_array(
+        codes, "codes", np.float32, ndims=(2,), last=width, expected=f"(n, {width})",
+        finite=check_finite,
+    )
+    p = as_array(
+        points, "points", np.float32, ndims=(2,), last=3, expected="(n, 3)", finite=check_finite
+    )
     if p.shape[0] != c.shape[0]:
         raise ValueError(
             f"points: expected shape ({c.shape[0]}, 3) (one per code), got {shape_str(p.shape)}"

@@ -10,8 +10,9 @@ outcome there, because network outputs here may be NaN / Inf where ops would ref
   S-FPS weights NaN count as 0, +Inf as the largest float; F-FPS: a NaN feature distance never
   lowers a temp;
 * ball query: a NaN / Inf point is never a hit, a NaN / Inf centre has no hits;
-* decode: NaN propagates and large log sizes give Inf (the Detector drops such boxes and counts
-  them); ``nms_bev``: non-finite boxes or scores are a ValueError (the Detector never passes them).
+* ``nms_bev``: non-finite boxes or scores are a ValueError (the Detector never passes them). Boxes
+  are decoded by the public ``ops.decode_boxes(..., check_finite=False)``: NaN propagates and large
+  log sizes give Inf (the Detector drops such boxes and counts them).
 
 Semantics (DESIGN.md §4-§5):
 
@@ -26,7 +27,6 @@ end)``
 * ``group_hoisted(point_terms (N, C), center_terms (M, C), idx, cnt)`` →
   (rows (T, C) float32 = point_terms[idx[m, :cnt[m]]] − center_terms[m], offsets (M + 1,) int64);
 * ``segment_max(values (T, C), offsets)`` → (M, C), an empty segment gives 0;
-* ``decode(codes (V, D), points (V, 3), coder)`` → (V, 9) float32 boxes (D = 6 + 2·bins [+ pitch]);
 * ``nms_bev(boxes (K, 7), scores (K,), thr, pre_max, post_max)`` → kept indices, ranking order.
 """
 
@@ -37,7 +37,6 @@ from typing import Dict, Tuple
 import numpy as np
 
 from .. import _ext
-from ..ops.geometry import _PITCH, _ROLL  # the C++ decoder's mode numbers: one table
 
 BACKENDS: Dict[str, str] = {}
 
@@ -93,41 +92,6 @@ def segment_max(values, offsets):
     return _ext.segment_max(values, offsets)
 
 
-
-
-def code_modes(coder: Dict, width: int):
-    """(pitch mode, roll mode) of the C++ decoder for the manifest's ``box_coder`` section, checked
-    against the code width D of the head's output (6 + 2B + pitch columns + roll columns)."""
-    nb = int(coder["angle_bin_num"])
-    if coder.get("name", "PointBinResidual6DCoder") == "PointBinResidualCoder":
-        pitch, p_cols = "none", 0
-    elif coder.get("ground_aware", True):
-        pitch, p_cols = ("ground_aware_minus" if coder.get("minus", False) else "ground_aware"), 2
-    else:
-        pitch, p_cols = "direct", 1
-    roll = coder.get("roll", "none")
-    if roll not in _ROLL:
-        raise ValueError(f"box_coder.roll: expected one of {sorted(_ROLL)}, got {roll!r}")
-    want = 6 + 2 * nb + p_cols + (1 if roll == "direct" else 0)
-    if width != want:
-        raise ValueError(f"reg_codes: expected {want} columns for box_coder {coder} "
-                         f"(pitch {pitch}, roll {roll}), got {width}")
-    return _PITCH[pitch], _ROLL[roll]
-
-
-def decode(codes: np.ndarray, points: np.ndarray, coder: Dict) -> np.ndarray:
-    pitch, roll = code_modes(coder, codes.shape[1])
-    return _ext.decode_boxes(
-        codes,
-        points,
-        int(coder["angle_bin_num"]),
-        pitch,
-        roll,
-        float(np.deg2rad(coder["threshold_deg"])),
-        float(np.deg2rad(coder["factor_deg"])),
-    )
-
-
 def nms_bev(
     boxes: np.ndarray, scores: np.ndarray, thr: float, pre_max: int = -1, post_max: int = -1
 ):
@@ -151,7 +115,7 @@ for _name in (
     "center_terms",
     "group_hoisted",
     "segment_max",
-    "decode",
+    "decode",  # ops.decode_boxes, the C++ decoder
     "nms_bev",
 ):
     BACKENDS[_name] = "c++"

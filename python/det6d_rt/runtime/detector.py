@@ -51,6 +51,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from .. import ops
 from . import _kernels as K
 from .artifact import ArtifactError, check_graph_widths, load_manifest, load_mlp_weights
 from .detections import Detections
@@ -243,8 +244,6 @@ class Detector:
         self.seed = V.check_int(seed, "seed", low=0)
         self.class_names = list(plan["class_names"])
 
-        from .. import ops
-
         ops.set_num_threads(self.num_threads)
         so = ort.SessionOptions()
         so.intra_op_num_threads = self.num_threads
@@ -278,6 +277,9 @@ class Detector:
         # the head's static output widths against the config (a manifest whose config and
         # pipeline were edited together still cannot disagree with its graphs)
         check_graph_widths(self.manifest, self._sessions)
+        from .. import config as cfgmod
+
+        self.box_code = cfgmod.from_dict(self.manifest["config"]).coder.to_code()
         self.backends = dict(K.BACKENDS)
         self._arrays = load_mlp_weights(self.manifest)
         self._wx = self._load_center_weights()
@@ -329,7 +331,6 @@ class Detector:
 
     def _load_fused(self, choice) -> Dict[str, List[Any]]:
         """{graph: per scale packed layers (ops.pack_mlp)} of the MLP graphs the fused op runs."""
-        from .. import ops
 
         mlp_graphs = [l["graphs"]["mlp"] for l in self.plan["sa_layers"]]
         mlp_graphs.append(self.plan["head_sa"]["graphs"]["mlp"])
@@ -695,7 +696,7 @@ class Detector:
         head = self._ort(hs["graphs"]["post"], {f"pooled_{s}": p for s, p in enumerate(pooled)})
         clock.lap("head.post")
         cls_logits, codes = head["cls_logits"], head["reg_codes"]
-        boxes = K.decode(codes, vote_xyz, plan["box_coder"])
+        boxes = ops.decode_boxes(codes, vote_xyz, self.box_code, check_finite=False)
         cls_scores = _sigmoid(cls_logits)
         clock.lap("decode")
         keep, scores, labels, n_bad_boxes = self._postprocess(boxes, cls_scores)
