@@ -101,16 +101,14 @@ def test_image_box_overlap_by_hand():
     a = np.array([[0, 0, 10, 10.0]])
     b = np.array([[5, 0, 15, 10.0], [20, 20, 30, 30.0], [0, 0, 5, 5.0]])
     assert_close(ov.image_box_overlap(a, b), [[50 / 150, 0, 25 / 100]])
-    assert_close(
-        ov.image_box_overlap(a, b, criterion=0), [[0.5, 0, 0.25]]
-    )  # / area of a (DontCare rule)
+    # criterion 0 divides by the area of a (the DontCare rule)
+    assert_close(ov.image_box_overlap(a, b, criterion=0), [[0.5, 0, 0.25]])
 
 
 def test_official_3d_iou_heights_are_camera_y_down():
     g = anno(1, y=1.5, dims=(4.0, 2.0, 2.0))
-    d = anno(
-        1, y=0.5, dims=(4.0, 2.0, 2.0)
-    )  # bottom 1 m higher (camera y points down): half overlap
+    # bottom 1 m higher (camera y points down): half overlap
+    d = anno(1, y=0.5, dims=(4.0, 2.0, 2.0))
     assert_close(ov.bev_overlap(g, d), [[1.0]])
     assert_close(ov.official_3d_overlap(g, d), [[1 / 3]])
     # BEV: 90° rotation of a 4 x 2 footprint about the same centre overlaps 2 x 2 = 4 of 8 + 8 - 4.

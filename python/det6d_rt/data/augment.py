@@ -59,8 +59,9 @@ def _points(points) -> np.ndarray:
 
 
 def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(N, B) bool: point n lies in box b (full pose; faces inclusive; box grown by `margin` m per
-    side).
+    """(N, B) bool: point n lies in box b (full pose, faces inclusive).
+
+    Each box is grown by `margin` metres on every side.
     """
     p = np.asarray(points, dtype=np.float64)[:, :3]
     b = as_boxes9(boxes)
@@ -97,8 +98,7 @@ def transform_boxes(
 def random_flip(
     points, boxes, rng: np.random.Generator, axes: Sequence[str] = ("x",), p: float = 0.5
 ):
-    """Mirror the world: "x" flips y → -y (about the x axis), "y" flips x → -x; each with
-    probability p.
+    """Mirror the world, each axis with probability p: "x" flips y → -y, "y" flips x → -x.
 
     The box is mirrored and re-expressed as a proper rotation (boxes are symmetric):
     flip "x": (rz, ry, rx) → (-rz, ry, -rx); flip "y": → (π - rz, -ry, rx).
@@ -157,8 +157,9 @@ def global_scaling(
 
 
 class SlopeParams(dict):
-    """What :func:`slope_augment` drew: distance, angle (rad, > 0 uphill), azimuth (rad), ground_z,
-    smooth.
+    """What :func:`slope_augment` drew.
+
+    Keys: distance, angle (rad, > 0 uphill), azimuth (rad), ground_z, smooth.
     """
 
 
@@ -224,9 +225,9 @@ def slope_augment(
     distance, angle, azimuth : value or (low, high) of a uniform draw; metres / radians. `angle` > 0
         is uphill. `azimuth` is the direction of the slope in the ground plane (0 = ahead, +x;
         π/2 = to the left, which gives roll). The official mode uses azimuth 0 and ignores it.
-    downhill_prob : probability of negating the angle (improved mode). ground_z : ground height at
-    the hinge (improved mode), or "auto" for :func:`estimate_ground_z` near
-        the hinge; the official hinge is at z = 0.
+    downhill_prob : probability of negating the angle (improved mode).
+    ground_z : ground height at the hinge (improved mode), or "auto" for :func:`estimate_ground_z`
+        near the hinge; the official hinge is at z = 0.
     smooth : improved mode — length (m) of the arc transition (0 = sharp); official mode — truthy to
         split the angle over two hinges as the official code does.
     resimulate : improved mode — drop moved points that the sensor could not see (module docstring).
@@ -328,8 +329,8 @@ def estimate_ground_z(
     min_points: int = 50,
 ) -> float:
     """Ground height near the hinge line: the 10th percentile of z of the points within `band` m of
-    it
-    (and `lateral` m of the slope axis); KITTI's -1.73 m when fewer than `min_points` are there."""
+    it (and `lateral` m of the slope axis); KITTI's -1.73 m when fewer than `min_points` are there.
+    """
     p = np.asarray(points, dtype=np.float64)[:, :3]
     s = p[:, 0] * np.cos(azimuth) + p[:, 1] * np.sin(azimuth)
     lat = -p[:, 0] * np.sin(azimuth) + p[:, 1] * np.cos(azimuth)
@@ -360,8 +361,9 @@ def _visible(
     azim_res: float = np.deg2rad(0.2),
     margin: float = 1.0,
 ) -> np.ndarray:
-    """Mask of points a scan would still return after the moved ones changed place (see module
-    docs).
+    """Mask of the points a scan would still return once the moved ones changed place.
+
+    See the module docstring for the visibility model.
     """
     rng_ = np.linalg.norm(xyz, axis=1)
     elev = np.arcsin(np.clip(xyz[:, 2] / np.maximum(rng_, 1e-9), -1, 1))

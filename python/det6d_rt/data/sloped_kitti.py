@@ -70,8 +70,9 @@ def slope_frame(
     image_shape=None,
     **slope_kwargs,
 ):
-    """Slope one frame. Returns (points, new anno, params); the anno keeps row order (DontCare as
-    is).
+    """Slope one frame. Returns (points, new anno, params).
+
+    The anno keeps its row order; DontCare rows stay as they are.
     """
     care = anno["name"] != "DontCare"
     boxes = anno_to_lidar_boxes({k: v[care] for k, v in anno.items()}, calib)

@@ -13,8 +13,7 @@ __all__ = ["synthetic_scene"]
 
 
 def synthetic_scene(n: int = 16384, seed: int = 0) -> np.ndarray:
-    """A deterministic (n, 4) float32 scene: a ground plane with a slope and a few car-sized
-    boxes."""
+    """A deterministic (n, 4) float32 scene: sloped ground and a few car-sized boxes."""
     rng = np.random.default_rng(seed)
     k = n * 3 // 4
     x = rng.uniform(0.5, 70.0, k)

@@ -73,8 +73,7 @@ def evaluate(
     progress: Optional[Callable[[str, int, int], None]] = None,
     sources: Optional[Sequence[Sequence[str]]] = None,
 ) -> dict:
-    """KITTI AP (official semantics), R3DM and the 9-DoF AP of detections `dt` against ground truth
-    `gt`.
+    """KITTI AP (official semantics), R3DM and the 9-DoF AP of detections `dt` against truth `gt`.
 
     Parameters
     ----------

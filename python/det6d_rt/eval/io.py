@@ -39,9 +39,7 @@ def read_split(path: PathLike) -> List[str]:
 
 
 def load_label_dir(folder: PathLike, ids: Optional[Sequence[str]] = None) -> Dict[str, dict]:
-    """{frame id: anno} of the ``*.txt`` files of `folder` (all of them, or those of `ids` that
-    exist).
-    """
+    """{frame id: anno} of the ``*.txt`` files of `folder`: all, or those of `ids` that exist."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: not a folder")
@@ -94,9 +92,7 @@ def load_eval_inputs(
 
 
 def normalize_anno(anno: dict, what: str = "anno") -> dict:
-    """Copy of `anno` with float arrays of the expected shapes; pitch / roll default to 0, score to
-    0.
-    """
+    """Copy of `anno` with float arrays of the expected shapes; pitch, roll, score default to 0."""
     if "name" not in anno:
         raise ValueError(f"{what}: missing key 'name'")
     n = len(anno["name"])
@@ -138,8 +134,9 @@ def missing_bbox(anno: dict) -> np.ndarray:
 def project_bbox(
     anno: dict, calib: Calibration, image_shape: Optional[Sequence[int]] = None
 ) -> np.ndarray:
-    """(N, 4) image-2 boxes of the projected corners of the camera boxes (clipped to (height,
-    width)).
+    """(N, 4) image-2 boxes around the projected corners of the camera boxes.
+
+    Clipped to the image when `image_shape` (height, width) is given.
     """
     n = len(anno["name"])
     if n == 0:
@@ -156,9 +153,7 @@ def project_bbox(
 
 
 def fill_missing_bboxes(anno: dict, calib: Calibration, image_shape=None) -> dict:
-    """`anno` with the 2D boxes of rows lacking one replaced by the projection (see
-    :func:`project_bbox`).
-    """
+    """`anno` with each missing 2D box replaced by the projection (:func:`project_bbox`)."""
     miss = missing_bbox(anno)
     if miss.any():
         anno = dict(anno)

@@ -1,5 +1,6 @@
-"""KITTI object AP with the semantics of the python kitti-object-eval (as shipped with OpenPCDet /
-De6D).
+"""KITTI object AP with the semantics of the python kitti-object-eval.
+
+That is the evaluator OpenPCDet and De6D ship.
 
 What is reproduced, in order of application:
 
@@ -94,9 +95,8 @@ _OVERLAP_FUNCS = {
 
 
 def _lower_names(anno: dict) -> np.ndarray:
-    cached = anno.get(
-        "_name_lower"
-    )  # set by evaluate(): lower-casing is a visible cost on big sets
+    # set by evaluate(): lower-casing is a visible cost on big sets
+    cached = anno.get("_name_lower")
     return cached if cached is not None else np.char.lower(np.asarray(anno["name"]).astype(str))
 
 

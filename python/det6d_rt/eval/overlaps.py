@@ -109,9 +109,7 @@ def _pseudo(anno: dict, full_pose: bool = False) -> np.ndarray:
 
 
 def bev_overlap(gt: dict, dt: dict) -> np.ndarray:
-    """(G, D) rotated BEV IoU of camera boxes over (x, z, l, w, rotation_y), as the official metric
-    1.
-    """
+    """(G, D) rotated BEV IoU over (x, z, l, w, rotation_y): the official metric 1."""
     a, b = _pseudo(gt), _pseudo(dt)
     inter = _bev_inter(a, b)
     union = (a[:, 3] * a[:, 4])[:, None] + (b[:, 3] * b[:, 4])[None, :] - inter
@@ -121,8 +119,9 @@ def bev_overlap(gt: dict, dt: dict) -> np.ndarray:
 
 
 def official_3d_overlap(gt: dict, dt: dict) -> np.ndarray:
-    """(G, D) 7-DoF 3D IoU of the official metric 2: BEV intersection × overlap of [y - h, y] (y
-    down).
+    """(G, D) 7-DoF 3D IoU, the official metric 2: BEV intersection × overlap of [y - h, y].
+
+    Camera y points down, so a box spans [y - h, y] above its bottom-face centre.
     """
     a, b = _pseudo(gt), _pseudo(dt)
     inter = _bev_inter(a, b)

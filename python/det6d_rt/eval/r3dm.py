@@ -36,8 +36,7 @@ def _wrapped_abs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def tp_errors(gt: dict, dt: dict, gi: np.ndarray, dj: np.ndarray):
-    """Per true-positive pair: translation error (m), 1 − aligned IoU, and (P, 3) |Δ yaw, pitch,
-    roll|.
+    """Per true-positive pair: translation error (m), 1 − aligned IoU, (P, 3) |Δ yaw, pitch, roll|.
     """
     gi, dj = np.asarray(gi, dtype=np.int64), np.asarray(dj, dtype=np.int64)
     te = np.linalg.norm(np.asarray(gt["location"])[gi] - np.asarray(dt["location"])[dj], axis=1)
@@ -54,8 +53,9 @@ def tp_errors(gt: dict, dt: dict, gi: np.ndarray, dj: np.ndarray):
 
 
 def tp_scores(gt_annos: Sequence[dict], dt_annos: Sequence[dict], pairs) -> dict:
-    """ATS, ASS, AOS (percent) and the true-positive count from per-frame (gt_index, dt_index)
-    pairs.
+    """ATS, ASS, AOS (percent) and the true-positive count.
+
+    `pairs`: per frame, the matched (gt_index, dt_index) pairs.
     """
     te, se, oe = [], [], []
     for g, d, (gi, dj) in zip(gt_annos, dt_annos, pairs):

@@ -8,10 +8,10 @@ argument, and return the matching form. Index outputs are int64. Semantics are p
 Ragged outputs of a batch are concatenated cloud-major over all ``B * M`` centres: the rows of
 centre ``m`` of cloud ``b`` are ``rows[offsets[b * M + m]:offsets[b * M + m + 1]]``.
 
-:func:`ball_query_multi` runs all balls / shells of one layer in a single pass (about 1.4x faster
-than one :func:`ball_query` per shell at the Det6D sizes) with identical results. The ragged ops and
-:func:`segment_max` accept ``out=`` buffers: a runtime that reuses them avoids the first-touch page
-faults of fresh multi-MB outputs, which cost more than the gather itself at SA1 sizes.
+:func:`ball_query_multi` runs all balls / shells of one layer in a single pass, with results
+identical to one :func:`ball_query` per shell (benchmarks/README.md has the timings). The ragged ops
+and :func:`segment_max` accept ``out=`` buffers: a runtime that reuses them avoids the first-touch
+page faults of fresh multi-MB outputs.
 """
 
 from __future__ import annotations
