@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 import sys
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,8 +65,9 @@ def test_result_fields(scene_result, detector):
         "total",
     ):
         assert stage in det.timings
-    # the ORT path pools separately; the fused C++ op pools inside its ".mlp" stage
-    assert ("sa0.pool" in det.timings) == ("sa0_mlp" not in detector._fused)
+    # the ORT path pools in a stage of its own; the fused C++ op pools inside its ".mlp" stage
+    fused = detector.backends.get("sa0_mlp") == "c++ fused"
+    assert ("sa0.pool" in det.timings) != fused
     assert det.num_input == 20000 and det.num_dropped == 0
     d = det.to_dict()
     assert json.loads(json.dumps(d))["labels"] == det.labels.tolist()
@@ -127,10 +126,23 @@ def test_float64_input(detector, scene, scene_result):
 
 @pytest.mark.parametrize("n", [0, 1, 5])
 def test_tiny_and_empty_inputs(detector, n):
-    pts = np.tile(np.asarray([[10.0, 1.0, -1.0, 0.3]], np.float32), (n, 1))
-    det = detector.run(pts)
-    assert det.boxes.shape[1] == 9 and det.num_input == n
-    assert len(det) == det.scores.shape[0] == det.labels.shape[0]
+    """n copies of one point. No point: no detection. Otherwise the sampling repeats the rows up to
+    the network's point count, so the network sees the same cloud (num_points copies) for every
+    n >= 1; all centres then carry the same features, every candidate is the same box, and NMS
+    (IoU 1 > threshold) keeps at most one."""
+    p = np.asarray([[10.0, 1.0, -1.0, 0.3]], np.float32)
+    det = detector.run(np.tile(p, (n, 1)))
+    assert det.num_input == n and det.num_in_range == n and det.num_dropped == 0
+    assert det.boxes.shape == (len(det), 9) and len(det) == len(det.scores) == len(det.labels)
+    if n == 0:
+        assert len(det) == 0
+        return
+    assert detector.post["nms_thresh"] < 1.0
+    full = detector.run(np.tile(p, (detector.plan["num_points"], 1)))
+    assert len(det) <= 1
+    np.testing.assert_array_equal(det.boxes, full.boxes)
+    np.testing.assert_array_equal(det.scores, full.scores)
+    np.testing.assert_array_equal(det.labels, full.labels)
 
 
 def test_all_points_out_of_range(detector):
@@ -140,11 +152,20 @@ def test_all_points_out_of_range(detector):
 
 
 def test_two_million_points(detector, rng):
-    pts = np.concatenate([rng.uniform([-80, -80, -3, 0], [80, 80, 2, 1], (2_000_000, 4))]).astype(
-        np.float32
-    )
+    """The crop keeps scan order and the seeded sampling sees the cropped rows only: the result is
+    the one of the in-range rows alone. In range: x and y inside the plan's range, inclusive,
+    compared in float64 (README, preprocess)."""
+    pts = rng.uniform([-80, -80, -3, 0], [80, 80, 2, 1], (2_000_000, 4)).astype(np.float32)
+    x0, y0, _, x1, y1, _ = (float(v) for v in detector.plan["point_cloud_range"])
+    x, y = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
+    inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     det = detector.run(pts)
-    assert det.num_input == 2_000_000 and det.num_in_range > 16384
+    assert det.num_input == 2_000_000 and det.num_in_range == np.count_nonzero(inside)
+    assert det.num_in_range > detector.plan["num_points"]  # the sampling path, not the padding one
+    alone = detector.run(pts[inside])
+    assert alone.num_in_range == det.num_in_range
+    np.testing.assert_array_equal(det.boxes, alone.boxes)
+    np.testing.assert_array_equal(det.scores, alone.scores)
 
 
 @pytest.mark.parametrize(
@@ -301,10 +322,29 @@ print('ok', len(r))
     assert r.stdout.startswith("ok")
 
 
-def test_demo_on_bundled_scene(artifact):
+def test_demo_on_bundled_scene(artifact, detector, capsys):
+    """The demo prints the random-weights note, the counts of the bundled 60000-point scene and its
+    top 10 detections: those of Detector.run on that scene, at the printed precision."""
+    from det6d_rt.data.synthetic import synthetic_scene
     from det6d_rt.runtime.__main__ import main
 
     assert main([str(artifact), "--repeats", "1", "--threads", "2"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    want = detector.run(synthetic_scene(60000, seed=0))
+    assert out[0].startswith("NOTE: this artifact has RANDOM weights")
+    summary = next(line for line in out if line.startswith("synthetic scene:"))
+    assert summary.startswith(f"synthetic scene: 60000 points ({want.num_dropped} non-finite")
+    assert f"{want.num_in_range} in range) → {len(want)} detections" in summary
+    head = next(i for i, line in enumerate(out) if line.split()[:2] == ["class", "score"])
+    rows = [line.split() for line in out[head + 1 :]]
+    assert len(rows) == min(10, len(want)) > 0
+    for r, name, score, box in zip(rows, want.names, want.scores, want.boxes):
+        assert r[0] == name
+        np.testing.assert_allclose(float(r[1]), score, rtol=0, atol=5e-4 + 1e-6)
+        got = np.array([float(v) for v in r[2:]])
+        # printed with 2 decimals for x .. dz, 3 for the angles
+        np.testing.assert_allclose(got[:6], box[:6], rtol=0, atol=5e-3 + 1e-5)
+        np.testing.assert_allclose(got[6:], box[6:], rtol=0, atol=5e-4 + 1e-6)
 
 
 def test_to_kitti(detector, scene_result, kitti_dir):
