@@ -5,6 +5,12 @@
 Input: the official case A input (KITTI 000000 sampled to 16384 points) with the case A checkpoint
 (default Det6D config, random weights) when the shared reference data is present; otherwise KITTI
 000001 preprocessed with a random-weight checkpoint of the default config (same work per frame).
+Before anything is timed, the detections are checked against a reference and the run stops with
+exit status 1 on a mismatch: the official case A detections (kept set, labels, boxes to 1e-3,
+scores to 1e-4, the tolerances of tests/test_detector_case_a.py) for the case A input and
+checkpoint; otherwise the PyTorch model on the same cloud (``det6d_export.verify.compare_with_model``:
+the kept set end to end and every stage with the model's indices replayed).
+
 Also times: the PyTorch model forward (``det6d_rt.model``) on the same input and thread count when
 that package is available; a raw ~120k-point scan end to end; the per-neighbour MLPs in the fused
 C++ op (default) vs grouping → onnxruntime → segment max (``fused_mlp="none"``), per SA layer; and
@@ -70,6 +76,47 @@ def executed_flops(artifact: Path, rec: dict, n_points: int) -> dict:
     out["head_pre"] = gemm_flops(hs["graphs"]["pre"], lambda o: v)
     out["head_post"] = gemm_flops(hs["graphs"]["post"], lambda o: v)
     return out
+
+
+def check_detections(out, rec, artifact: Path, ckpt: Path, cfg, points, official: bool) -> str:
+    """What the detections were checked against; SystemExit (status 1) naming the first mismatch."""
+
+    def fail(what: str):
+        raise SystemExit(
+            f"bench_detector: detections differ from the reference ({what}); nothing timed. Is the "
+            f"artifact {artifact} exported from {ckpt}?"
+        )
+
+    if official:
+        z = np.load(CASE_A / "intermediates.npz")
+        kept, want = np.asarray(rec["final_point_indices"]), z["final_point_indices"]
+        if kept.shape != want.shape or not np.array_equal(kept, want):
+            n = min(len(kept), len(want))
+            first = next((i for i in range(n) if kept[i] != want[i]), n)
+            fail(f"kept set: {len(kept)} vs official {len(want)} boxes, first difference at {first}")
+        if not np.array_equal(out.labels, z["final_labels"]):
+            fail("labels")
+        for name, got, ref, atol in (
+            ("boxes", out.boxes, z["final_boxes"], 1e-3),
+            ("scores", out.scores, z["final_scores"], 1e-4),
+        ):
+            err = np.abs(got.astype(np.float64) - ref)
+            if err.size and err.max() > atol:
+                at = np.unravel_index(int(err.argmax()), err.shape)
+                fail(f"{name}: max abs error {err.max():.3g} > {atol:g} at {tuple(map(int, at))}")
+        return (
+            f"official case A detections ({len(want)} boxes: same kept set and labels, boxes within "
+            "1e-3, scores within 1e-4)"
+        )
+    from det6d_export.verify import compare_with_model
+
+    lines = []
+    results = compare_with_model(artifact, ckpt, cfg, points, log=lines.append)
+    bad = [r for r in results if not r[3]]
+    if bad or "final kept set" not in [r[0] for r in results]:
+        print("\n".join(lines))
+        fail(f"{bad[0][0]}" if bad else "sampled indices differ: final detections not compared")
+    return f"the PyTorch model ({len(results)} checks: kept set end to end, every stage replayed)"
 
 
 def detector_rss_mb(artifact: Path, points: np.ndarray, threads: int) -> float:
@@ -148,7 +195,10 @@ def main() -> int:
     )
 
     det = Detector(artifact, num_threads=args.threads)
-    _, rec = det.run_with_intermediates(points)
+    out, rec = det.run_with_intermediates(points)
+    official = CASE_A.is_dir() and not args.frame
+    checked = check_detections(out, rec, Path(artifact), ckpt, cfg, points, official)
+    print(f"detections checked against {checked}")
     stage_samples = []
 
     def run():
@@ -218,6 +268,7 @@ def main() -> int:
         "peak_rss_mb": rss_mb,
         "cpu_ms_per_run": cpu_ms,
         "backends": det.backends,
+        "checked_against": checked,
     }
 
     # raw scan end to end (crop + official sampling inside run)
