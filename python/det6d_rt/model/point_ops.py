@@ -1,4 +1,4 @@
-"""The point ops the model calls, behind one indirection: C++ ``det6d_rt.ops`` if built, else numpy.
+"""The point ops the model calls, behind one indirection: C++ ``det6d_rt.ops``, or numpy on request.
 
 Both backends have identical semantics (DESIGN §4; the numpy ones in :mod:`det6d_rt.reference` are
 the definition and the C++ ops are tested element for element against them), so the choice changes
@@ -9,10 +9,11 @@ int64 indices; indices carry no gradient. ``set_backend("reference")`` forces th
 
 from __future__ import annotations
 
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Optional, Tuple
 
 import numpy as np
 
+from .. import ops as _ops
 from .. import reference as _reference
 
 __all__ = [
@@ -31,31 +32,16 @@ _NAMES = (
     "ball_query",
 )
 _forced: Optional[str] = None
-_cache: Dict[str, Tuple[str, Callable]] = {}
-
-
-def _compiled(name: str) -> Optional[Callable]:
-    try:
-        from .. import ops
-    except ImportError:  # the compiled core is missing: numpy reference only
-        return None
-    return getattr(ops, name, None)
 
 
 def _resolve(name: str) -> Tuple[str, Callable]:
-    if _forced != "reference" and name not in _cache:
-        fn = _compiled(name)
-        if fn is not None:
-            _cache[name] = ("ops", fn)
-    if _forced != "reference" and name in _cache:
-        return _cache[name]
-    if _forced == "ops":
-        raise RuntimeError(f"det6d_rt.ops has no {name!r} (backend forced to 'ops')")
-    return "reference", getattr(_reference, name)
+    if _forced == "reference":
+        return "reference", getattr(_reference, name)
+    return "ops", getattr(_ops, name)
 
 
 def set_backend(kind: Optional[str]) -> None:
-    """None = auto (C++ where built), "reference" = numpy only, "ops" = C++ only (else error)."""
+    """None or "ops" = the C++ ops (the default), "reference" = the numpy definitions."""
     global _forced
     if kind not in (None, "reference", "ops"):
         raise ValueError(f"kind: expected None, 'reference' or 'ops', got {kind!r}")
