@@ -220,22 +220,105 @@ void bind_neighbors(py::module_& m) {
 
   m.def(
       "segment_max",
-      [](CArray<float> values, CArray<std::int64_t> offsets, const py::object& out) {
+      [](CArray<float> values, CArray<std::int64_t> offsets, const py::object& out,
+         bool return_argmax) -> py::object {
         require_shape(values, "values", {-1, -1}, "(T, C)");
         require_shape(offsets, "offsets", {-1}, "(S + 1,)");
         DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
                     shape_str(offsets));
         const py::ssize_t s = offsets.shape(0) - 1, c = values.shape(1);
         auto res = output(out, s, c);
+        CArray<std::int64_t> arg;
+        if (return_argmax) arg = empty<std::int64_t>({s, c});
         {
           py::gil_scoped_release release;
           det6d::segment_max(values.data(), values.shape(0), c, offsets.data(), s,
-                             res.mutable_data());
+                             res.mutable_data(), return_argmax ? arg.mutable_data() : nullptr);
+        }
+        if (return_argmax) return py::make_tuple(res, arg);
+        return std::move(res);
+      },
+      py::arg("values").noconvert(), py::arg("offsets").noconvert(), py::arg("out") = py::none(),
+      py::arg("return_argmax") = false,
+      "Max over each segment values[offsets[s]:offsets[s + 1]] -> (S, C); 0 for empty segments. "
+      "return_argmax: (max, argmax (S, C) int64: the first row at the max, -1 when empty).");
+
+  m.def(
+      "segment_max_backward",
+      [](CArray<float> grad, CArray<std::int64_t> argmax, CArray<std::int64_t> offsets,
+         py::ssize_t rows) {
+        require_shape(offsets, "offsets", {-1}, "(S + 1,)");
+        DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
+                    shape_str(offsets));
+        const py::ssize_t s = offsets.shape(0) - 1;
+        require_shape(grad, "grad", {s, -1}, "(S, C) matching offsets");
+        const py::ssize_t c = grad.shape(1);
+        require_shape(argmax, "argmax", {s, c}, "(S, C) matching grad");
+        DET6D_CHECK(rows == offsets.data()[s], "rows: expected the last offset (", offsets.data()[s],
+                    "), got ", rows);
+        auto res = empty<float>({rows, c});
+        {
+          py::gil_scoped_release release;
+          det6d::segment_max_backward(grad.data(), argmax.data(), rows, c, offsets.data(), s,
+                                      res.mutable_data());
         }
         return res;
       },
-      py::arg("values").noconvert(), py::arg("offsets").noconvert(), py::arg("out") = py::none(),
-      "Max over each segment values[offsets[s]:offsets[s + 1]] -> (S, C); 0 for empty segments.");
+      py::arg("grad").noconvert(), py::arg("argmax").noconvert(), py::arg("offsets").noconvert(),
+      py::arg("rows"),
+      "Backward of segment_max -> (rows, C) float32: grad[s] at the argmax rows of segment s, "
+      "0 elsewhere.");
+
+  m.def(
+      "gather_rows_hoisted",
+      [](CArray<float> point_terms, CArray<float> center_terms, CArray<std::int64_t> src,
+         CArray<std::int64_t> offsets) {
+        require_shape(point_terms, "point_terms", {-1, -1}, "(N, C)");
+        const py::ssize_t n = point_terms.shape(0), c = point_terms.shape(1);
+        require_shape(center_terms, "center_terms", {-1, c}, "(S, C) matching point_terms");
+        const py::ssize_t s = center_terms.shape(0);
+        require_shape(offsets, "offsets", {s + 1}, "(S + 1,) matching center_terms");
+        require_shape(src, "src", {-1}, "(T,)");
+        const py::ssize_t t = src.shape(0);
+        auto rows = empty<float>({t, c});
+        {
+          py::gil_scoped_release release;
+          det6d::gather_rows_hoisted(point_terms.data(), n, center_terms.data(), c, src.data(),
+                                     offsets.data(), s, t, rows.mutable_data());
+        }
+        return rows;
+      },
+      py::arg("point_terms").noconvert(), py::arg("center_terms").noconvert(),
+      py::arg("src").noconvert(), py::arg("offsets").noconvert(),
+      "Flat hoisted gather -> rows (T, C) = point_terms[src[r]] - center_terms[s] for the rows "
+      "r of segment s.");
+
+  m.def(
+      "gather_rows_hoisted_backward",
+      [](CArray<float> grad_rows, CArray<std::int64_t> src, CArray<std::int64_t> offsets,
+         py::ssize_t num_points) {
+        require_shape(grad_rows, "grad_rows", {-1, -1}, "(T, C)");
+        const py::ssize_t t = grad_rows.shape(0), c = grad_rows.shape(1);
+        require_shape(src, "src", {t}, "(T,) matching grad_rows");
+        require_shape(offsets, "offsets", {-1}, "(S + 1,)");
+        DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
+                    shape_str(offsets));
+        DET6D_CHECK(num_points >= 0, "num_points: expected a value >= 0, got ", num_points);
+        const py::ssize_t s = offsets.shape(0) - 1;
+        auto grad_point = empty<float>({num_points, c});
+        auto grad_center = empty<float>({s, c});
+        {
+          py::gil_scoped_release release;
+          det6d::gather_rows_hoisted_backward(grad_rows.data(), src.data(), offsets.data(), s, t,
+                                              c, num_points, grad_point.mutable_data(),
+                                              grad_center.mutable_data());
+        }
+        return py::make_tuple(grad_point, grad_center);
+      },
+      py::arg("grad_rows").noconvert(), py::arg("src").noconvert(),
+      py::arg("offsets").noconvert(), py::arg("num_points"),
+      "Backward of gather_rows_hoisted -> (grad_point (N, C): index-add over src, grad_center "
+      "(S, C): minus the per-segment sums).");
 }
 
 }  // namespace det6d_py

@@ -11,6 +11,7 @@ void bind_sampling(py::module_& m);
 void bind_neighbors(py::module_& m);
 void bind_boxes(py::module_& m);
 void bind_mlp(py::module_& m);
+void bind_train(py::module_& m);
 }  // namespace det6d_py
 
 PYBIND11_MODULE(_ext, m) {
@@ -24,4 +25,5 @@ PYBIND11_MODULE(_ext, m) {
   det6d_py::bind_neighbors(m);
   det6d_py::bind_boxes(m);
   det6d_py::bind_mlp(m);
+  det6d_py::bind_train(m);
 }

@@ -2,6 +2,7 @@
 #include "det6d/grouping.h"
 
 #include <algorithm>
+#include <cstdint>
 #include <type_traits>
 
 #include "det6d/common.h"
@@ -12,9 +13,9 @@ namespace det6d {
 namespace {
 
 inline void check_index(std::int64_t j, std::int64_t n, std::int64_t b, std::int64_t i,
-                        std::int64_t slot) {
-  DET6D_CHECK(static_cast<std::uint64_t>(j) < static_cast<std::uint64_t>(n),
-              "indices: expected values in [0, ", n, "), got ", j, " at (batch ", b, ", centre ", i,
+                        std::int64_t slot, const char* name = "indices") {
+  DET6D_CHECK(static_cast<std::uint64_t>(j) < static_cast<std::uint64_t>(n), name,
+              ": expected values in [0, ", n, "), got ", j, " at (batch ", b, ", centre ", i,
               ", slot ", slot, ")");
 }
 
@@ -44,63 +45,154 @@ void gather_chunk(const float* __restrict px, const float* __restrict pf, std::i
 }
 
 // Rows of centres [begin, end) of one cloud; one cloned call per chunk (not per row), so the ISA
-// dispatch costs nothing and the channel loops vectorise for the best ISA.
+// dispatch costs nothing and the channel loops vectorise for the best ISA. k > 0: centre i's hits
+// are pi[i * k + s] (ball-query layout); k == 0: they are pi[po[i] + s] (one source row per
+// output row, the flat layout of the training step).
 DET6D_TARGET_CLONES
 void hoisted_chunk(const float* __restrict pt, const float* __restrict ct, std::int64_t c,
                    const std::int64_t* pi, const std::int64_t* po, std::int64_t b, std::int64_t n,
                    std::int64_t k, std::int64_t begin, std::int64_t end, float* __restrict rows) {
+  const char* name = k > 0 ? "indices" : "src";
   for (std::int64_t i = begin; i < end; ++i) {
     const std::int64_t cnt = po[i + 1] - po[i];
     float* dst = rows + po[i] * c;
     const float* ctr = ct + i * c;
+    const std::int64_t* hits = k > 0 ? pi + i * k : pi + po[i];
     for (std::int64_t s = 0; s < cnt; ++s, dst += c) {
-      const std::int64_t j = pi[i * k + s];
-      check_index(j, n, b, i, s);
+      const std::int64_t j = hits[s];
+      check_index(j, n, b, i, s, name);
       const float* src = pt + j * c;
       for (std::int64_t q = 0; q < c; ++q) dst[q] = src[q] - ctr[q];
     }
   }
 }
 
-// acc[q] = max of values[r * c + q0 + q] over rows [r0, r1) (r0 < r1), q < w; v != v keeps a NaN
-// once it is in, as numpy's max does. W is std::integral_constant for the register blocks (a
-// compile-time trip count) and std::int64_t for the tail; always_inline puts it into each ISA clone
-// of the caller.
-template <typename W>
+// acc[q] = max of values[r * c + q0 + q] over rows [r0, r1) (r0 < r1), q < w. A row replaces the
+// running max when it is greater, or when it is the first NaN (v != v while acc is not NaN): a NaN
+// propagates (as numpy's max) and the first row at the max, or the first NaN, wins. With
+// kArg, rank[q] is that row's rank in the segment (int32: 8 lanes beside the 8 floats of an AVX2
+// register; segments are checked to be shorter than 2^31 rows). W is std::integral_constant for the
+// register blocks (a compile-time trip count) and std::int64_t for the tail; always_inline puts it
+// into each ISA clone of the caller.
+template <bool kArg, typename W>
 inline __attribute__((always_inline)) void rows_max(const float* __restrict values, std::int64_t c,
                                                     std::int64_t r0, std::int64_t r1,
-                                                    std::int64_t q0, W w, float* __restrict acc) {
+                                                    std::int64_t q0, W w, float* __restrict acc,
+                                                    std::int32_t* __restrict rank) {
   const float* v = values + r0 * c + q0;
   const std::int64_t width = w;
   for (std::int64_t q = 0; q < width; ++q) acc[q] = v[q];
+  if (kArg)
+    for (std::int64_t q = 0; q < width; ++q) rank[q] = 0;
   for (std::int64_t r = r0 + 1; r < r1; ++r) {
     v = values + r * c + q0;
-    for (std::int64_t q = 0; q < width; ++q)
-      acc[q] = (v[q] > acc[q] || v[q] != v[q]) ? v[q] : acc[q];
+    const std::int32_t k = static_cast<std::int32_t>(r - r0);
+    for (std::int64_t q = 0; q < width; ++q) {
+      const bool take = v[q] > acc[q] || (v[q] != v[q] && acc[q] == acc[q]);
+      acc[q] = take ? v[q] : acc[q];
+      if (kArg) rank[q] = take ? k : rank[q];
+    }
   }
 }
 
-// Max of segments [begin, end); an empty segment gives 0.
-DET6D_TARGET_CLONES
-void segment_max_chunk(const float* __restrict values, std::int64_t c, const std::int64_t* offsets,
-                       std::int64_t begin, std::int64_t end, float* __restrict out) {
+// Max of segments [begin, end); an empty segment gives 0. kArg: argmax[s * c + q] = the row (in
+// values) of that max, -1 for an empty segment.
+template <bool kArg>
+inline __attribute__((always_inline)) void segment_max_rows(const float* __restrict values,
+                                                            std::int64_t c,
+                                                            const std::int64_t* offsets,
+                                                            std::int64_t begin, std::int64_t end,
+                                                            float* __restrict out,
+                                                            std::int64_t* __restrict argmax) {
   constexpr int kBlock = 64;
   using Block = std::integral_constant<int, kBlock>;
+  std::int32_t rank[kBlock];
   for (std::int64_t s = begin; s < end; ++s) {
     float* o = out + s * c;
     const std::int64_t r0 = offsets[s], r1 = offsets[s + 1];
     if (r0 == r1) {
       for (std::int64_t q = 0; q < c; ++q) o[q] = 0.0f;
+      if (kArg)
+        for (std::int64_t q = 0; q < c; ++q) argmax[s * c + q] = -1;
       continue;
     }
     std::int64_t q0 = 0;
     // Blocks of 64 channels keep the running max in registers across the rows of a segment.
     for (; q0 + kBlock <= c; q0 += kBlock) {
       float acc[kBlock];
-      rows_max(values, c, r0, r1, q0, Block{}, acc);
+      rows_max<kArg>(values, c, r0, r1, q0, Block{}, acc, rank);
       for (int q = 0; q < kBlock; ++q) o[q0 + q] = acc[q];
+      if (kArg)
+        for (int q = 0; q < kBlock; ++q) argmax[s * c + q0 + q] = r0 + rank[q];
     }
-    if (q0 < c) rows_max(values, c, r0, r1, q0, c - q0, o + q0);
+    if (q0 < c) {
+      rows_max<kArg>(values, c, r0, r1, q0, c - q0, o + q0, rank);
+      if (kArg)
+        for (std::int64_t q = q0; q < c; ++q) argmax[s * c + q] = r0 + rank[q - q0];
+    }
+  }
+}
+
+DET6D_TARGET_CLONES
+void segment_max_chunk(const float* __restrict values, std::int64_t c, const std::int64_t* offsets,
+                       std::int64_t begin, std::int64_t end, float* __restrict out) {
+  segment_max_rows<false>(values, c, offsets, begin, end, out, nullptr);
+}
+
+DET6D_TARGET_CLONES
+void segment_argmax_chunk(const float* __restrict values, std::int64_t c,
+                          const std::int64_t* offsets, std::int64_t begin, std::int64_t end,
+                          float* __restrict out, std::int64_t* __restrict argmax) {
+  segment_max_rows<true>(values, c, offsets, begin, end, out, argmax);
+}
+
+// Backward of segments [begin, end): the segment's rows zeroed, then each channel's gradient
+// written to its arg-max row (one pass: the rows are in cache when the values land).
+void segment_max_backward_chunk(const float* __restrict grad, const std::int64_t* argmax,
+                                std::int64_t c, const std::int64_t* offsets, std::int64_t begin,
+                                std::int64_t end, float* __restrict grad_values) {
+  for (std::int64_t s = begin; s < end; ++s) {
+    const std::int64_t r0 = offsets[s], r1 = offsets[s + 1];
+    if (r0 == r1) continue;
+    std::fill(grad_values + r0 * c, grad_values + r1 * c, 0.0f);
+    for (std::int64_t q = 0; q < c; ++q) {
+      const std::int64_t a = argmax[s * c + q];
+      DET6D_CHECK(a >= r0 && a < r1, "argmax: expected rows of the segment [", r0, ", ", r1,
+                  ") at (segment ", s, ", channel ", q, "), got ", a);
+      grad_values[a * c + q] = grad[s * c + q];
+    }
+  }
+}
+
+// Index-add of the rows of segments [begin, end) whose source point lies in [j0, j1) into
+// grad_point (N, C), and minus the per-segment sum into grad_center. Rows are visited in order, so
+// each sum's order is that of the rows whatever the split (deterministic results).
+DET6D_TARGET_CLONES
+void hoisted_point_grad(const float* __restrict grad, const std::int64_t* src, std::int64_t t,
+                        std::int64_t c, std::int64_t n, std::int64_t j0, std::int64_t j1,
+                        float* __restrict grad_point) {
+  std::fill(grad_point + j0 * c, grad_point + j1 * c, 0.0f);
+  for (std::int64_t r = 0; r < t; ++r) {
+    const std::int64_t j = src[r];
+    DET6D_CHECK(static_cast<std::uint64_t>(j) < static_cast<std::uint64_t>(n),
+                "src: expected values in [0, ", n, "), got ", j, " at row ", r);
+    if (j < j0 || j >= j1) continue;
+    const float* g = grad + r * c;
+    float* d = grad_point + j * c;
+    for (std::int64_t q = 0; q < c; ++q) d[q] += g[q];
+  }
+}
+
+DET6D_TARGET_CLONES
+void hoisted_center_grad(const float* __restrict grad, std::int64_t c, const std::int64_t* offsets,
+                         std::int64_t begin, std::int64_t end, float* __restrict grad_center) {
+  for (std::int64_t s = begin; s < end; ++s) {
+    float* d = grad_center + s * c;
+    for (std::int64_t q = 0; q < c; ++q) d[q] = 0.0f;
+    for (std::int64_t r = offsets[s]; r < offsets[s + 1]; ++r) {
+      const float* g = grad + r * c;
+      for (std::int64_t q = 0; q < c; ++q) d[q] -= g[q];
+    }
   }
 }
 
@@ -183,8 +275,8 @@ void group_ragged_hoisted(const float* point_terms, const float* center_terms, s
   }
 }
 
-void segment_max(const float* values, std::int64_t t, std::int64_t c, const std::int64_t* offsets,
-                 std::int64_t segments, float* out) {
+// offsets (S + 1): 0 first, non-decreasing, t last (every ragged op's precondition).
+static void check_offsets(const std::int64_t* offsets, std::int64_t segments, std::int64_t t) {
   DET6D_CHECK(offsets[0] == 0, "offsets: expected offsets[0] == 0, got ", offsets[0]);
   for (std::int64_t s = 0; s < segments; ++s) {
     DET6D_CHECK(offsets[s + 1] >= offsets[s], "offsets: expected non-decreasing values, got ",
@@ -192,8 +284,59 @@ void segment_max(const float* values, std::int64_t t, std::int64_t c, const std:
   }
   DET6D_CHECK(offsets[segments] == t, "offsets: expected last value == number of rows of values (",
               t, "), got ", offsets[segments]);
+}
+
+void segment_max(const float* values, std::int64_t t, std::int64_t c, const std::int64_t* offsets,
+                 std::int64_t segments, float* out, std::int64_t* argmax) {
+  check_offsets(offsets, segments, t);
+  if (argmax == nullptr) {
+    parallel_rows(offsets, segments, [&](std::int64_t begin, std::int64_t end) {
+      segment_max_chunk(values, c, offsets, begin, end, out);
+    });
+    return;
+  }
+  for (std::int64_t s = 0; s < segments; ++s) {
+    DET6D_CHECK(offsets[s + 1] - offsets[s] <= INT32_MAX,
+                "offsets: expected segments shorter than 2^31 rows (argmax), got ",
+                offsets[s + 1] - offsets[s], " rows at segment ", s);
+  }
   parallel_rows(offsets, segments, [&](std::int64_t begin, std::int64_t end) {
-    segment_max_chunk(values, c, offsets, begin, end, out);
+    segment_argmax_chunk(values, c, offsets, begin, end, out, argmax);
+  });
+}
+
+void segment_max_backward(const float* grad, const std::int64_t* argmax, std::int64_t t,
+                          std::int64_t c, const std::int64_t* offsets, std::int64_t segments,
+                          float* grad_values) {
+  check_offsets(offsets, segments, t);
+  parallel_rows(offsets, segments, [&](std::int64_t begin, std::int64_t end) {
+    segment_max_backward_chunk(grad, argmax, c, offsets, begin, end, grad_values);
+  });
+}
+
+void gather_rows_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
+                         std::int64_t c, const std::int64_t* src, const std::int64_t* offsets,
+                         std::int64_t segments, std::int64_t t, float* rows) {
+  check_offsets(offsets, segments, t);
+  parallel_rows(offsets, segments, [&](std::int64_t begin, std::int64_t end) {
+    hoisted_chunk(point_terms, center_terms, c, src, offsets, 0, n, 0, begin, end, rows);
+  });
+}
+
+void gather_rows_hoisted_backward(const float* grad_rows, const std::int64_t* src,
+                                  const std::int64_t* offsets, std::int64_t segments,
+                                  std::int64_t t, std::int64_t c, std::int64_t n,
+                                  float* grad_point, float* grad_center) {
+  check_offsets(offsets, segments, t);
+  DET6D_CHECK(n > 0 || t == 0, "src: expected values in [0, 0) (no source points), got ", t,
+              " rows");
+  parallel_rows(offsets, segments, [&](std::int64_t begin, std::int64_t end) {
+    hoisted_center_grad(grad_rows, c, offsets, begin, end, grad_center);
+  });
+  // Split by destination point: every thread scans all rows (8 bytes each) and adds those of its
+  // points, so no two threads write one row and no atomics are needed.
+  parallel_for(n, 4096, [&](std::int64_t j0, std::int64_t j1) {
+    hoisted_point_grad(grad_rows, src, t, c, n, j0, j1, grad_point);
   });
 }
 

@@ -12,11 +12,23 @@
 //                      (first-layer hoisting: W·[p - c; f] = (W_x p + W_f f) - W_x c).
 // segment_max:         out (S, C)[s] = max over rows [offsets[s], offsets[s + 1]) of values (T, C);
 //                      0 for an empty segment; a NaN in a segment propagates (as numpy's max).
+//                      argmax (S, C) (optional, nullptr: not computed): the row of values holding
+//                      that max, the first one on ties (the tie rule of max_pool2d), the first NaN
+//                      when the max is NaN; -1 for an empty segment.
+// segment_max_backward: grad_values (T, C) = 0 except grad_values[argmax[s, q], q] = grad[s, q]
+//                      (every row written: no zero-filled buffer needed); argmax must be rows of
+//                      its segment (checked), as segment_max returns them.
+// gather_rows_hoisted: rows (T, C)[r] = point_terms[src[r]] - center_terms[s] for the rows r of
+//                      segment s (the training step's flat form of group_ragged_hoisted: frames
+//                      already concatenated, src indexes all N source rows).
+// gather_rows_hoisted_backward: grad_point (N, C) = sum of grad_rows[r] over rows with src[r] = j;
+//                      grad_center (S, C) = -(sum of grad_rows over segment s). Sums run in row
+//                      order whatever the thread count.
 //
 // Subtractions are single float32 operations, so results equal numpy's element for element.
 // Preconditions checked here (std::invalid_argument naming the argument): every used index in
-// [0, N); 0 <= counts <= K; offsets start at 0, never decrease and end at T. Channel data are
-// copied, never checked for finiteness.
+// [0, N); 0 <= counts <= K; offsets start at 0, never decrease and end at T; argmax rows inside
+// their segment. Channel data are copied, never checked for finiteness.
 //
 // Threading: parallel_for over centres (group_points) or over parts of about equal row counts
 // (ragged ops, segment_max: counts drift along the centre order), disjoint output rows; results
@@ -45,6 +57,19 @@ void group_ragged_hoisted(const float* point_terms, const float* center_terms, s
                           float* rows);
 
 void segment_max(const float* values, std::int64_t t, std::int64_t c, const std::int64_t* offsets,
-                 std::int64_t segments, float* out);
+                 std::int64_t segments, float* out, std::int64_t* argmax = nullptr);
+
+void segment_max_backward(const float* grad, const std::int64_t* argmax, std::int64_t t,
+                          std::int64_t c, const std::int64_t* offsets, std::int64_t segments,
+                          float* grad_values);
+
+void gather_rows_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
+                         std::int64_t c, const std::int64_t* src, const std::int64_t* offsets,
+                         std::int64_t segments, std::int64_t t, float* rows);
+
+void gather_rows_hoisted_backward(const float* grad_rows, const std::int64_t* src,
+                                  const std::int64_t* offsets, std::int64_t segments,
+                                  std::int64_t t, std::int64_t c, std::int64_t n,
+                                  float* grad_point, float* grad_center);
 
 }  // namespace det6d

@@ -25,27 +25,96 @@ averages they feed) weight dense and sparse neighbourhoods differently from the 
 (distinct-row statistics weight every real neighbour once, whatever the group's fill); in eval
 mode (running statistics) both formulations compute the same function. Gradients are equal when
 BN is frozen (tests/test_model_train.py).
+
+**Fused CPU kernels** (``set_kernels("fused")``, the default where ``det6d_rt._ext`` is built):
+on CPU float32 tensors the memory-bound steps run as C++ kernels with a backward of their own
+(:class:`BatchNormRows`: train-mode BatchNorm + ReLU in two passes forward and two backward, the
+ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one pass, the gradient rows
+written in one; :class:`HoistedGather`: ``P[src] - Q[seg]`` in one pass, its backward an
+index-add and a per-segment sum). The torch ops they replace (batch_norm, relu and their
+backwards, zero fills, index_select / index_add, scatter_reduce) each make a full (T, C) pass.
+Eval-mode BatchNorm, float64, bf16 autocast, CUDA, Sync / RowSync BatchNorm and anything unusual
+take the torch path unchanged; segment max and the gather are exact, so eval outputs do not
+depend on the kernels. ``set_kernels("torch")`` restores the torch ops everywhere (benchmarks,
+tests). All kernel reductions use a row partition fixed by the shapes: results are the same bits
+whatever the thread count (``det6d_rt.ops.set_num_threads``).
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import List, Sequence
+from typing import Iterator, List, Optional, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
+
+try:  # the compiled core; without it (a numpy-only install) every step runs as torch ops
+    from .. import _ext as _cext
+except ImportError:  # pragma: no cover - the build always has it
+    _cext = None
 
 __all__ = [
     "RaggedGroups",
     "ragged_groups",
     "SegmentMax",
+    "SegmentMaxFused",
+    "HoistedGather",
+    "BatchNormRows",
     "segment_max",
+    "hoisted_gather",
     "batch_norm_rows",
     "rows_forward",
     "ragged_mlp_max",
+    "set_kernels",
+    "kernels",
+    "use_kernels",
 ]
+
+KERNELS = ("fused", "torch")
+_kernels = ["fused" if _cext is not None and hasattr(_cext, "batch_norm_rows_train") else "torch"]
+
+
+def set_kernels(kind: str) -> None:
+    """"fused": the C++ kernels on CPU float32 tensors (default where built); "torch": torch ops."""
+    if kind not in KERNELS:
+        raise ValueError(f"kind: expected one of {KERNELS}, got {kind!r}")
+    if kind == "fused" and (_cext is None or not hasattr(_cext, "batch_norm_rows_train")):
+        raise RuntimeError("kind: 'fused' needs the compiled det6d_rt._ext, which is not built")
+    _kernels[0] = kind
+
+
+def kernels() -> str:
+    """The kernels in use: "fused" or "torch"."""
+    return _kernels[0]
+
+
+@contextmanager
+def use_kernels(kind: str) -> Iterator[None]:
+    """``with use_kernels("torch"): ...`` — set_kernels for a block, then the previous choice."""
+    prev = _kernels[0]
+    set_kernels(kind)
+    try:
+        yield
+    finally:
+        _kernels[0] = prev
+
+
+def _fused(*ts: torch.Tensor) -> bool:
+    return _kernels[0] == "fused" and all(
+        t.device.type == "cpu" and t.dtype == torch.float32 for t in ts)
+
+
+def _fused_groups(groups: "RaggedGroups") -> bool:
+    return groups.offsets is not None and groups.offsets.device.type == "cpu"
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    """A CPU tensor's memory as a C-contiguous numpy array (no copy when already contiguous)."""
+    return t.detach().contiguous().numpy()
 
 
 @dataclass
@@ -67,6 +136,9 @@ class RaggedGroups:
         Largest hit count (0 when every group is empty).
     n_seg : int
         S, the number of centres (empty ones included).
+    offsets : (S + 1,) int64, optional
+        Exclusive prefix sum of the hit counts (rows of centre s: ``offsets[s]:offsets[s + 1]``),
+        for the fused kernels; None: they are not used (torch ops).
     """
 
     src: torch.Tensor
@@ -76,6 +148,7 @@ class RaggedGroups:
     starts: torch.Tensor
     kmax: int
     n_seg: int
+    offsets: Optional[torch.Tensor] = None
 
     @property
     def rows(self) -> int:
@@ -124,7 +197,8 @@ def ragged_groups(idx: Sequence[np.ndarray], cnt: Sequence[np.ndarray], n_src: i
     def t(a):
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.int64)).to(device)
 
-    return RaggedGroups(t(src), t(seg), t(pos), t(nonempty), t(starts), kmax, total_m)
+    offsets = np.concatenate([[0], np.cumsum(counts_np)])
+    return RaggedGroups(t(src), t(seg), t(pos), t(nonempty), t(starts), kmax, total_m, t(offsets))
 
 
 class SegmentMax(torch.autograd.Function):
@@ -176,33 +250,140 @@ def _first_arg(m: torch.Tensor, x: torch.Tensor, seg: torch.Tensor,
     return arg.long()  # NaN rows: clamped, never a real max
 
 
+class SegmentMaxFused(torch.autograd.Function):
+    """:class:`SegmentMax` as C++ kernels (CPU float32): ``_ext.segment_max`` finds the max and,
+    when a gradient is needed, the first arg-max row in the same pass (a NaN max: the first NaN
+    row); the backward writes the (T, C) gradient (zeros and the routed values) in one pass."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        off = offsets.numpy()
+        ctx.rows = x.shape[0]
+        if ctx.needs_input_grad[0]:
+            out, arg = _cext.segment_max(_np(x), off, None, True)
+            ctx.save_for_backward(offsets, torch.from_numpy(arg))
+        else:
+            out = _cext.segment_max(_np(x), off)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        offsets, arg = ctx.saved_tensors
+        g = _cext.segment_max_backward(_np(grad), arg.numpy(), offsets.numpy(), ctx.rows)
+        return torch.from_numpy(g), None
+
+
 def segment_max(x: torch.Tensor, groups: RaggedGroups) -> torch.Tensor:
     """(T, C) rows of `groups` → (S, C): max per centre, 0 for an empty group."""
     if x.ndim != 2 or x.shape[0] != groups.rows:
         raise ValueError(f"x: expected shape ({groups.rows}, C), got {tuple(x.shape)}")
+    if _fused_groups(groups) and _fused(x):
+        return SegmentMaxFused.apply(x, groups.offsets)
     return SegmentMax.apply(x, groups.seg, groups.nonempty, groups.n_seg)
 
 
-def batch_norm_rows(bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """A BatchNorm{1,2}d module applied to channels-last rows (R, C): statistics over the R rows.
+class HoistedGather(torch.autograd.Function):
+    """``p[src] - q[seg]`` as one C++ pass (``_ext.gather_rows_hoisted``, the hoisted gather of
+    the runtime in its flat form); backward: ``dp`` = index-add of the row gradients over src,
+    ``dq`` = minus their per-segment sums (sums in row order: deterministic)."""
+
+    @staticmethod
+    def forward(ctx, p: torch.Tensor, q: torch.Tensor, src: torch.Tensor,
+                offsets: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(src, offsets)
+        ctx.n_src = p.shape[0]
+        return torch.from_numpy(_cext.gather_rows_hoisted(_np(p), _np(q), src.numpy(),
+                                                          offsets.numpy()))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        src, offsets = ctx.saved_tensors
+        gp, gq = _cext.gather_rows_hoisted_backward(_np(grad), src.numpy(), offsets.numpy(),
+                                                    ctx.n_src)
+        return torch.from_numpy(gp), torch.from_numpy(gq), None, None
+
+
+def hoisted_gather(p: torch.Tensor, q: torch.Tensor, groups: RaggedGroups) -> torch.Tensor:
+    """(T, C) rows ``p[src] - q[seg]`` of `groups` (p: (B·N, C) per source point, q: (S, C) per
+    centre): the first layer's pre-activations of the distinct hits."""
+    if _fused_groups(groups) and _fused(p, q):
+        return HoistedGather.apply(p, q, groups.src, groups.offsets)
+    # in place on the gathered rows (index_select's backward does not need its output)
+    return p.index_select(0, groups.src).sub_(q.index_select(0, groups.seg))
+
+
+class BatchNormRows(torch.autograd.Function):
+    """Train-mode BatchNorm over the rows of y (T, C) (+ ReLU when `relu`) as C++ kernels (CPU
+    float32, T >= 2): ``_ext.batch_norm_rows_train`` → (out, mean, biased var) (mean, var float64,
+    no gradient); the backward (``_ext.batch_norm_rows_backward``) masks the gradient by the ReLU
+    (recomputed from y with the forward's float32 expression) and returns dy, dweight, dbias.
+    Only y and the two statistics are kept for the backward, not the output."""
+
+    @staticmethod
+    def forward(ctx, y: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float,
+                relu: bool):
+        y = y.contiguous()
+        out, mean, var = _cext.batch_norm_rows_train(_np(y), _np(weight), _np(bias), float(eps),
+                                                     bool(relu))
+        mean_t, var_t = torch.from_numpy(mean), torch.from_numpy(var)
+        ctx.save_for_backward(y, weight, bias, mean_t, var_t)
+        ctx.eps, ctx.relu = float(eps), bool(relu)
+        ctx.mark_non_differentiable(mean_t, var_t)
+        return torch.from_numpy(out), mean_t, var_t
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad, _grad_mean, _grad_var):
+        y, weight, bias, mean, var = ctx.saved_tensors
+        gy, gw, gb = _cext.batch_norm_rows_backward(_np(grad), _np(y), mean.numpy(), var.numpy(),
+                                                    _np(weight), _np(bias), ctx.eps, ctx.relu)
+        return torch.from_numpy(gy), torch.from_numpy(gw), torch.from_numpy(gb), None, None
+
+
+def _fused_bn(bn: nn.Module, x: torch.Tensor) -> bool:
+    """The cases BatchNormRows covers: train mode, affine float32 CPU, (R >= 2, C) rows, and a
+    BatchNorm of torch's own (not a subclass that overrides the computation)."""
+    return (bn.training and bn.affine and x.ndim == 2 and x.shape[0] > 1
+            and type(bn) in (nn.BatchNorm1d, nn.BatchNorm2d) and _fused(x, bn.weight, bn.bias)
+            and (bn.running_mean is None or _fused(bn.running_mean, bn.running_var)))
+
+
+def batch_norm_rows(bn: nn.Module, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
+    """A BatchNorm{1,2}d module applied to channels-last rows (R, C): statistics over the R rows,
+    then a ReLU when `relu` (fused into the kernel where :class:`BatchNormRows` runs).
 
     Same bookkeeping as ``_BatchNorm.forward`` (``num_batches_tracked``, momentum None = cumulative
-    average, running statistics in eval mode). A ``SyncBatchNorm`` (DDP) accepts 2-D input and is
-    called as is, so its statistics stay synchronised.
+    average, running statistics in eval mode; the fused path updates the running statistics as
+    torch's CPU kernel does: ``f · batch + (1 − f) · running`` in float64, the unbiased variance
+    into ``running_var``). A ``SyncBatchNorm`` (DDP) accepts 2-D input and is called as is, so its
+    statistics stay synchronised.
     """
     if isinstance(bn, nn.SyncBatchNorm) or getattr(bn, "takes_rows", False):
-        return bn(x)  # e.g. det6d_rt.train.distributed.RowSyncBatchNorm (CPU sync BN)
+        # e.g. det6d_rt.train.distributed.RowSyncBatchNorm (CPU sync BN)
+        return F.relu(bn(x), inplace=True) if relu else bn(x)
     if not isinstance(bn, nn.modules.batchnorm._BatchNorm):
         raise TypeError(f"bn: expected a BatchNorm module, got {type(bn).__name__}")
     factor = 0.0 if bn.momentum is None else bn.momentum
     if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
         bn.num_batches_tracked.add_(1)
         factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+    if _fused_bn(bn, x):
+        out, mean, var = BatchNormRows.apply(x, bn.weight, bn.bias, bn.eps, relu)
+        if bn.track_running_stats and bn.running_mean is not None:
+            n = x.shape[0]
+            with torch.no_grad():
+                rm, rv = bn.running_mean, bn.running_var
+                rm.copy_(mean * factor + rm.double() * (1.0 - factor))
+                rv.copy_(var * (n / (n - 1)) * factor + rv.double() * (1.0 - factor))
+        return out
     use_batch = bn.training or (bn.running_mean is None and bn.running_var is None)
     track = not bn.training or bn.track_running_stats
-    return F.batch_norm(
+    out = F.batch_norm(
         x, bn.running_mean if track else None, bn.running_var if track else None,
         bn.weight, bn.bias, use_batch, factor, bn.eps)
+    return F.relu(out, inplace=True) if relu else out  # batch_norm's backward needs its input
 
 
 def _weight(conv: nn.Module) -> torch.Tensor:
@@ -211,17 +392,23 @@ def _weight(conv: nn.Module) -> torch.Tensor:
 
 def rows_forward(seq: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
     """An official Conv{1,2}d(1×1) / BatchNorm / ReLU sequence on channels-last rows (R, C_in)."""
-    for mod in seq:
+    mods = list(seq)
+    i = 0
+    while i < len(mods):
+        mod = mods[i]
         if isinstance(mod, (nn.Conv1d, nn.Conv2d)):
             x = x @ _weight(mod).t()
             if mod.bias is not None:
                 x = x + mod.bias
         elif isinstance(mod, nn.modules.batchnorm._BatchNorm):
-            x = batch_norm_rows(mod, x)
+            relu = i + 1 < len(mods) and isinstance(mods[i + 1], nn.ReLU)
+            x = batch_norm_rows(mod, x, relu=relu)
+            i += relu  # the ReLU is done
         elif isinstance(mod, nn.ReLU):
             x = F.relu(x, inplace=True)  # batch_norm's backward needs its input, not its output
         else:
             raise TypeError(f"seq: unexpected module {type(mod).__name__}")
+        i += 1
     return x
 
 
@@ -249,14 +436,12 @@ def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tenso
     w1 = _weight(mods[0])
     p = x_src @ w1.t()                      # per source point: W_x p + W_f f
     q = centres @ w1[:, :3].t()             # per centre: W_x c
-    # in place on the gathered rows (index_select's backward does not need its output)
-    h = p.index_select(0, groups.src).sub_(q.index_select(0, groups.seg))
+    h = hoisted_gather(p, q, groups)
     n_blocks = len(mods) // 3
     for i in range(n_blocks):
         conv, bn = mods[3 * i], mods[3 * i + 1]
         if i:
             h = h @ _weight(conv).t()
-        h = batch_norm_rows(bn, h)
-        if i + 1 < n_blocks:
-            h = F.relu(h, inplace=True)
+        # the last block's ReLU comes after the max (max relu(y) = relu(max y))
+        h = batch_norm_rows(bn, h, relu=i + 1 < n_blocks)
     return F.relu(segment_max(h, groups))

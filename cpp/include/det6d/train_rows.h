@@ -1,0 +1,42 @@
+// det6d/train_rows.h — fused BatchNorm (+ ReLU) kernels of the training step on channels-last rows.
+//
+// y (T, C) row-major float32: the rows of one BatchNorm (training mode: statistics over the T rows,
+// channel q in column q). The torch path runs batch_norm, then relu, then in the backward
+// threshold_backward and batch_norm_backward: five (T, C) passes forward + backward more than the
+// work needs. These kernels read y once for the statistics and once to normalise; the backward
+// reads (grad_out, y) twice and writes grad_y once, the ReLU mask recomputed from y.
+//
+// batch_norm_rows_stats: mean (C) and biased var (C) in float64 = sums of y and y² in float64 over a
+//                        fixed partition of the rows (parts depend on T only, combined in order),
+//                        so results do not depend on the thread count or the scheduling.
+// batch_norm_rows_apply: out = y * a + b (float32; relu: max(., 0)), with per channel
+//                        a = float(gamma / sqrt(var + eps)), b = float(beta - mean * gamma /
+//                        sqrt(var + eps)) computed in float64.
+// batch_norm_rows_backward: with x̂ = (y - mean) / sqrt(var + eps) and g = grad_out (relu: 0 where
+//                        y * a + b <= 0, the same float32 expression as the forward, so the mask is
+//                        the forward's ReLU mask bit for bit):
+//                        grad_beta = Σ g, grad_gamma = Σ g·x̂ (float64 sums, same partition),
+//                        grad_y = gamma / sqrt(var + eps) · (g - Σg / T - x̂ · Σ g·x̂ / T).
+//
+// Preconditions (std::invalid_argument naming the argument): t >= 1 for apply / backward, var >= 0
+// and eps >= 0 with var + eps > 0. Channel data are not checked for finiteness (a NaN propagates).
+// Threading: parallel_for over the row parts; re-entrant, no global state.
+#pragma once
+
+#include <cstdint>
+
+namespace det6d {
+
+void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, double* mean,
+                           double* var);
+
+void batch_norm_rows_apply(const float* y, std::int64_t t, std::int64_t c, const double* mean,
+                           const double* var, const float* gamma, const float* beta, double eps,
+                           bool relu, float* out);
+
+void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_t t,
+                              std::int64_t c, const double* mean, const double* var,
+                              const float* gamma, const float* beta, double eps, bool relu,
+                              float* grad_y, float* grad_gamma, float* grad_beta);
+
+}  // namespace det6d

@@ -1,0 +1,270 @@
+// train_rows.cpp — fused BatchNorm (+ ReLU) row kernels of the training step (see
+// det6d/train_rows.h).
+#include "det6d/train_rows.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "det6d/common.h"
+#include "det6d/parallel.h"
+
+namespace det6d {
+
+namespace {
+
+// The row partition of the reductions: a function of T only (never of the thread count), so the
+// float64 partial sums, combined in part order, are the same bits on any machine load.
+constexpr std::int64_t kRowsPerPart = 2048, kMaxParts = 64;
+
+std::int64_t row_parts(std::int64_t t) {
+  return std::max<std::int64_t>(1, std::min(kMaxParts, t / kRowsPerPart));
+}
+
+std::int64_t part_begin(std::int64_t t, std::int64_t parts, std::int64_t p) {
+  return t / parts * p + t % parts * p / parts;
+}
+
+// Σ y and Σ y² per channel over rows [r0, r1), float64. Four rows per sweep over the channels:
+// the accumulators are loaded and stored a quarter as often.
+DET6D_TARGET_CLONES
+void sums_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1,
+               double* __restrict s1, double* __restrict s2) {
+  for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
+  std::int64_t r = r0;
+  for (; r + 4 <= r1; r += 4) {
+    const float* a = y + r * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const double x0 = a[q], x1 = a[c + q], x2 = a[2 * c + q], x3 = a[3 * c + q];
+      s1[q] += (x0 + x1) + (x2 + x3);
+      s2[q] += (x0 * x0 + x1 * x1) + (x2 * x2 + x3 * x3);
+    }
+  }
+  for (; r < r1; ++r) {
+    const float* a = y + r * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const double x0 = a[q];
+      s1[q] += x0;
+      s2[q] += x0 * x0;
+    }
+  }
+}
+
+// The forward's normalised value; the backward recomputes its ReLU mask with this same
+// expression, so both see the same float32 bits.
+inline __attribute__((always_inline)) float bn_value(float y, float a, float b) {
+  return y * a + b;
+}
+
+// The gradient through the ReLU: g where the forward's value is > 0, else +0 (torch's
+// threshold_backward). Written as a bit mask, not `? :`: GCC left the select a branch per element
+// (mispredicted half the time on random signs, 8x slower); the AND vectorises.
+template <bool kRelu>
+inline __attribute__((always_inline)) float masked(float g, float y, float a, float b) {
+  if (!kRelu) return g;
+  std::uint32_t bits;
+  std::memcpy(&bits, &g, sizeof bits);
+  bits &= 0u - static_cast<std::uint32_t>(bn_value(y, a, b) > 0.0f);
+  float out;
+  std::memcpy(&out, &bits, sizeof out);
+  return out;
+}
+
+template <bool kRelu>
+inline __attribute__((always_inline)) void apply_rows(const float* __restrict y, std::int64_t c,
+                                                      std::int64_t r0, std::int64_t r1,
+                                                      const float* __restrict a,
+                                                      const float* __restrict b,
+                                                      float* __restrict out) {
+  for (std::int64_t r = r0; r < r1; ++r) {
+    const float* yr = y + r * c;
+    float* o = out + r * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const float v = bn_value(yr[q], a[q], b[q]);
+      o[q] = kRelu ? (v < 0.0f ? 0.0f : v) : v;  // a NaN stays NaN, as torch.relu
+    }
+  }
+}
+
+DET6D_TARGET_CLONES
+void apply_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1,
+                const float* __restrict a, const float* __restrict b, bool relu,
+                float* __restrict out) {
+  if (relu)
+    apply_rows<true>(y, c, r0, r1, a, b, out);
+  else
+    apply_rows<false>(y, c, r0, r1, a, b, out);
+}
+
+// g = grad_out masked by the ReLU (relu), Σ g and Σ g·y per channel over rows [r0, r1), float64.
+template <bool kRelu>
+inline __attribute__((always_inline)) void grad_sums_rows(
+    const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0,
+    std::int64_t r1, const float* __restrict a, const float* __restrict b, double* __restrict sg,
+    double* __restrict sgy) {
+  for (std::int64_t q = 0; q < c; ++q) sg[q] = sgy[q] = 0.0;
+  for (std::int64_t r = r0; r < r1; ++r) {
+    const float* gr = go + r * c;
+    const float* yr = y + r * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
+      const double gd = g;
+      sg[q] += gd;
+      sgy[q] += gd * static_cast<double>(yr[q]);  // exact product of two floats in float64
+    }
+  }
+}
+
+DET6D_TARGET_CLONES
+void grad_sums_part(const float* __restrict go, const float* __restrict y, std::int64_t c,
+                    std::int64_t r0, std::int64_t r1, const float* __restrict a,
+                    const float* __restrict b, bool relu, double* __restrict sg,
+                    double* __restrict sgy) {
+  if (relu)
+    grad_sums_rows<true>(go, y, c, r0, r1, a, b, sg, sgy);
+  else
+    grad_sums_rows<false>(go, y, c, r0, r1, a, b, sg, sgy);
+}
+
+// grad_y = (g - m1 - (y - mean) * m2) * k per channel (float32).
+template <bool kRelu>
+inline __attribute__((always_inline)) void grad_rows(
+    const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0,
+    std::int64_t r1, const float* __restrict a, const float* __restrict b,
+    const float* __restrict mean, const float* __restrict m1, const float* __restrict m2,
+    const float* __restrict k, float* __restrict gy) {
+  for (std::int64_t r = r0; r < r1; ++r) {
+    const float* gr = go + r * c;
+    const float* yr = y + r * c;
+    float* o = gy + r * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
+      o[q] = (g - m1[q] - (yr[q] - mean[q]) * m2[q]) * k[q];
+    }
+  }
+}
+
+DET6D_TARGET_CLONES
+void grad_part(const float* __restrict go, const float* __restrict y, std::int64_t c,
+               std::int64_t r0, std::int64_t r1, const float* __restrict a,
+               const float* __restrict b, bool relu, const float* __restrict mean,
+               const float* __restrict m1, const float* __restrict m2, const float* __restrict k,
+               float* __restrict gy) {
+  if (relu)
+    grad_rows<true>(go, y, c, r0, r1, a, b, mean, m1, m2, k, gy);
+  else
+    grad_rows<false>(go, y, c, r0, r1, a, b, mean, m1, m2, k, gy);
+}
+
+// Per-part float64 sums (two arrays of C per part), then their sum in part order into s1, s2.
+template <typename PartFn>
+void reduce_parts(std::int64_t t, std::int64_t c, PartFn&& part, double* s1, double* s2) {
+  const std::int64_t parts = row_parts(t);
+  std::vector<double> acc(static_cast<size_t>(parts * 2 * c));
+  parallel_for(parts, 1, [&](std::int64_t pb, std::int64_t pe) {
+    for (std::int64_t p = pb; p < pe; ++p) {
+      double* a = acc.data() + p * 2 * c;
+      part(part_begin(t, parts, p), part_begin(t, parts, p + 1), a, a + c);
+    }
+  });
+  for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
+  for (std::int64_t p = 0; p < parts; ++p) {
+    const double* a = acc.data() + p * 2 * c;
+    for (std::int64_t q = 0; q < c; ++q) {
+      s1[q] += a[q];
+      s2[q] += a[c + q];
+    }
+  }
+}
+
+// Rows in parts of >= 2048 (enough work per thread start), the same split as the reductions.
+template <typename Fn>
+void for_row_parts(std::int64_t t, Fn&& fn) {
+  const std::int64_t parts = row_parts(t);
+  parallel_for(parts, 1, [&](std::int64_t pb, std::int64_t pe) {
+    fn(part_begin(t, parts, pb), part_begin(t, parts, pe));
+  });
+}
+
+struct Affine {
+  std::vector<float> a, b;
+};
+
+Affine coefficients(std::int64_t c, const double* mean, const double* var, const float* gamma,
+                    const float* beta, double eps) {
+  Affine f{std::vector<float>(static_cast<size_t>(c)), std::vector<float>(static_cast<size_t>(c))};
+  for (std::int64_t q = 0; q < c; ++q) {
+    const double scale = static_cast<double>(gamma[q]) / std::sqrt(var[q] + eps);
+    f.a[q] = static_cast<float>(scale);
+    f.b[q] = static_cast<float>(static_cast<double>(beta[q]) - mean[q] * scale);
+  }
+  return f;
+}
+
+void check_rows(std::int64_t t, double eps) {
+  DET6D_CHECK(t >= 1, "y: expected at least 1 row, got ", t);
+  DET6D_CHECK(eps >= 0.0, "eps: expected a value >= 0, got ", eps);
+}
+
+}  // namespace
+
+void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, double* mean,
+                           double* var) {
+  DET6D_CHECK(t >= 1, "y: expected at least 1 row, got ", t);
+  reduce_parts(
+      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2) {
+        sums_part(y, c, r0, r1, s1, s2);
+      },
+      mean, var);
+  const double n = static_cast<double>(t);
+  for (std::int64_t q = 0; q < c; ++q) {
+    const double m = mean[q] / n;
+    mean[q] = m;
+    var[q] = std::max(0.0, var[q] / n - m * m);  // E[y²] - E[y]² in float64; rounding can dip < 0
+  }
+}
+
+void batch_norm_rows_apply(const float* y, std::int64_t t, std::int64_t c, const double* mean,
+                           const double* var, const float* gamma, const float* beta, double eps,
+                           bool relu, float* out) {
+  check_rows(t, eps);
+  const Affine f = coefficients(c, mean, var, gamma, beta, eps);
+  for_row_parts(t, [&](std::int64_t r0, std::int64_t r1) {
+    apply_part(y, c, r0, r1, f.a.data(), f.b.data(), relu, out);
+  });
+}
+
+void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_t t,
+                              std::int64_t c, const double* mean, const double* var,
+                              const float* gamma, const float* beta, double eps, bool relu,
+                              float* grad_y, float* grad_gamma, float* grad_beta) {
+  check_rows(t, eps);
+  const Affine f = coefficients(c, mean, var, gamma, beta, eps);
+  std::vector<double> sg(static_cast<size_t>(c)), sgy(static_cast<size_t>(c));
+  reduce_parts(
+      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2) {
+        grad_sums_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, s1, s2);
+      },
+      sg.data(), sgy.data());
+  const double n = static_cast<double>(t);
+  std::vector<float> meanf(static_cast<size_t>(c)), m1(static_cast<size_t>(c)),
+      m2(static_cast<size_t>(c)), k(static_cast<size_t>(c));
+  for (std::int64_t q = 0; q < c; ++q) {
+    const double invstd = 1.0 / std::sqrt(var[q] + eps);
+    const double sgx = (sgy[q] - mean[q] * sg[q]) * invstd;  // Σ g·x̂
+    grad_beta[q] = static_cast<float>(sg[q]);
+    grad_gamma[q] = static_cast<float>(sgx);
+    meanf[q] = static_cast<float>(mean[q]);
+    m1[q] = static_cast<float>(sg[q] / n);
+    m2[q] = static_cast<float>(sgx / n * invstd);
+    k[q] = static_cast<float>(static_cast<double>(gamma[q]) * invstd);
+  }
+  for_row_parts(t, [&](std::int64_t r0, std::int64_t r1) {
+    grad_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, meanf.data(), m1.data(),
+              m2.data(), k.data(), grad_y);
+  });
+}
+
+}  // namespace det6d
