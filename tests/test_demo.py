@@ -8,7 +8,6 @@ demo prints and draws, not how good a model is."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
