@@ -51,9 +51,12 @@ def test_resolved_layout_matches_design():
     hc = cfg.head_channels()
     assert hc["shared_fc"] == (1536, 512, 256) and hc["reg"] == (256, 128, 32) and hc["cls"] == (
         256, 128, 1)
-    r = cfg.resolved()
-    assert r["box_coder"]["layout"]["pitch_residual"] == [31, 32]
-    assert r["post_processing"]["nms_thresh"] == 0.01 and r["hash"] == cfg.hash()
+    plan = cfg.plan()
+    assert plan.layers[2].samplers == tuple(cfg.samplers(2))
+    assert plan.head.scales == tuple(cfg.head_scales())
+    assert plan.box_code.layout()["pitch_residual"] == (31, 32)
+    assert plan.post.nms_thresh == 0.01 and plan.post.nms_pre_maxsize == 4096
+    assert plan.post.nms_post_maxsize == 500 and plan.post.score_thresh == 0.1
 
 
 def test_hash_changes_with_content(det6d_dict):

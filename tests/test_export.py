@@ -265,3 +265,26 @@ def test_int8_head_opt_in(random_ckpt, exported, tmp_path):
     assert 0 < rel < 0.1
     with pytest.raises(ValueError, match="precision"):
         export_artifact(random_ckpt, out=tmp_path / "x", log=lambda s: None, precision="bf16")
+
+
+def test_checkpoint_without_config_is_resolved_as_load_model_does(tmp_path):
+    """One rule for a checkpoint that embeds no config (config.default_for_weights): the exporter
+    and det6d_rt.model.load_model pick the same shipped config from the weights."""
+    import torch
+
+    from det6d_export.checkpoint import load_checkpoint
+    from det6d_export.plan import load_config
+    from det6d_export.random_checkpoint import write_random_checkpoint
+
+    from det6d_rt import config as C
+    from det6d_rt.model import load_model
+
+    for name in C.CONFIG_NAMES:
+        path = write_random_checkpoint(tmp_path / f"{name}.pth", C.default_config(name).to_dict())
+        obj = torch.load(path, weights_only=True)
+        del obj["det6d_config"]  # an official-style checkpoint: weights only
+        torch.save(obj, path)
+        cfg, source = load_config(None, load_checkpoint(path))
+        _, report = load_model(path, return_report=True)
+        assert source == report.config_source == f"default:{name}"
+        assert cfg == C.default_config(name)

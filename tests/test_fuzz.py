@@ -425,8 +425,9 @@ def _kernel_case(K, rng):
         if which == 3:
             kw = {"xyz": pts, "centers": cen, "r_out": 4.0, "k": 16, "r_in": 0.0}
             return KCase(K.ball_query, kw, lambda r: _ball_ok(r, pts, cen, 16))
-        scales = [{"r_in": 0.0, "r_out": 2.0, "nsample": 8},
-                  {"r_in": 2.0, "r_out": 6.0, "nsample": 16}]
+        from det6d_rt.config import Scale
+
+        scales = [Scale(0.0, 2.0, 8, (4, 16)), Scale(2.0, 6.0, 16, (4, 16))]
         kw = {"xyz": pts, "centers": cen, "scales": scales}
         return KCase(K.ball_query_multi, kw,
                     lambda r: _ball_ok(r[0], pts, cen, 8) and _ball_ok(r[1], pts, cen, 16))

@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 
 from det6d_rt import config as C
-from det6d_rt.runtime.artifact import plan_from_config
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "manifest_schema1_pipelines.json"
 OLD = json.loads(FIXTURE.read_text())
@@ -23,4 +22,32 @@ OLD = json.loads(FIXTURE.read_text())
 @pytest.mark.parametrize("name", sorted(OLD))
 def test_plan_is_the_schema1_pipeline(name):
     old = OLD[name]
-    assert plan_from_config(C.from_dict(old["config"])) == old["pipeline"]
+    assert C.from_dict(old["config"]).plan().to_manifest() == old["pipeline"]
+
+
+@pytest.mark.parametrize("name", sorted(OLD))
+def test_one_description(name):
+    """The typed plan is built from the config's own resolved views (no second reading of the
+    yaml keys), and its box code is the config section's."""
+    cfg = C.from_dict(OLD[name]["config"])
+    plan = cfg.plan()
+    for i, layer in enumerate(plan.layers):
+        assert layer.samplers == tuple(cfg.samplers(i)) and layer.scales == tuple(cfg.scales(i))
+        assert layer.confidence == cfg.has_confidence(i)
+    assert plan.head.scales == tuple(cfg.head_scales())
+    assert plan.box_coder == cfg.coder and plan.box_code == cfg.coder.to_code()
+    assert plan.post.nms_thresh == cfg.post.nms_config.nms_thresh
+    # the manifest's coder fields: the 6D roll key only when a roll column exists
+    coder = plan.to_manifest()["box_coder"]
+    assert ("roll" in coder) == (plan.box_code.roll == "direct")
+
+
+def test_plan_of_the_default_det6d_config():
+    plan = C.default_config("det6d_car").plan()
+    assert [len(l.samplers) for l in plan.layers] == [1, 2, 2]
+    assert [s.method for s in plan.layers[1].samplers] == ["s-fps", "d-fps"]
+    assert (plan.layers[0].graphs.pre, plan.layers[2].graphs.post) == ("sa0_pre", "sa2_post")
+    assert plan.layers[1].graphs.pre is None
+    assert plan.vote.sample_range == (0, 256) and plan.vote.max_translation == (3.0, 3.0, 2.0)
+    assert [(s.r_in, s.r_out, s.k) for s in plan.head.scales] == [(0.0, 4.8, 48), (0.0, 6.4, 64)]
+    assert plan.box_code.code_size == 32 and plan.feature_channels == 1

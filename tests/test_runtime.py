@@ -53,7 +53,7 @@ def test_result_fields(scene_result, detector):
     assert det.scores.dtype == np.float32 and det.labels.dtype == np.int64
     assert len(det) > 0
     assert np.all(np.diff(det.scores) <= 0)
-    assert np.all(det.scores >= detector.post["score_thresh"])
+    assert np.all(det.scores >= detector.post.score_thresh)
     assert set(det.names) <= set(detector.class_names)
     for stage in (
         "preprocess",
@@ -137,7 +137,7 @@ def test_tiny_and_empty_inputs(detector, n):
     if n == 0:
         assert len(det) == 0
         return
-    assert detector.post["nms_thresh"] < 1.0
+    assert detector.post.nms_thresh < 1.0
     full = detector.run(np.tile(p, (detector.plan["num_points"], 1)))
     assert len(det) <= 1
     np.testing.assert_array_equal(det.boxes, full.boxes)
@@ -256,9 +256,11 @@ def test_missing_artifact(tmp_path):
             lambda m: m["mlp_weights"].update(file="gone.npz"),
             r"gone\.npz: weights file named by field 'mlp_weights\.file' is missing",
         ),
+        (lambda m: m.pop("mlp_weights"), r"field 'mlp_weights' is missing"),
         (
             lambda m: m["mlp_weights"].update(center_terms=[]),
-            r"graph 'sa0_pre' has no output 'xyz_terms_0'.*mlp_weights\.center_terms",
+            r"field 'mlp_weights\.center_terms' must list every SA layer's MLP graph.*'sa0_mlp' "
+            r"is not listed",
         ),
         (
             lambda m: m["mlp_weights"]["mlps"].update(sa0_mlp=["x"]),

@@ -43,7 +43,8 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="model yaml (OpenPCDet vocabulary); default: the config embedded in the "
-        "checkpoint, else det6d_rt's default det6d_car config",
+        "checkpoint, else the shipped config its weights select (det6d_car, 3dssd_sasa_car or "
+        "3dssd_car)",
     )
     p.add_argument(
         "-o",

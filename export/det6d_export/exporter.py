@@ -8,40 +8,23 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional
 
 import numpy as np
 import onnx
 
+from det6d_rt.config import Det6DConfig, Plan
 from det6d_rt.runtime.artifact import FORMAT, MANIFEST, SCHEMA_VERSION, sha256_file
 
 from . import graphs as G
 from .checkpoint import Checkpoint, Layer, fold_sequential, load_checkpoint, sequential_exists
-from .plan import make_plan
+from .plan import load_config
 from .random_checkpoint import RANDOM_VERSION
 
 DEFAULT_OPSET = 17
 
 _BB = "backbone_3d.SA_modules"
 _PH = "point_head"
-
-
-def load_config(path: Optional[Path], ckpt: Checkpoint) -> Tuple[Dict[str, Any], str]:
-    """The resolved config (OpenPCDet vocabulary, defaults filled in) and where it came from.
-
-    Order: ``--config`` yaml; else the config embedded in the checkpoint (det6d_rt checkpoints);
-    else det6d_rt's default ``det6d_car`` config. Parsed and validated by :mod:`det6d_rt.config`.
-    """
-    from det6d_rt import config as cfgmod
-
-    if path is not None:
-        return cfgmod.from_yaml(path).to_dict(), f"yaml:{Path(path).name}"
-    if ckpt.config:
-        cfg = ckpt.config
-        if isinstance(cfg, str):
-            cfg = json.loads(cfg)
-        return cfgmod.from_dict(cfg).to_dict(), "checkpoint"
-    return cfgmod.default_config().to_dict(), "default:det6d_car"
 
 
 def _check_widths(name: str, layers: List[Layer], in_width: int, widths: List[int]) -> None:
@@ -54,41 +37,39 @@ def _check_widths(name: str, layers: List[Layer], in_width: int, widths: List[in
         )
 
 
-def fold_all(ckpt: Checkpoint, cfg: Dict[str, Any], plan: Dict[str, Any]) -> Dict[str, Any]:
+def fold_all(ckpt: Checkpoint, cfg: Det6DConfig, plan: Plan) -> Dict[str, Any]:
     """Every MLP of the network, BN folded (float64)."""
     st = ckpt.state
-    sa_cfg = cfg["MODEL"]["BACKBONE_3D"]["SA_CONFIG"]
+    sa_cfg = cfg.sa
     folded: Dict[str, Any] = {"sa": []}
-    in_feat = plan["feature_channels"]
-    for i, layer in enumerate(plan["sa_layers"]):
+    in_feat = plan.feature_channels
+    for i, layer in enumerate(plan.layers):
         scales = []
-        for s in range(len(layer["scales"])):
+        for s in range(len(layer.scales)):
             name = f"{_BB}.{i}.mlps.{s}"
             ls = fold_sequential(st, name, relu_last=True)
-            _check_widths(name, ls, 3 + in_feat, sa_cfg["MLPS"][i][s])
+            _check_widths(name, ls, 3 + in_feat, sa_cfg.mlps[i][s])
             scales.append(ls)
         pooled = sum(ls[-1].weight.shape[0] for ls in scales)
         agg = None
         if sequential_exists(st, f"{_BB}.{i}.aggregation_mlp"):
             agg = fold_sequential(st, f"{_BB}.{i}.aggregation_mlp", relu_last=True)
-            _check_widths(f"{_BB}.{i}.aggregation_mlp", agg, pooled, sa_cfg["AGGREGATION_MLPS"][i])
+            _check_widths(f"{_BB}.{i}.aggregation_mlp", agg, pooled, sa_cfg.aggregation_mlps[i])
         conf = None
-        if layer["confidence"]:
+        if layer.confidence:
             conf = fold_sequential(st, f"{_BB}.{i}.confidence_mlp", relu_last=False)
         folded["sa"].append({"scales": scales, "agg": agg, "conf": conf})
         in_feat = agg[-1].weight.shape[0] if agg else pooled
     folded["vote"] = fold_sequential(st, f"{_PH}.vote_layers", relu_last=False)
     folded["head"] = [
         fold_sequential(st, f"{_PH}.SA_module.mlps.{s}", relu_last=True)
-        for s in range(len(plan["head_sa"]["scales"]))
+        for s in range(len(plan.head.scales))
     ]
     folded["shared"] = fold_sequential(st, f"{_PH}.shared_fc_layer", relu_last=True)
     folded["cls"] = fold_sequential(st, f"{_PH}.cls_layers", relu_last=False)
     folded["reg"] = fold_sequential(st, f"{_PH}.reg_layers", relu_last=False)
     # the outputs the decoder reads: one logit per class, the box code's columns
-    from det6d_rt import config as cfgmod
-
-    widths = cfgmod.from_dict(cfg).head_channels()
+    widths = cfg.head_channels()
     for key, prefix in (("cls", "cls_layers"), ("reg", "reg_layers")):
         ls = folded[key]
         _check_widths(f"{_PH}.{prefix}", ls, ls[0].weight.shape[1], list(widths[key][1:]))
@@ -99,50 +80,40 @@ PRECISIONS = ("fp32", "int8-head")
 
 
 def build_graphs(
-    folded: Dict[str, Any], plan: Dict[str, Any], opset: int, precision: str = "fp32"
+    folded: Dict[str, Any], plan: Plan, opset: int, precision: str = "fp32"
 ) -> Dict[str, Any]:
     """name → (role, onnx.ModelProto)."""
     out: Dict[str, Any] = {}
     sa = folded["sa"]
-    out["sa0_pre"] = (
-        "sa_pre",
-        # the per-centre terms c·W_xᵀ come from mlp_weights (".wx"), for the sampled centres only
-        G.build_pre(
-            [ls[0] for ls in sa[0]["scales"]], plan["feature_channels"], opset, xyz_terms=False
-        ),
-    )
-    for i, layer in enumerate(sa):
-        out[f"sa{i}_mlp"] = ("sa_mlp", G.build_mlp(f"sa{i}_mlp", layer["scales"], opset))
+    # the per-centre terms c·W_xᵀ come from mlp_weights (".wx"), for the sampled centres only
+    first = [ls[0] for ls in sa[0]["scales"]]
+    out[plan.layers[0].graphs.pre] = ("sa_pre", G.build_pre(first, plan.feature_channels, opset))
+    head_firsts = [ls[0] for ls in folded["head"]]
+    for i, (layer, names) in enumerate(zip(sa, plan.layers)):
+        out[names.graphs.mlp] = ("sa_mlp", G.build_mlp(names.graphs.mlp, layer["scales"], opset))
         last = i == len(sa) - 1
         widths = [ls[-1].weight.shape[0] for ls in layer["scales"]]
-        out[f"sa{i}_post"] = (
+        vote = (folded["vote"], tuple(plan.vote.sample_range), list(plan.vote.max_translation))
+        out[names.graphs.post] = (
             "sa_post",
             G.build_sa_post(
-                f"sa{i}_post",
+                names.graphs.post,
                 widths,
                 layer["agg"],
                 layer["conf"],
                 None if last else [ls[0] for ls in sa[i + 1]["scales"]],
-                (
-                    (
-                        folded["vote"],
-                        tuple(plan["vote"]["sample_range"]),
-                        plan["vote"]["max_translation"],
-                    )
-                    if last
-                    else None
-                ),
-                [ls[0] for ls in folded["head"]] if last else None,
+                vote if last else None,
+                head_firsts if last else None,
                 opset,
-                xyz_terms=False,
             ),
         )
-    out["head_pre"] = ("head_pre", G.build_head_pre([ls[0] for ls in folded["head"]], opset))
-    out["head_mlp"] = (
+    hg = plan.head.graphs
+    out[hg.pre] = ("head_pre", G.build_head_pre(head_firsts, opset))
+    out[hg.mlp] = (
         "head_mlp",
-        G.build_mlp("head_mlp", folded["head"], opset, matmul=precision == "int8-head"),
+        G.build_mlp(hg.mlp, folded["head"], opset, matmul=precision == "int8-head"),
     )
-    out["head_post"] = (
+    out[hg.post] = (
         "head_post",
         G.build_head_post(
             [ls[-1].weight.shape[0] for ls in folded["head"]],
@@ -158,7 +129,7 @@ def build_graphs(
 WEIGHTS_FILE = "mlp_weights.npz"
 
 
-def mlp_weight_arrays(folded: Dict[str, Any], plan: Dict[str, Any], precision: str):
+def mlp_weight_arrays(folded: Dict[str, Any], plan: Plan, precision: str):
     """The per-neighbour MLP layers after the hoisted one, for the runtime's fused C++ op.
 
     Returns ``({"<graph>.s<s>.l<l>.wt": (C_in, C_out) float32, ".b": (C_out,) float32,
@@ -169,13 +140,11 @@ def mlp_weight_arrays(folded: Dict[str, Any], plan: Dict[str, Any], precision: s
     """
     arrays: Dict[str, np.ndarray] = {}
     index: Dict[str, List[int]] = {}
-    groups = [
-        (layer["graphs"]["mlp"], f["scales"]) for layer, f in zip(plan["sa_layers"], folded["sa"])
-    ]
+    groups = [(layer.graphs.mlp, f["scales"]) for layer, f in zip(plan.layers, folded["sa"])]
     if precision == "fp32":  # the int8 head graph is not what these weights would compute
-        groups.append((plan["head_sa"]["graphs"]["mlp"], folded["head"]))
+        groups.append((plan.head.graphs.mlp, folded["head"]))
     centre: List[str] = []
-    for graph, scales in groups[: len(plan["sa_layers"])]:
+    for graph, scales in groups[: len(plan.layers)]:
         # first layer's xyz columns W_x, transposed (3, C1): the runtime's per-centre terms
         for s, ls in enumerate(scales):
             wx = ls[0].weight[:, :3].T.astype(np.float32)
@@ -193,19 +162,19 @@ def mlp_weight_arrays(folded: Dict[str, Any], plan: Dict[str, Any], precision: s
     return arrays, index, centre
 
 
-def padded_flops(plan: Dict[str, Any], folded: Dict[str, Any]) -> Dict[str, float]:
+def padded_flops(plan: Plan, folded: Dict[str, Any]) -> Dict[str, float]:
     """FLOPs of the MLPs as the official model runs them (padded groups), for the benchmark
     report."""
     total = 0.0
-    for layer, f in zip(plan["sa_layers"], folded["sa"]):
-        m = sum(s["num"] for s in layer["samplers"])
-        for sc, ls in zip(layer["scales"], f["scales"]):
-            total += 2.0 * m * sc["nsample"] * sum(l.weight.size for l in ls)
+    for layer, f in zip(plan.layers, folded["sa"]):
+        m = sum(s.count for s in layer.samplers)
+        for sc, ls in zip(layer.scales, f["scales"]):
+            total += 2.0 * m * sc.k * sum(l.weight.size for l in ls)
         for ls in (f["agg"] or []), (f["conf"] or []):
             total += 2.0 * m * sum(l.weight.size for l in ls)
-    v = plan["vote"]["sample_range"][1] - plan["vote"]["sample_range"][0]
-    for sc, ls in zip(plan["head_sa"]["scales"], folded["head"]):
-        total += 2.0 * v * sc["nsample"] * sum(l.weight.size for l in ls)
+    v = plan.vote.sample_range[1] - plan.vote.sample_range[0]
+    for sc, ls in zip(plan.head.scales, folded["head"]):
+        total += 2.0 * v * sc.k * sum(l.weight.size for l in ls)
     for key in ("vote", "shared", "cls", "reg"):
         total += 2.0 * v * sum(l.weight.size for l in folded[key])
     return {"padded_mlp_flops": total}
@@ -251,14 +220,13 @@ def _move_into_place(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def _check_shapes(ckpt, cfg, cfg_source: str) -> None:
+def _check_shapes(ckpt, cfg: Det6DConfig, cfg_source: str) -> None:
     """Every tensor of the checkpoint has the shape the config's model has (the same rule as
     ``det6d_rt.model.load_model``: only the ``global_step`` counter may be missing), so a wrong
     width is reported with its key instead of surfacing later as a numpy broadcast error."""
-    from det6d_rt import config as cfgmod
     from det6d_rt.model import Det6DModel
 
-    model = Det6DModel(cfgmod.from_dict(cfg) if isinstance(cfg, dict) else cfg)
+    model = Det6DModel(cfg)
     want = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     have = {k: tuple(np.shape(v)) for k, v in ckpt.state.items()}
     where = f"{ckpt.path} (config: {cfg_source})"
@@ -307,8 +275,8 @@ def export_artifact(
     cfg, cfg_source = load_config(config, ckpt)
     log(f"      config: {cfg_source}")
     _check_shapes(ckpt, cfg, cfg_source)
-    plan = make_plan(cfg)
-    if plan["box_coder"]["use_mean_size"]:
+    plan = cfg.plan()
+    if plan.box_coder.use_mean_size:
         raise ValueError(
             "config: BOX_CODER_CONFIG.use_mean_size=True is not supported by the runtime"
         )
@@ -402,8 +370,8 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
         "precision": precision,
         "first_layer_hoisted": True,
         "stats": padded_flops(plan, folded),
-        "config": _jsonable(cfg),
-        "pipeline": plan,
+        "config": _jsonable(cfg.to_dict()),
+        "pipeline": plan.to_manifest(),
         "graphs": graphs,
     }
     manifest["mlp_weights"] = weights

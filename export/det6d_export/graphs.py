@@ -6,9 +6,11 @@ layer is ``Gemm(x, W'ᵀ, b')`` (+ ``Relu``). The first layer of each SA scale i
 
     W·[p_j − c; f_j] + b = (W_x p_j + W_f f_j + b) − W_x c,
 
-so the graph that produces a layer's source points also emits ``point_terms = [p, f]·Wᵀ + b`` and
-``xyz_terms = p·W_xᵀ`` for the next layer; the C++ grouping gathers ``point_terms[j] −
-xyz_terms[c]`` and the scale's ``*_mlp`` graph starts with the ReLU of those rows.
+so the graph that produces a layer's source points also emits ``point_terms = [p, f]·Wᵀ + b`` for
+the next layer; the runtime forms the per-centre terms ``c·W_xᵀ`` for the sampled centres only
+(``W_x`` from the artifact's ``mlp_weights``), the C++ grouping gathers ``point_terms[j] − c·W_xᵀ``
+and the scale's ``*_mlp`` graph starts with the ReLU of those rows. Tensor names come from the
+runtime's one table (:func:`det6d_rt.runtime.artifact.scale_tensor`).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
+
+from det6d_rt.runtime.artifact import scale_tensor
 
 from .checkpoint import Layer
 
@@ -109,17 +113,12 @@ def hoisted_terms(
     feats: Optional[str],
     firsts: Sequence[Layer],
     stem: str,
-    prefix: str,
+    role: str,
     rows: str,
-    xyz_terms: bool = True,
 ) -> List[str]:
-    """Emit ``{prefix}point_terms_{s}`` (and, if `xyz_terms`, ``{prefix}xyz_terms_{s}``) for first
-    layers `firsts`.
-
-    All scales share two Gemms (weights concatenated along the output axis), then a Split.
-    Without `xyz_terms` the runtime forms the per-centre terms ``c·W_xᵀ`` itself for the sampled
-    centres only (a quarter of the rows), from ``W_x`` in the artifact's ``mlp_weights``.
-    """
+    """Emit the per-point terms of first layers `firsts`, one output per scale named by `role`
+    (``point_terms`` / ``next_point_terms``) — one Gemm (weights concatenated along the output
+    axis), then a Split."""
     widths = [l.weight.shape[0] for l in firsts]
     w_all = np.concatenate([l.weight for l in firsts], axis=0)  # (ΣC1, 3 + Cf)
     b_all = np.concatenate([l.bias for l in firsts], axis=0)
@@ -127,22 +126,16 @@ def hoisted_terms(
     pt = g.dense(x_in, w_all, b_all, False, f"{stem}_pt")
     names = []
     for s, p in enumerate(g.split_cols(pt, widths, f"{stem}_pts")):
-        names.append(g.output(p, f"{prefix}point_terms_{s}", rows, widths[s]))
-    if xyz_terms:
-        xt = g.dense(xyz, w_all[:, :3], None, False, f"{stem}_xt")
-        for s, x in enumerate(g.split_cols(xt, widths, f"{stem}_xts")):
-            names.append(g.output(x, f"{prefix}xyz_terms_{s}", rows, widths[s]))
+        names.append(g.output(p, scale_tensor(role, s), rows, widths[s]))
     return names
 
 
-def build_pre(
-    firsts: Sequence[Layer], feat_channels: int, opset: int, xyz_terms: bool = True
-) -> onnx.ModelProto:
+def build_pre(firsts: Sequence[Layer], feat_channels: int, opset: int) -> onnx.ModelProto:
     """Layer 0's hoisted first-layer terms of the input cloud: xyz (N, 3), features (N, Cf)."""
     g = GraphBuilder("sa0_pre")
     xyz = g.input("xyz", "N", 3)
     feats = g.input("features", "N", feat_channels) if feat_channels else None
-    hoisted_terms(g, xyz, feats, firsts, "pre", "", "N", xyz_terms)
+    hoisted_terms(g, xyz, feats, firsts, "pre", "point_terms", "N")
     return g.build(opset)
 
 
@@ -153,10 +146,10 @@ def build_mlp(
     C_s)."""
     g = GraphBuilder(name, matmul=matmul)
     for s, layers in enumerate(scales):
-        x = g.input(f"rows_{s}", f"T{s}", layers[0].weight.shape[0])
+        x = g.input(scale_tensor("rows", s), f"T{s}", layers[0].weight.shape[0])
         x = g.op("Relu", [x], f"s{s}_relu0")
         x = g.mlp(x, layers[1:], f"s{s}")
-        g.output(x, f"values_{s}", f"T{s}", layers[-1].weight.shape[0])
+        g.output(x, scale_tensor("values", s), f"T{s}", layers[-1].weight.shape[0])
     return g.build(opset)
 
 
@@ -169,13 +162,12 @@ def build_sa_post(
     vote: Optional[Tuple[Sequence[Layer], Tuple[int, int], Sequence[float]]],
     head_firsts: Optional[Sequence[Layer]],
     opset: int,
-    xyz_terms: bool = True,
 ) -> onnx.ModelProto:
     """After the segment max of an SA layer: concat → aggregation → confidence; then the hoisted
     terms of the next layer (or, for the last layer, the vote layer and the head SA's hoisted
     terms)."""
     g = GraphBuilder(name)
-    pooled = [g.input(f"pooled_{s}", "M", c) for s, c in enumerate(pooled_widths)]
+    pooled = [g.input(scale_tensor("pooled", s), "M", c) for s, c in enumerate(pooled_widths)]
     xyz = g.input("xyz", "M", 3)
     x = pooled[0] if len(pooled) == 1 else g.op("Concat", pooled, "concat", axis=1)
     width = int(sum(pooled_widths))
@@ -189,7 +181,7 @@ def build_sa_post(
         c = g.op("Reshape", [c, g.const(np.asarray([-1], np.int64), "shape")], "conf_vec")
         g.output(c, "conf_logits", "M", None)
     if next_firsts:
-        hoisted_terms(g, xyz, x, next_firsts, "next", "next_", "M", xyz_terms)
+        hoisted_terms(g, xyz, x, next_firsts, "next", "next_point_terms", "M")
     if vote:
         layers, (a, b), max_t = vote
         starts = g.const(np.asarray([a], np.int64), "start")
@@ -212,7 +204,7 @@ def build_sa_post(
             x_in = g.op("Concat", [xyz, x], "head_in", axis=1)
             pt = g.dense(x_in, w_all, b_all, False, "head_pt")
             for s, p in enumerate(g.split_cols(pt, widths, "head_pts")):
-                g.output(p, f"head_point_terms_{s}", "M", widths[s])
+                g.output(p, scale_tensor("head_point_terms", s), "M", widths[s])
     return g.build(opset)
 
 
@@ -225,7 +217,7 @@ def build_head_pre(head_firsts: Sequence[Layer], opset: int) -> onnx.ModelProto:
     w_all = np.concatenate([l.weight for l in head_firsts], axis=0)
     ct = g.dense(vxyz, w_all[:, :3], None, False, "head_ct")
     for s, c in enumerate(g.split_cols(ct, widths, "head_cts")):
-        g.output(c, f"center_terms_{s}", "V", widths[s])
+        g.output(c, scale_tensor("center_terms", s), "V", widths[s])
     return g.build(opset)
 
 
@@ -237,7 +229,7 @@ def build_head_post(
     opset: int,
 ) -> onnx.ModelProto:
     g = GraphBuilder("head_post")
-    pooled = [g.input(f"pooled_{s}", "V", c) for s, c in enumerate(pooled_widths)]
+    pooled = [g.input(scale_tensor("pooled", s), "V", c) for s, c in enumerate(pooled_widths)]
     x = pooled[0] if len(pooled) == 1 else g.op("Concat", pooled, "concat", axis=1)
     x = g.mlp(x, shared, "shared")
     g.output(x, "shared_features", "V", shared[-1].weight.shape[0])

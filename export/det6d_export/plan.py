@@ -1,20 +1,36 @@
-"""Config (OpenPCDet vocabulary, as a plain dict) → the runtime's pipeline plan (in the manifest).
+"""Which config an export runs: ``--config`` yaml, else the checkpoint's embedded config, else the
+shipped config the weights select; and its typed plan.
 
-The plan is explicit — the runtime executes it without re-reading the config: per SA layer the
-samplers (method, slice, count), the scales (shell radii, group size), and the graph names; then the
-vote / head SA / decode / post-processing parameters. It is derived by
-:func:`det6d_rt.runtime.artifact.plan_from_config` from the typed, validated config, the same
-function the runtime uses to check a manifest's ``pipeline`` on load (one definition, two users).
+The plan is :meth:`det6d_rt.config.Det6DConfig.plan` — the one description of the pipeline that
+the PyTorch model, this exporter (graphs, the manifest's ``pipeline`` = ``plan.to_manifest()``) and
+the runtime read; nothing here re-reads a config dict.
 """
 
 from __future__ import annotations
 
-from typing import Any, Dict
+import json
+from pathlib import Path
+from typing import Optional, Tuple
 
 from det6d_rt import config as cfgmod
-from det6d_rt.runtime.artifact import plan_from_config
+
+from .checkpoint import Checkpoint
 
 
-def make_plan(cfg: Dict[str, Any]) -> Dict[str, Any]:
-    """The plan of `cfg`; a config the model cannot build is a ConfigError naming the key."""
-    return plan_from_config(cfgmod.from_dict(cfg))
+def load_config(path: Optional[Path], ckpt: Checkpoint) -> Tuple[cfgmod.Det6DConfig, str]:
+    """The validated config and where it came from (the manifest's ``source.config``).
+
+    Order: ``--config`` yaml (``yaml:<name>``); else the config embedded in the checkpoint
+    (``checkpoint``); else the shipped default that the weights select
+    (``default:<name>``, :func:`det6d_rt.config.default_for_weights`, the rule
+    ``det6d_rt.model.load_model`` applies too).
+    """
+    if path is not None:
+        return cfgmod.from_yaml(path), f"yaml:{Path(path).name}"
+    if ckpt.config:
+        cfg = ckpt.config
+        if isinstance(cfg, str):
+            cfg = json.loads(cfg)
+        return cfgmod.from_dict(cfg), "checkpoint"
+    name = cfgmod.default_for_weights(ckpt.state)
+    return cfgmod.default_config(name), f"default:{name}"

@@ -42,40 +42,37 @@ def _seq(
 
 
 def random_state(cfg: Dict[str, Any], seed: int = 0) -> Dict[str, np.ndarray]:
+    """Random weights (seeded) for the model of config dict `cfg`, every width from its typed,
+    validated form (:mod:`det6d_rt.config`: channels, head widths, the box code's columns)."""
+    from det6d_rt import config as cfgmod
+
+    c_typed = cfgmod.from_dict(cfg)
     rng = np.random.default_rng(seed)
     st: Dict[str, np.ndarray] = {"global_step": np.zeros(1, np.int64)}
-    sa = cfg["MODEL"]["BACKBONE_3D"]["SA_CONFIG"]
-    head = cfg["MODEL"]["POINT_HEAD"]
-    feat = len(cfg["DATA_CONFIG"]["POINT_FEATURE_ENCODING"]["used_feature_list"]) - 3
-    c = feat
-    for i in range(len(sa["NPOINT_LIST"])):
+    sa = c_typed.sa
+    head = c_typed.head
+    c = c_typed.data_config.num_point_features - 3
+    for i in range(c_typed.num_layers):
         pooled = 0
-        for s, widths in enumerate(sa["MLPS"][i]):
+        for s, widths in enumerate(sa.mlps[i]):
             pooled += _seq(
-                st, rng, f"backbone_3d.SA_modules.{i}.mlps.{s}", widths, c + 3, False, True
+                st, rng, f"backbone_3d.SA_modules.{i}.mlps.{s}", list(widths), c + 3, False, True
             )
         c = pooled
-        agg = sa.get("AGGREGATION_MLPS", [[]] * 3)[i]
-        if agg:
+        if c_typed.has_aggregation(i):
+            agg = list(sa.aggregation_mlps[i])
             c = _seq(st, rng, f"backbone_3d.SA_modules.{i}.aggregation_mlp", agg, c, False)
-        conf = sa.get("CONFIDENCE_MLPS", [[]] * 3)[i]
-        if conf:
-            _seq(st, rng, f"backbone_3d.SA_modules.{i}.confidence_mlp", list(conf) + [1], c, True)
-    _seq(st, rng, "point_head.vote_layers", list(head["VOTE_CONFIG"]["VOTE_FC"]) + [3], c, True)
+        if c_typed.has_confidence(i):
+            conf = list(sa.confidence_mlps[i]) + [1]
+            _seq(st, rng, f"backbone_3d.SA_modules.{i}.confidence_mlp", conf, c, True)
+    _seq(st, rng, "point_head.vote_layers", list(head.vote_config.vote_fc) + [3], c, True)
     pooled = 0
-    for s, widths in enumerate(head["SA_CONFIG"]["MLPS"]):
-        pooled += _seq(st, rng, f"point_head.SA_module.mlps.{s}", widths, c + 3, False, True)
-    c = _seq(st, rng, "point_head.shared_fc_layer", head["SHARED_FC"], pooled, False)
-    n_cls = 1 if head.get("CLASS_AGNOSTIC", False) else len(cfg["CLASS_NAMES"])
-    coder = head.get("TARGET_CONFIG", {}).get("BOX_CODER_CONFIG", {}) or {}
-    bins = int(coder.get("angle_bin_num", 12))
-    code = (
-        6
-        + 2 * bins
-        + (2 if "6D" in str(head.get("TARGET_CONFIG", {}).get("BOX_CODER", "6D")) else 0)
-    )
-    _seq(st, rng, "point_head.cls_layers", list(head["CLS_FC"]) + [n_cls], c, True)
-    _seq(st, rng, "point_head.reg_layers", list(head["REG_FC"]) + [code], c, True)
+    for s, widths in enumerate(head.sa_config.mlps):
+        pooled += _seq(st, rng, f"point_head.SA_module.mlps.{s}", list(widths), c + 3, False, True)
+    c = _seq(st, rng, "point_head.shared_fc_layer", list(head.shared_fc), pooled, False)
+    hc = c_typed.head_channels()  # cls: one logit per class; reg: the box code's columns
+    _seq(st, rng, "point_head.cls_layers", list(hc["cls"][1:]), c, True)
+    _seq(st, rng, "point_head.reg_layers", list(hc["reg"][1:]), c, True)
     # Sensible output ranges: log sizes around a car (dx, dy, dz) = (3.9, 1.6, 1.56) m, and scores
     # spread around the 0.1 threshold so that post-processing has work to do.
     st["point_head.reg_layers.3.weight"] *= 0.1

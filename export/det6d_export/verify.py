@@ -74,10 +74,10 @@ def check_graphs(
     """Each exported MLP vs the unfolded checkpoint on random rows; returns (name, abs, rel, ok)."""
     import onnxruntime as ort
 
-    from det6d_rt.runtime.artifact import load_manifest
+    from det6d_rt.runtime.artifact import load_manifest, scale_tensor
 
     man = load_manifest(artifact)
-    plan = man["pipeline"]
+    plan = man["_plan"]  # the typed plan of the artifact's config
     st = load_checkpoint(checkpoint).state
     rng = np.random.default_rng(seed)
     so = ort.SessionOptions()
@@ -98,36 +98,38 @@ def check_graphs(
         log(f"  {'ok  ' if ok else 'FAIL'} {name:<34s} max abs {a:.2e}  max rel {r:.2e}")
 
     bb = "backbone_3d.SA_modules"
-    src_feat = plan["feature_channels"]
-    for i, layer in enumerate(plan["sa_layers"]):
-        n_sc = len(layer["scales"])
+    src_feat = plan.feature_channels
+    for i, layer in enumerate(plan.layers):
+        n_sc = len(layer.scales)
         # Inputs of the scale MLPs: rows [p − c; f] through the raw first layer = hoisted
         # pre-activation.
         feeds, want = {}, []
         for s in range(n_sc):
             x = rng.normal(size=(rows, 3 + src_feat))
             x[:, 3:] = np.abs(x[:, 3:])  # features are post-ReLU (or intensity >= 0)
-            feeds[f"rows_{s}"] = _first_layer_bn(st, f"{bb}.{i}.mlps.{s}", x)
+            feeds[scale_tensor("rows", s)] = _first_layer_bn(st, f"{bb}.{i}.mlps.{s}", x)
             want.append(_raw_sequential(st, f"{bb}.{i}.mlps.{s}", x, True))
-        got = sess[layer["graphs"]["mlp"]].run(None, feeds)
+        got = sess[layer.graphs.mlp].run(None, feeds)
         for s in range(n_sc):
-            record(f"sa{i}_mlp.values_{s}", got[s], want[s])
+            record(f"{layer.graphs.mlp}.{scale_tensor('values', s)}", got[s], want[s])
         # post graph: aggregation / confidence
         widths = [w.shape[1] for w in want]
         m = 129
         pooled = [np.abs(rng.normal(size=(m, c))) for c in widths]
         xyz = rng.normal(size=(m, 3)) * 10
-        names = sess[layer["graphs"]["post"]].get_outputs()
-        feeds = {f"pooled_{s}": p.astype(np.float32) for s, p in enumerate(pooled)}
+        names = sess[layer.graphs.post].get_outputs()
+        feeds = {scale_tensor("pooled", s): p.astype(np.float32) for s, p in enumerate(pooled)}
         feeds["xyz"] = xyz.astype(np.float32)
         if "vote_offsets_raw" in [o.name for o in names]:
-            lo, hi = plan["vote"]["sample_range"]
+            lo, hi = plan.vote.sample_range
             if m < hi:
                 pooled = [np.abs(rng.normal(size=(hi + 3, c))) for c in widths]
                 xyz = rng.normal(size=(hi + 3, 3)) * 10
-                feeds = {f"pooled_{s}": p.astype(np.float32) for s, p in enumerate(pooled)}
+                feeds = {
+                    scale_tensor("pooled", s): p.astype(np.float32) for s, p in enumerate(pooled)
+                }
                 feeds["xyz"] = xyz.astype(np.float32)
-        out = dict(zip([o.name for o in names], sess[layer["graphs"]["post"]].run(None, feeds)))
+        out = dict(zip([o.name for o in names], sess[layer.graphs.post].run(None, feeds)))
         cat = np.concatenate(pooled, axis=1)
         feats = (
             _raw_sequential(st, f"{bb}.{i}.aggregation_mlp", cat, True)
@@ -142,35 +144,29 @@ def check_graphs(
                 _raw_sequential(st, f"{bb}.{i}.confidence_mlp", feats, False)[:, 0],
             )
         if "vote_offsets_raw" in out:
-            lo, hi = plan["vote"]["sample_range"]
+            lo, hi = plan.vote.sample_range
             vote = _raw_sequential(st, "point_head.vote_layers", feats[lo:hi], False)
             record(f"sa{i}_post.vote_offsets_raw", out["vote_offsets_raw"], vote)
-            lim = np.asarray(plan["vote"]["max_translation"])
+            lim = np.asarray(plan.vote.max_translation)
             record(f"sa{i}_post.vote_xyz", out["vote_xyz"], xyz[lo:hi] + np.clip(vote, -lim, lim))
         src_feat = out["features"].shape[1]
     # head MLPs + FCs
-    hs = plan["head_sa"]
+    hs = plan.head
     feeds, want = {}, []
-    for s in range(len(hs["scales"])):
+    for s in range(len(hs.scales)):
         p = "point_head.SA_module.mlps"
         w0 = st[f"{p}.{s}.0.weight"]
         x = rng.normal(size=(rows, w0.shape[1]))
         x[:, 3:] = np.abs(x[:, 3:])
-        feeds[f"rows_{s}"] = _first_layer_bn(st, f"{p}.{s}", x)
+        feeds[scale_tensor("rows", s)] = _first_layer_bn(st, f"{p}.{s}", x)
         want.append(_raw_sequential(st, f"{p}.{s}", x, True))
-    got = sess[hs["graphs"]["mlp"]].run(None, feeds)
+    got = sess[hs.graphs.mlp].run(None, feeds)
     for s in range(len(want)):
-        record(f"head_mlp.values_{s}", got[s], want[s])
+        record(f"{hs.graphs.mlp}.{scale_tensor('values', s)}", got[s], want[s])
     pooled = [np.abs(rng.normal(size=(67, w.shape[1]))) for w in want]
-    names = [o.name for o in sess[hs["graphs"]["post"]].get_outputs()]
-    out = dict(
-        zip(
-            names,
-            sess[hs["graphs"]["post"]].run(
-                None, {f"pooled_{s}": p.astype(np.float32) for s, p in enumerate(pooled)}
-            ),
-        )
-    )
+    names = [o.name for o in sess[hs.graphs.post].get_outputs()]
+    feeds = {scale_tensor("pooled", s): p.astype(np.float32) for s, p in enumerate(pooled)}
+    out = dict(zip(names, sess[hs.graphs.post].run(None, feeds)))
     shared = _raw_sequential(st, "point_head.shared_fc_layer", np.concatenate(pooled, axis=1), True)
     record("head_post.shared_features", out["shared_features"], shared)
     record(
@@ -247,7 +243,7 @@ def compare_with_model(
 
     out, mine = det.run_with_intermediates(points)
     ref = tm.intermediates(net, mine["input_points"], thr0=False)
-    n_sa = len(det.plan["sa_layers"])
+    n_sa = len(det.pipeline.layers)
     log("  end to end:")
     same = all(
         [

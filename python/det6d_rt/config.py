@@ -15,11 +15,14 @@ default and meaning). Training-only sections we do not interpret (``DATA_AUGMENT
 unknown key is an error. ``_BASE_CONFIG_`` includes are refused (inline them): a config must be one
 self-contained unit.
 
-The runtime uses the resolved helpers: :meth:`Det6DConfig.samplers` (method, slice, count per
-layer), :meth:`Det6DConfig.scales` (r_in, r_out, k, MLP widths per scale),
-:meth:`Det6DConfig.channels`, :meth:`Det6DConfig.head_scales` and :class:`BoxCoderConfig`
-(``code_size``, bin width, pitch rule; :meth:`BoxCoderConfig.to_code` gives the decoder's
-:class:`det6d_rt.box_code.BoxCode`). pyyaml is imported only when yaml text is parsed.
+The resolved form is :meth:`Det6DConfig.plan` (:class:`Plan`: samplers, scales, vote, head, the
+box coder with its :class:`~det6d_rt.box_code.BoxCode`, post-processing), the one description of
+the pipeline that the PyTorch model, ``det6d-export`` (the manifest's ``pipeline`` field is
+``Plan.to_manifest()``) and the runtime read; it is built from the resolved helpers
+:meth:`Det6DConfig.samplers`, :meth:`Det6DConfig.scales`, :meth:`Det6DConfig.head_scales` (and
+:meth:`Det6DConfig.channels` / :meth:`Det6DConfig.head_channels` give the MLP widths).
+:func:`default_for_weights` picks the shipped config for a checkpoint that embeds none. pyyaml is
+imported only when yaml text is parsed.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Tuple, Union
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple, Union
 
 from .box_code import ROLL_MODES, BoxCode
 
@@ -55,9 +58,16 @@ __all__ = [
     "Sampler",
     "Scale",
     "LayerChannels",
+    "GraphNames",
+    "LayerPlan",
+    "VotePlan",
+    "HeadPlan",
+    "PostPlan",
+    "Plan",
     "from_yaml",
     "from_dict",
     "default_config",
+    "default_for_weights",
     "config_path",
     "CONFIG_NAMES",
 ]
@@ -525,6 +535,133 @@ class LayerChannels:
 
 
 @dataclass(frozen=True)
+class GraphNames:
+    """The ONNX graphs of one stage (artifact file stems): ``pre`` (first layer's point terms;
+    SA layer 0 and the head only), the per-neighbour ``mlp``, the ``post`` graph."""
+
+    pre: Optional[str]
+    mlp: str
+    post: str
+
+
+@dataclass(frozen=True)
+class LayerPlan:
+    """One SA layer: samplers (outputs concatenated in order), grouping scales, whether it emits
+    confidence logits (the next S-FPS weights), its graphs."""
+
+    samplers: Tuple[Sampler, ...]
+    scales: Tuple[Scale, ...]
+    confidence: bool
+    graphs: GraphNames
+
+
+@dataclass(frozen=True)
+class VotePlan:
+    """Vote candidates = last SA rows [start, stop); offsets clamped to ±max_translation (m)."""
+
+    sample_range: Tuple[int, int]
+    max_translation: Tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class HeadPlan:
+    """The head SA: balls (r_in 0) around the vote points over the last SA points, its graphs."""
+
+    scales: Tuple[Scale, ...]
+    graphs: GraphNames
+
+
+@dataclass(frozen=True)
+class PostPlan:
+    """Official class-agnostic post-processing: sigmoid score >= score_thresh, top
+    nms_pre_maxsize, rotated BEV NMS (IoU > nms_thresh suppresses), at most nms_post_maxsize."""
+
+    score_thresh: float
+    nms_type: str
+    nms_thresh: float
+    nms_pre_maxsize: int
+    nms_post_maxsize: int
+    multi_classes_nms: bool = False
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The resolved pipeline of a validated config (:meth:`Det6DConfig.plan`): the one description
+    the PyTorch model, ``det6d-export`` (the manifest's ``pipeline``) and the runtime read.
+
+    ``box_coder`` is the yaml section (mean sizes for the torch coder); :attr:`box_code` its
+    resolved :class:`~det6d_rt.box_code.BoxCode` (columns, pitch and roll rules).
+    """
+
+    num_points: int
+    point_cloud_range: Tuple[float, ...]
+    feature_channels: int  # point features after x, y, z (1 for KITTI: intensity)
+    class_names: Tuple[str, ...]
+    weight_gamma: float  # S-FPS weight exponent and F-FPS feature weight (as the model)
+    layers: Tuple[LayerPlan, ...]
+    vote: VotePlan
+    head: HeadPlan
+    box_coder: BoxCoderConfig
+    post: PostPlan
+
+    @property
+    def box_code(self) -> BoxCode:
+        return self.box_coder.code
+
+    def to_manifest(self) -> Dict[str, Any]:
+        """The manifest's ``pipeline`` field (schema 1, plain JSON types; its field names are those
+        of the artifacts already written: ``end`` / ``num`` for a sampler's stop / count,
+        ``nsample`` for a scale's k, ``*_deg`` for the coder's angles)."""
+        def scale(s: Scale) -> Dict[str, Any]:
+            return {"r_in": float(s.r_in), "r_out": float(s.r_out), "nsample": int(s.k)}
+
+        def graphs(g: GraphNames) -> Dict[str, Any]:
+            return {"pre": g.pre, "mlp": g.mlp, "post": g.post}
+
+        c = self.box_coder
+        return {
+            "num_points": self.num_points,
+            "point_cloud_range": list(self.point_cloud_range),
+            "feature_channels": self.feature_channels,
+            "class_names": list(self.class_names),
+            "weight_gamma": self.weight_gamma,
+            "ffps_gamma": self.weight_gamma,
+            "sa_layers": [
+                {
+                    "samplers": [
+                        {"method": s.method, "start": s.start, "end": s.stop, "num": s.count}
+                        for s in layer.samplers
+                    ],
+                    "scales": [scale(s) for s in layer.scales],
+                    "confidence": layer.confidence,
+                    "graphs": graphs(layer.graphs),
+                }
+                for layer in self.layers
+            ],
+            "vote": {
+                "sample_range": list(self.vote.sample_range),
+                "max_translation": list(self.vote.max_translation),
+            },
+            "head_sa": {
+                "scales": [scale(s) for s in self.head.scales],
+                "graphs": graphs(self.head.graphs),
+            },
+            "box_coder": {
+                "name": str(c.name),
+                "angle_bin_num": int(c.angle_bin_num),
+                "use_mean_size": bool(c.use_mean_size),
+                "ground_aware": bool(c.ground_aware),
+                "threshold_deg": float(c.threshold),
+                "factor_deg": float(c.factor),
+                "minus": bool(c.minus),
+                # our roll extension, written only when on (manifests of roll-free models as before)
+                **({"roll": self.box_code.roll} if self.box_code.roll != "none" else {}),
+            },
+            "post_processing": dataclasses.asdict(self.post),
+        }
+
+
+@dataclass(frozen=True)
 class Det6DConfig:
     """The whole config file."""
 
@@ -651,45 +788,40 @@ class Det6DConfig:
             "reg": (shared[-1],) + tuple(self.head.reg_fc) + (self.coder.code_size,),
         }
 
-    def resolved(self) -> Dict[str, Any]:
-        """What the runtime needs, in plain json types (samplers, scales, widths, coder, post)."""
-        layers = []
-        for i, ch in enumerate(self.channels()):
-            layers.append({
-                "npoint": self.layer_npoint(i),
-                "samplers": [dataclasses.asdict(s) for s in self.samplers(i)],
-                "scales": [dataclasses.asdict(s) for s in self.scales(i)],
-                "channels": dataclasses.asdict(ch),
-                "aggregation": list(self.sa.aggregation_mlps[i]) if self.has_aggregation(i) else [],
-                "confidence": self.has_confidence(i),
-            })
-        coder = self.coder
-        nms = self.post.nms_config
-        return {
-            "model": self.model.name,
-            "num_points": self.num_points,
-            "point_cloud_range": list(self.point_cloud_range),
-            "num_point_features": self.data_config.num_point_features,
-            "weight_gamma": self.sa.weight_gamma,
-            "layers": layers,
-            "vote": {
-                "sample_range": list(self.head.sample_range),
-                "max_translation_range": list(self.head.vote_config.max_translation_range),
-            },
-            "head_scales": [dataclasses.asdict(s) for s in self.head_scales()],
-            "head_channels": {k: list(v) for k, v in self.head_channels().items()},
-            "box_coder": {**_dump(coder), "name": coder.name, "code_size": coder.code_size,
-                          "layout": {k: list(v) for k, v in coder.layout().items()}},
-            "post_processing": {
-                "score_thresh": self.post.score_thresh,
-                "nms_type": nms.nms_type,
-                "nms_thresh": nms.nms_thresh,
-                "nms_pre_maxsize": nms.nms_pre_maxsize,
-                "nms_post_maxsize": nms.nms_post_maxsize,
-            },
-            "class_names": list(self.class_names),
-            "hash": self.hash(),
-        }
+    def plan(self) -> "Plan":
+        """The resolved pipeline (:class:`Plan`) the model, ``det6d-export`` and the runtime read."""
+        layers = tuple(
+            LayerPlan(
+                samplers=tuple(self.samplers(i)),
+                scales=tuple(self.scales(i)),
+                confidence=self.has_confidence(i),
+                graphs=GraphNames("sa0_pre" if i == 0 else None, f"sa{i}_mlp", f"sa{i}_post"),
+            )
+            for i in range(self.num_layers)
+        )
+        head, post, nms = self.head, self.post, self.post.nms_config
+        return Plan(
+            num_points=int(self.num_points),
+            point_cloud_range=tuple(float(v) for v in self.point_cloud_range),
+            feature_channels=int(self.data_config.num_point_features) - 3,
+            class_names=tuple(str(c) for c in self.class_names),
+            weight_gamma=float(self.sa.weight_gamma),
+            layers=layers,
+            vote=VotePlan(
+                tuple(int(v) for v in head.sample_range),
+                tuple(float(v) for v in head.vote_config.max_translation_range),
+            ),
+            head=HeadPlan(tuple(self.head_scales()), GraphNames("head_pre", "head_mlp", "head_post")),
+            box_coder=self.coder,
+            post=PostPlan(
+                score_thresh=float(post.score_thresh),
+                nms_type=str(nms.nms_type),
+                nms_thresh=float(nms.nms_thresh),
+                nms_pre_maxsize=int(nms.nms_pre_maxsize),
+                nms_post_maxsize=int(nms.nms_post_maxsize),
+                multi_classes_nms=bool(nms.multi_classes_nms),
+            ),
+        )
 
     # -- validation ---------------------------------------------------------------------------
     def validate(self) -> "Det6DConfig":
@@ -952,6 +1084,21 @@ def config_path(name: str = "det6d_car") -> Path:
 def default_config(name: str = "det6d_car") -> Det6DConfig:
     """A shipped config, parsed and validated."""
     return from_yaml(config_path(name))
+
+
+def default_for_weights(state: Mapping[str, Any]) -> str:
+    """The shipped config a checkpoint without an embedded config is read with, chosen by its
+    weights (anything with a ``.shape``: torch tensors or numpy arrays): 30 regression outputs with
+    confidence MLPs ⇒ ``3dssd_sasa_car``, 30 without ⇒ ``3dssd_car``, else ``det6d_car``. The one
+    rule of ``det6d-export`` and ``det6d_rt.model.load_model``; the chosen config is then checked
+    against every shape."""
+    regs = sorted((k for k in state
+                   if k.startswith("point_head.reg_layers.") and k.endswith(".weight")),
+                  key=lambda k: int(k.split(".")[2]))
+    if regs and int(state[regs[-1]].shape[0]) == 30:
+        has_conf = any(".confidence_mlp." in k for k in state)
+        return "3dssd_sasa_car" if has_conf else "3dssd_car"
+    return "det6d_car"
 
 
 def _vocabulary() -> Dict[str, str]:

@@ -7,9 +7,10 @@ resolved config as the OpenPCDet dict), ``det6d_config_hash`` and ``det6d_rt_ver
 ``torch.load(weights_only=True)`` (no code execution).
 
 Config resolution in :func:`load_model`: the ``config`` argument (a Det6DConfig, yaml path or
-shipped name) → the config embedded in our checkpoint → a shipped default chosen by the weights (32
-regression outputs ⇒ Det6D, 30 with confidence MLPs ⇒ 3DSSD+SASA, 30 without ⇒ plain 3DSSD) and
-checked against every shape. Any missing, unexpected or mis-shaped key is a :class:`CheckpointError`
+shipped name) → the config embedded in our checkpoint → a shipped default chosen by the weights (30
+regression outputs with confidence MLPs ⇒ 3DSSD+SASA, 30 without ⇒ plain 3DSSD, else Det6D:
+:func:`det6d_rt.config.default_for_weights`, the rule ``det6d-export`` applies too) and checked
+against every shape. Any missing, unexpected or mis-shaped key is a :class:`CheckpointError`
 naming the file, the first mismatched key and both shapes; the only tolerated difference is a
 missing ``global_step`` buffer (a step counter, not a weight), which is reported in the
 :class:`LoadReport`.
@@ -121,19 +122,6 @@ def check_state_dict(model: Det6DModel, state: Dict[str, torch.Tensor], where: s
     return tolerated
 
 
-def _default_for(state: Dict[str, torch.Tensor]) -> str:
-    regs = sorted((k for k in state
-                   if k.startswith("point_head.reg_layers.") and k.endswith(".weight")),
-                  key=lambda k: int(k.split(".")[2]))
-    if not regs:
-        return "det6d_car"
-    out = int(state[regs[-1]].shape[0])
-    if out == 30:
-        has_conf = any(".confidence_mlp." in k for k in state)
-        return "3dssd_sasa_car" if has_conf else "3dssd_car"
-    return "det6d_car"
-
-
 def _as_config(config) -> C.Det6DConfig:
     if isinstance(config, C.Det6DConfig):
         return config.validate()
@@ -169,7 +157,7 @@ def load_model(checkpoint_path: Union[str, os.PathLike], config=None, *,
             raise CheckpointError(
                 f"{p}: embedded config hash {want} does not match its content ({cfg.hash()})")
     else:
-        name = _default_for(state)
+        name = C.default_for_weights(state)  # det6d-export's rule too
         cfg, source = C.default_config(name), f"default:{name}"
     model = Det6DModel(cfg)
     tolerated = check_state_dict(model, state, f"{p} (config: {source})")

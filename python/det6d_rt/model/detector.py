@@ -175,9 +175,10 @@ class SAModule(nn.Module):
         super().__init__()
         self.index = i
         self.grouping = _check_grouping(grouping)
-        self.samplers = config.samplers(i)
-        self.scales = config.scales(i)
-        self.weight_gamma = float(config.sa.weight_gamma)
+        plan = config.plan()  # the one resolved plan (det6d-export and the runtime read it too)
+        self.samplers = list(plan.layers[i].samplers)
+        self.scales = list(plan.layers[i].scales)
+        self.weight_gamma = plan.weight_gamma
         ch = config.channels()[i]
         self.mlps = nn.ModuleList(_mlp2d(s.widths) for s in self.scales)
         sa = config.sa
@@ -297,7 +298,7 @@ class HeadSAModule(nn.Module):
     def __init__(self, config: Det6DConfig, grouping: str = "ragged"):
         super().__init__()
         self.grouping = _check_grouping(grouping)
-        self.scales = config.head_scales()
+        self.scales = list(config.plan().head.scales)
         self.mlps = nn.ModuleList(_mlp2d(s.widths) for s in self.scales)
 
     def forward(self, xyz, features, new_xyz, rec: Record = None, force: Force = None):

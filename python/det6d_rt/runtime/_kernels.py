@@ -64,14 +64,14 @@ def ball_query(xyz, centers, r_out, k, r_in) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def ball_query_multi(xyz, centers, scales):
-    """All balls / shells of `scales` (plan dicts r_in, r_out, nsample) in one grid scan →
-    [(idx (M, k), cnt (M,)), ...]."""
+    """All balls / shells of `scales` (the plan's :class:`det6d_rt.config.Scale`: r_in, r_out, k)
+    in one grid scan → [(idx (M, k), cnt (M,)), ...]."""
     res = _ext.ball_query_multi(
         xyz[None],
         centers[None],
-        [float(sc["r_out"]) for sc in scales],
-        [float(sc["r_in"]) for sc in scales],
-        [int(sc["nsample"]) for sc in scales],
+        [float(sc.r_out) for sc in scales],
+        [float(sc.r_in) for sc in scales],
+        [int(sc.k) for sc in scales],
     )
     return [(idx[0], cnt[0]) for idx, cnt in res]
 

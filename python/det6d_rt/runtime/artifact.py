@@ -14,8 +14,9 @@ An artifact is one directory::
 * ``config``: the resolved model config (OpenPCDet vocabulary), parsed and validated by
   :mod:`det6d_rt.config` (the same typed code the PyTorch model and the exporter use) on load;
 * ``pipeline``: the plan the runtime executes (sampling, radii, group sizes, graph names, decode and
-  post-processing parameters). It must equal :func:`plan_from_config` of ``config``: the reader
-  derives it again and refuses any difference, naming the field. So a pipeline field cannot hold a
+  post-processing parameters), the JSON form (``Plan.to_manifest``) of the typed
+  :meth:`det6d_rt.config.Det6DConfig.plan` of ``config``: the reader derives it again, refuses
+  any difference, naming the field, and runs the typed plan. So a pipeline field cannot hold a
   value the config code would refuse (an inverted ``point_cloud_range``, ``weight_gamma`` −1, a NaN
   ``score_thresh``, an unknown sampler, no class names) nor one that disagrees with the config the
   graphs were built from (``angle_bin_num`` 13 for a 12-bin head). Deriving rather than trusting
@@ -23,14 +24,17 @@ An artifact is one directory::
   but not an edited-and-rehashed or wrongly written plan, and a second schema would restate every
   rule of the config code;
 * ``graphs``: ``{name: {file, role, inputs: [names], outputs: [names], sha256}}``;
-* ``mlp_weights`` (optional; artifacts without it run every MLP in onnxruntime): ``{file, sha256,
-  mlps: {graph: [layers per scale]}, center_terms: [graph]}`` — an ``.npz`` with the per-neighbour
-  layers after the hoisted one, ``"<graph>.s<s>.l<l>.wt"`` (C_in, C_out) float32 = Wᵀ and ``".b"``
-  (C_out,), every layer followed by a ReLU, the same float32 values as the graph's Gemms (the
-  runtime's fused C++ op :func:`det6d_rt.ops.mlp_max_hoisted` uses them for the scales it runs
-  itself); and for the SA layers in ``center_terms`` the first layer's xyz weights
-  ``"<graph>.s<s>.wx"`` (3, C1) = W_xᵀ, from which the runtime forms the per-centre terms ``c·W_x``
-  for the sampled centres (graphs of such artifacts emit ``point_terms`` only, no ``xyz_terms``).
+* ``mlp_weights``: ``{file, sha256, mlps: {graph: [layers per scale]}, center_terms: [graph]}`` —
+  an ``.npz`` with, for every SA layer's MLP graph (all listed in ``center_terms``), the first
+  layer's xyz weights ``"<graph>.s<s>.wx"`` (3, C1) = W_xᵀ, from which the runtime forms the
+  per-centre terms ``c·W_x`` for the sampled centres (the graphs emit the per-point terms only);
+  and for the graphs in ``mlps`` (those whose layers all end in a ReLU; optional per graph: the
+  others run in onnxruntime) the per-neighbour layers after the hoisted one,
+  ``"<graph>.s<s>.l<l>.wt"`` (C_in, C_out) float32 = Wᵀ and ``".b"`` (C_out,), the same float32
+  values as the graph's Gemms, which the fused C++ op :func:`det6d_rt.ops.mlp_max_hoisted` runs.
+
+Graph tensors are named by role (:data:`SCALE_ROLES`, :func:`scale_tensor`: ``rows_0``,
+``pooled_1``, …); both the exporter and the runtime build the names from that one table.
 
 Every problem is reported as :class:`ArtifactError` naming the file and the field. A ``.pth`` given
 instead of an artifact is recognised and answered with the ``det6d-export`` command to run.
@@ -42,7 +46,7 @@ import hashlib
 import json
 import math
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
@@ -53,11 +57,12 @@ __all__ = [
     "FORMAT",
     "MANIFEST",
     "GRAPH_ROLES",
+    "SCALE_ROLES",
+    "scale_tensor",
     "ArtifactError",
     "sha256_file",
     "load_manifest",
     "load_mlp_weights",
-    "plan_from_config",
     "check_graph_widths",
 ]
 
@@ -65,6 +70,26 @@ SCHEMA_VERSION = 1
 FORMAT = "det6d_rt.artifact"
 MANIFEST = "manifest.json"
 GRAPH_ROLES = ("sa_pre", "sa_mlp", "sa_post", "head_pre", "head_mlp", "head_post")
+
+# The graphs' tensor names: the protocol between det6d-export (graphs.py writes them) and the
+# runtime (feeds and reads them). A per-scale role is named "<role>_<s>" for scale s
+# (:func:`scale_tensor`); the manifest lists each graph's names ('graphs.<name>.inputs/outputs').
+SCALE_ROLES = (
+    "point_terms",  # sa_pre: hoisted first layer [p, f]·Wᵀ + b of SA layer 0's scales (N, C1)
+    "next_point_terms",  # sa_post: the same for the next SA layer's scales (M, C1)
+    "head_point_terms",  # last sa_post: the same for the head SA's scales (M, C1)
+    "center_terms",  # head_pre: the head's per-centre terms vote_xyz·W_xᵀ (V, C1)
+    "rows",  # *_mlp input: the grouped hoisted rows of a scale (T, C1)
+    "values",  # *_mlp output: the scale's last MLP layer on those rows (T, C_L)
+    "pooled",  # *_post input: the scale's max-pooled features (M, C_L)
+)
+
+
+def scale_tensor(role: str, s: int) -> str:
+    """The tensor name of per-scale `role` (:data:`SCALE_ROLES`) for scale `s`."""
+    if role not in SCALE_ROLES:
+        raise ValueError(f"role: expected one of {SCALE_ROLES}, got {role!r}")
+    return f"{role}_{int(s)}"
 
 
 class ArtifactError(ValueError):
@@ -108,76 +133,6 @@ def _check_file(directory, file, digest, where, kind, manifest_path, verify_chec
                 f"{path}: sha256 does not match field '{where}sha256' (declared {digest}, file "
                 f"{actual}); the file is corrupt or was modified after export"
             )
-
-
-def plan_from_config(cfg) -> Dict[str, Any]:
-    """The pipeline plan of a validated :class:`det6d_rt.config.Det6DConfig`: what
-    ``det6d-export`` writes as the manifest's ``pipeline`` and what the runtime executes, in plain
-    JSON types."""
-    layers: List[Dict[str, Any]] = []
-    for i in range(cfg.num_layers):
-        layers.append(
-            {
-                "samplers": [
-                    {"method": s.method, "start": s.start, "end": s.stop, "num": s.count}
-                    for s in cfg.samplers(i)
-                ],
-                "scales": [
-                    {"r_in": float(s.r_in), "r_out": float(s.r_out), "nsample": int(s.k)}
-                    for s in cfg.scales(i)
-                ],
-                "confidence": bool(cfg.has_confidence(i)),
-                "graphs": {
-                    "pre": "sa0_pre" if i == 0 else None,
-                    "mlp": f"sa{i}_mlp",
-                    "post": f"sa{i}_post",
-                },
-            }
-        )
-    head = cfg.head
-    coder = cfg.coder
-    post = cfg.post
-    nms = post.nms_config
-    gamma = float(cfg.sa.weight_gamma)
-    return {
-        "num_points": int(cfg.num_points),
-        "point_cloud_range": [float(v) for v in cfg.point_cloud_range],
-        "feature_channels": int(cfg.data_config.num_point_features) - 3,
-        "class_names": [str(c) for c in cfg.class_names],
-        "weight_gamma": gamma,
-        "ffps_gamma": gamma,  # F-FPS feature weight (as det6d_rt.model)
-        "sa_layers": layers,
-        "vote": {
-            "sample_range": [int(v) for v in head.sample_range],
-            "max_translation": [float(v) for v in head.vote_config.max_translation_range],
-        },
-        "head_sa": {
-            "scales": [
-                {"r_in": 0.0, "r_out": float(s.r_out), "nsample": int(s.k)}
-                for s in cfg.head_scales()
-            ],
-            "graphs": {"pre": "head_pre", "mlp": "head_mlp", "post": "head_post"},
-        },
-        "box_coder": {
-            "name": str(coder.name),
-            "angle_bin_num": int(coder.angle_bin_num),
-            "use_mean_size": bool(coder.use_mean_size),
-            "ground_aware": bool(coder.ground_aware),
-            "threshold_deg": float(coder.threshold),
-            "factor_deg": float(coder.factor),
-            "minus": bool(coder.minus),
-            # our roll extension, written only when on (manifests of roll-free models unchanged)
-            **({"roll": str(coder.roll)} if coder.is_6d and coder.roll != "none" else {}),
-        },
-        "post_processing": {
-            "score_thresh": float(post.score_thresh),
-            "nms_type": str(nms.nms_type),
-            "nms_thresh": float(nms.nms_thresh),
-            "nms_pre_maxsize": int(nms.nms_pre_maxsize),
-            "nms_post_maxsize": int(nms.nms_post_maxsize),
-            "multi_classes_nms": bool(nms.multi_classes_nms),
-        },
-    }
 
 
 def _same(a, b) -> bool:
@@ -244,22 +199,24 @@ def _config_error(manifest_path: Path, e: Exception) -> "ArtifactError":
     return ArtifactError(f"{manifest_path}: field '{field}': {msg}")
 
 
-def _check_pipeline(manifest: Dict[str, Any], manifest_path: Path) -> None:
+def _check_pipeline(manifest: Dict[str, Any], manifest_path: Path):
+    """The typed plan of the manifest's config (:meth:`det6d_rt.config.Det6DConfig.plan`), after
+    checking that field 'pipeline' is its JSON form."""
     from .. import config as cfgmod
 
     raw = _require(manifest, "config", dict, "", manifest_path)
     try:
-        cfg = cfgmod.from_dict(raw)
+        plan = cfgmod.from_dict(raw).plan()
     except (cfgmod.ConfigError, ValueError, TypeError) as e:
         raise _config_error(manifest_path, e) from None
-    want = plan_from_config(cfg)
-    diff = _first_difference(manifest["pipeline"], want, "pipeline")
+    diff = _first_difference(manifest["pipeline"], plan.to_manifest(), "pipeline")
     if diff:
         field, what = diff
         raise ArtifactError(
             f"{manifest_path}: field '{field}' {what}; the pipeline must be the plan det6d-export "
             "derives from field 'config' (re-export instead of editing the manifest)"
         )
+    return plan
 
 
 def load_mlp_weights(manifest: Dict[str, Any]) -> Dict[str, np.ndarray]:
@@ -295,17 +252,16 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any]) -> No
     """The head's static output widths against the config: ``cls_logits`` has one column per class
     and ``reg_codes`` the box code's ``code_size`` (what the decoder reads). `sessions` maps graph
     names to objects with ``get_outputs()`` (onnxruntime sessions)."""
-    from .. import config as cfgmod
-
-    cfg = cfgmod.from_dict(manifest["config"])
-    graph = manifest["pipeline"]["head_sa"]["graphs"]["post"]
-    want = {"cls_logits": cfg.num_class, "reg_codes": cfg.coder.code_size}
+    plan = manifest["_plan"]
+    code, n_class = plan.box_code, len(plan.class_names)
+    graph = plan.head.graphs.post
+    want = {"cls_logits": n_class, "reg_codes": code.code_size}
     why = {
-        "cls_logits": f"{cfg.num_class} class(es) in field 'config.CLASS_NAMES'",
+        "cls_logits": f"{n_class} class(es) in field 'config.CLASS_NAMES'",
         "reg_codes": (
-            f"code_size {cfg.coder.code_size} of field "
+            f"code_size {code.code_size} of field "
             "'config.MODEL.POINT_HEAD.TARGET_CONFIG.BOX_CODER_CONFIG' (angle_bin_num "
-            f"{cfg.coder.angle_bin_num}, pitch rule {cfg.coder.pitch!r})"
+            f"{code.angle_bin_num}, pitch rule {code.pitch!r})"
         ),
     }
     sess = sessions.get(graph)
@@ -322,12 +278,14 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any]) -> No
 
 
 def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
-    """Read and validate ``<artifact>/manifest.json``; return it with ``_dir`` set to the folder.
+    """Read and validate ``<artifact>/manifest.json``; return it with ``_dir`` set to the folder,
+    ``_path`` to the manifest file and ``_plan`` to the typed :class:`det6d_rt.config.Plan` of its
+    config (what the runtime executes; field ``pipeline`` is checked to be its JSON form).
 
     `artifact` may be the directory or the manifest file itself. Checks the schema version, the
     presence and types of the fields the runtime reads, that every graph file exists, (by default)
     its sha256, the ``config`` with :mod:`det6d_rt.config`, that ``pipeline`` is the plan derived
-    from it (:func:`plan_from_config`), and that the MLP weights are finite
+    from it (``Plan.to_manifest``), and that the MLP weights are finite
     (:func:`load_mlp_weights`).
     """
     path = Path(artifact)
@@ -399,8 +357,22 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                     f"{manifest_path}: field '{where}mlps.{g}' must be a list of layer counts"
                 )
         _check_file(directory, file, digest, where, "weights", manifest_path, verify_checksums)
-    _check_pipeline(manifest, manifest_path)
+    else:
+        raise ArtifactError(
+            f"{manifest_path}: field 'mlp_weights' is missing (the per-centre first-layer weights "
+            "'<graph>.s<s>.wx' the runtime needs); re-export with this version's det6d-export"
+        )
+    plan = _check_pipeline(manifest, manifest_path)
+    sa_graphs = [layer.graphs.mlp for layer in plan.layers]
+    missing = [g for g in sa_graphs if g not in centre]
+    if missing:
+        raise ArtifactError(
+            f"{manifest_path}: field 'mlp_weights.center_terms' must list every SA layer's MLP "
+            f"graph {sa_graphs} (their per-centre terms c·W_x come from '<graph>.s<s>.wx'), "
+            f"'{missing[0]}' is not listed"
+        )
     manifest["_dir"] = str(directory)
     manifest["_path"] = str(manifest_path)
+    manifest["_plan"] = plan
     load_mlp_weights(manifest)  # finite float arrays (~25 ms for the default model)
     return manifest

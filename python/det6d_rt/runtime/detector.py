@@ -14,8 +14,13 @@ The fused op runs the per-neighbour MLPs at 150-170 GFLOP/s per core on the SA3 
 (the 6x64 register tile alone reaches 170-180, the FMA peak here is 208) and ~300 GFLOP/s on two
 threads, against 46-214 GFLOP/s in onnxruntime on ragged rows plus a (T, C) round trip through
 memory for the segment max (benchmarks/bench_detector.py prints the per-layer comparison). The
-per-centre first-layer terms c·W_x are formed for the sampled centres only (``ops.center_terms``)
-when the artifact's graphs do not emit them (artifacts from this version on).
+per-centre first-layer terms c·W_x are formed for the sampled centres only (``ops.center_terms``,
+from the artifact's ``mlp_weights``).
+
+The Detector runs the typed plan of the artifact's config (``Detector.pipeline``, a
+:class:`det6d_rt.config.Plan`), one method per stage (``_first_terms``, ``_sa_layer``, ``_head``,
+decode, ``_postprocess``); :meth:`Detector.run_with_intermediates` passes a ``_Tap`` that records
+and replaces tensors, the plain run one that does nothing.
 
 Threads: one budget ``num_threads`` for both onnxruntime and the C++ ops. The stages run one after
 the other, so each may use the whole budget; what must not happen is ORT's intra-op workers
@@ -42,18 +47,26 @@ in SA2 of case A) are grouped and pooled once.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, NamedTuple, Optional
 
 import numpy as np
 
 from .. import ops
+from ..config import LayerPlan, Plan, PostPlan
 from . import _kernels as K
-from .artifact import ArtifactError, check_graph_widths, load_manifest, load_mlp_weights
+from .artifact import (
+    ArtifactError,
+    check_graph_widths,
+    load_manifest,
+    load_mlp_weights,
+    scale_tensor,
+)
 from .detections import Detections
 
 __all__ = ["Detector"]
@@ -188,6 +201,13 @@ class Detector:
     ------
     ArtifactError (a ValueError) naming the file and the field when the artifact is missing,
     corrupt, of another schema version, or fails its checksums.
+
+    Attributes
+    ----------
+    pipeline : the typed :class:`det6d_rt.config.Plan` of the artifact's config (what runs)
+    box_code : its :class:`det6d_rt.box_code.BoxCode` (what the decoder reads)
+    post : the :class:`det6d_rt.config.PostPlan` in effect (the plan's, with the overrides)
+    plan : the manifest's ``pipeline`` field, the plan's JSON form as written on disk
     """
 
     def __init__(
@@ -213,8 +233,13 @@ class Detector:
         artifact = zoo.resolve(artifact)
         self.manifest = load_manifest(artifact, verify_checksums=verify_checksums)
         self.path = Path(self.manifest["_dir"])
-        plan = self.plan = self.manifest["pipeline"]
-        self._check_plan(plan)
+        # What runs: the typed plan of the artifact's config (det6d_rt.config.Plan); `plan` is its
+        # JSON form as the manifest holds it (load_manifest checked that the two agree).
+        pipeline: Plan = self.manifest["_plan"]
+        self.pipeline = pipeline
+        self.plan = self.manifest["pipeline"]
+        self.box_code = pipeline.box_code
+        self._check_graphs(pipeline)
         self.num_threads = (
             V.check_int(num_threads, "num_threads", low=1)
             if num_threads is not None
@@ -231,18 +256,18 @@ class Detector:
                 stacklevel=2,
             )
             self.num_threads = hw
-        post = dict(plan["post_processing"])
+        over = {}
         if score_threshold is not None:
-            post["score_thresh"] = V.check_float(
+            over["score_thresh"] = V.check_float(
                 score_threshold, "score_threshold", low=0.0, high=1.0
             )
         if nms_threshold is not None:
-            post["nms_thresh"] = V.check_float(nms_threshold, "nms_threshold", low=0.0, high=1.0)
+            over["nms_thresh"] = V.check_float(nms_threshold, "nms_threshold", low=0.0, high=1.0)
         if max_detections is not None:
-            post["nms_post_maxsize"] = V.check_int(max_detections, "max_detections", low=0)
-        self.post = post
+            over["nms_post_maxsize"] = V.check_int(max_detections, "max_detections", low=0)
+        self.post: PostPlan = dataclasses.replace(pipeline.post, **over)  # what runs
         self.seed = V.check_int(seed, "seed", low=0)
-        self.class_names = list(plan["class_names"])
+        self.class_names = list(pipeline.class_names)
 
         ops.set_num_threads(self.num_threads)
         so = ort.SessionOptions()
@@ -277,9 +302,6 @@ class Detector:
         # the head's static output widths against the config (a manifest whose config and
         # pipeline were edited together still cannot disagree with its graphs)
         check_graph_widths(self.manifest, self._sessions)
-        from .. import config as cfgmod
-
-        self.box_code = cfgmod.from_dict(self.manifest["config"]).coder.to_code()
         self.backends = dict(K.BACKENDS)
         self._arrays = load_mlp_weights(self.manifest)
         self._wx = self._load_center_weights()
@@ -290,50 +312,27 @@ class Detector:
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 
     def _load_center_weights(self) -> Dict[str, List[np.ndarray]]:
-        """{SA mlp graph: per scale W_xᵀ (3, C1)} where the graphs emit no ``xyz_terms``; checks
-        that every SA layer gets its per-centre terms from one of the two."""
-        mw = self.manifest.get("mlp_weights") or {}
+        """{SA mlp graph: per scale W_xᵀ (3, C1)}, the first layers' xyz weights from which the
+        per-centre terms are formed (load_manifest checked that every SA graph is listed)."""
+        file = self.path / self.manifest["mlp_weights"]["file"]
         out = {}
-        prev = "sa0_pre"
-        for i, layer in enumerate(self.plan["sa_layers"]):
-            g = layer["graphs"]["mlp"]
-            stem = "xyz_terms_0" if i == 0 else "next_xyz_terms_0"
-            if stem in self._outputs[prev]:
-                out[g] = None
-            else:
-                if g not in mw.get("center_terms", []):
-                    raise ArtifactError(
-                        f"{self.manifest['_path']}: graph '{prev}' has no output '{stem}' and "
-                        f"field 'mlp_weights.center_terms' does not list '{g}'"
-                    )
-                ws = []
-                for s in range(len(layer["scales"])):
-                    key = f"{g}.s{s}.wx"
-                    w = self._arrays.get(key)
-                    if w is None or w.ndim != 2 or w.shape[0] != 3:
-                        raise ArtifactError(
-                            f"{self.path / mw['file']}: array '{key}' (3, C1) is missing or "
-                            "malformed"
-                        )
-                    ws.append(np.ascontiguousarray(w, _F32))
-                out[g] = ws
-            prev = layer["graphs"]["post"]
+        for layer in self.pipeline.layers:
+            g = layer.graphs.mlp
+            ws = []
+            for s in range(len(layer.scales)):
+                key = f"{g}.s{s}.wx"
+                w = self._arrays.get(key)
+                if w is None or w.ndim != 2 or w.shape[0] != 3:
+                    raise ArtifactError(f"{file}: array '{key}' (3, C1) is missing or malformed")
+                ws.append(np.ascontiguousarray(w, _F32))
+            out[g] = ws
         return out
-
-    def _centre_terms(self, graph, xyz_terms, uidx, centres) -> List[np.ndarray]:
-        """Per-centre hoisted terms c·W_xᵀ of each scale: rows of the graph's ``xyz_terms``
-        (older artifacts) or formed here for the centres only (C++ ``(x·w0 + y·w1) + z·w2``;
-        only the rounding order differs from the graph's Gemm)."""
-        wx = self._wx[graph]
-        if wx is None:
-            return [np.ascontiguousarray(t[uidx]) for t in xyz_terms]
-        return [K.center_terms(centres, w) for w in wx]
 
     def _load_fused(self, choice) -> Dict[str, List[Any]]:
         """{graph: per scale packed layers (ops.pack_mlp)} of the MLP graphs the fused op runs."""
 
-        mlp_graphs = [l["graphs"]["mlp"] for l in self.plan["sa_layers"]]
-        mlp_graphs.append(self.plan["head_sa"]["graphs"]["mlp"])
+        mlp_graphs = [layer.graphs.mlp for layer in self.pipeline.layers]
+        mlp_graphs.append(self.pipeline.head.graphs.mlp)
         names = self.AUTO_FUSED if choice == "auto" else None if choice == "all" else choice
         if choice != "none" and names is not None:
             bad = isinstance(names, str)
@@ -359,17 +358,15 @@ class Detector:
             g for g in mw["mlps"] if g in self._sessions and (names is None or g in names)
         ]
         file = self.path / mw["file"]
-        # the scale's first-layer width, from the graph's input (rows_s: (T, C1))
-        w_in = {
-            g: {
-                int(i.name.split("_")[1]): i.shape[1]
-                for i in self._sessions[g].get_inputs()
-                if i.name.startswith("rows_") and isinstance(i.shape[1], int)
-            }
-            for g in wanted
-        }
         out = {}
         for g in wanted:
+            # the scales' first-layer widths, from the graph's inputs rows_s (T, C1)
+            shapes = {i.name: i.shape for i in self._sessions[g].get_inputs()}
+            w_in = {}
+            for s in range(len(mw["mlps"][g])):
+                shape = shapes.get(scale_tensor("rows", s))
+                if shape is not None and isinstance(shape[1], int):
+                    w_in[s] = shape[1]
             scales = []
             for s, n_layers in enumerate(mw["mlps"][g]):
                 ws, bs = [], []
@@ -390,39 +387,28 @@ class Detector:
                         )
                     ws.append(w)
                     bs.append(b)
-                if ws and w_in.get(g, {}).get(s, ws[0].shape[0]) != ws[0].shape[0]:
+                if ws and w_in.get(s, ws[0].shape[0]) != ws[0].shape[0]:
                     raise ArtifactError(
                         f"{file}: array '{g}.s{s}.l0.wt' has {ws[0].shape[0]} input rows, graph "
-                        f"'{g}' input 'rows_{s}' has {w_in[g][s]} columns"
+                        f"'{g}' input '{scale_tensor('rows', s)}' has {w_in[s]} columns"
                     )
-                scales.append(ops.pack_mlp(ws, bs, c0=None if ws else w_in[g].get(s)))
+                scales.append(ops.pack_mlp(ws, bs, c0=None if ws else w_in.get(s)))
             out[g] = scales
         return out
 
     # ---- construction helpers -------------------------------------------------------------------
 
-    def _check_plan(self, plan: Dict[str, Any]) -> None:
-        mp = self.manifest["_path"]
-        for key in (
-            "num_points",
-            "point_cloud_range",
-            "feature_channels",
-            "class_names",
-            "sa_layers",
-            "vote",
-            "head_sa",
-            "box_coder",
-            "post_processing",
-        ):
-            if key not in plan:
-                raise ArtifactError(f"{mp}: field 'pipeline.{key}' is missing")
-        graphs = self.manifest["graphs"]
-        needed = ["sa0_pre"] + [plan["head_sa"]["graphs"][k] for k in ("pre", "mlp", "post")]
-        for layer in plan["sa_layers"]:
-            needed += [layer["graphs"]["mlp"], layer["graphs"]["post"]]
+    def _check_graphs(self, plan: Plan) -> None:
+        """Every graph the plan runs is in the manifest (its other fields: load_manifest)."""
+        needed = [plan.layers[0].graphs.pre]
+        needed += [n for l in plan.layers for n in (l.graphs.mlp, l.graphs.post)]
+        needed += [plan.head.graphs.pre, plan.head.graphs.mlp, plan.head.graphs.post]
         for n in needed:
-            if n not in graphs:
-                raise ArtifactError(f"{mp}: field 'graphs.{n}' is missing (needed by the pipeline)")
+            if n not in self.manifest["graphs"]:
+                raise ArtifactError(
+                    f"{self.manifest['_path']}: field 'graphs.{n}' is missing (needed by the "
+                    "pipeline)"
+                )
 
     # ---- public API
     # -------------------------------------------------------------------------------
@@ -430,7 +416,7 @@ class Detector:
     @property
     def num_features(self) -> int:
         """Columns of an input row: x, y, z + the point features (4 for KITTI: intensity)."""
-        return 3 + int(self.plan["feature_channels"])
+        return 3 + self.pipeline.feature_channels
 
     def run(self, points, *, calib=None, image_shape=None) -> Detections:
         """Detect objects in one scan.
@@ -472,7 +458,7 @@ class Detector:
         ``vote_xyz`` (V, 3),
         ``head_sa_features`` (V, C). Recorded values are always this run's own outputs.
         """
-        return self._run(points, record=True, overrides=overrides or {})
+        return self._run(points, tap=_Tap(record=True, overrides=overrides))
 
     # ---- pipeline
     # ---------------------------------------------------------------------------------
@@ -519,17 +505,12 @@ class Detector:
         outs = self._outputs[name]
         return dict(zip(outs, self._sessions[name].run(outs, feeds)))
 
-    def _group_pool(
-        self, tag, scales, mlp, src_xyz, centers, point_terms, center_terms, rec, clock
-    ):
+    def _group_pool(self, scales, mlp, src_xyz, centers, point_terms, center_terms, tag, clock):
         """Ball/shell query (all scales in one grid scan) → per scale: hoisted ragged grouping → ORT
-        MLPs → segment max, or the fused C++ op doing all three in cache."""
+        MLPs → segment max, or the fused C++ op doing all three in cache.
+
+        Returns (pooled features per scale, the (idx, cnt) of each scale, MLP rows executed)."""
         balls = K.ball_query_multi(src_xyz, centers, scales)
-        if rec is not None:
-            for s, (idx, cnt) in enumerate(balls):
-                rec[f"{tag}_scale{s}_idx"] = idx
-                rec[f"{tag}_scale{s}_idx_cnt"] = cnt
-                rec[f"{tag}_scale{s}_rows"] = np.asarray(int(cnt.sum()))  # MLP rows executed
         fused = self._fused.get(mlp)
         if fused is not None:
             clock.lap(f"{tag}.group")
@@ -538,163 +519,39 @@ class Detector:
                 for s, (idx, cnt) in enumerate(balls)
             ]
             clock.lap(f"{tag}.mlp")
-            return pooled, sum(int(cnt.sum()) for _, cnt in balls)
+            return pooled, balls, sum(int(cnt.sum()) for _, cnt in balls)
         feeds = {}
         offs = []
         for s, (idx, cnt) in enumerate(balls):
             rows, off = K.group_hoisted(point_terms[s], center_terms[s], idx, cnt)
-            feeds[f"rows_{s}"] = rows
+            feeds[scale_tensor("rows", s)] = rows
             offs.append(off)
         clock.lap(f"{tag}.group")
         vals = self._ort(mlp, feeds)
         clock.lap(f"{tag}.mlp")
-        pooled = [K.segment_max(vals[f"values_{s}"], offs[s]) for s in range(len(scales))]
+        pooled = [K.segment_max(vals[scale_tensor("values", s)], offs[s]) for s in range(len(scales))]
         clock.lap(f"{tag}.pool")
-        return pooled, sum(int(o[-1]) for o in offs)
+        return pooled, balls, sum(int(o[-1]) for o in offs)
 
-    def _run(self, points, *, calib=None, image_shape=None, record=False, overrides=None):
-        from .. import preprocess as P
-
+    def _run(self, points, *, calib=None, image_shape=None, tap: "_Tap" = None):
+        """preprocess → SA layers → head → decode → NMS; `tap` records / replaces tensors."""
+        tap = _NO_TAP if tap is None else tap
         clock = _Clock()
-        plan = self.plan
         arr = self._validate(points)
         n_in = int(arr.shape[0])
         arr, n_drop, n_clamped = _sanitize(arr)
-        try:
-            pre = P.preprocess(
-                arr,
-                point_cloud_range=plan["point_cloud_range"],
-                num_points=plan["num_points"],
-                num_features=self.num_features,
-                seed=self.seed,
-                calib=calib,
-                image_shape=image_shape,
-            )
-        except ValueError:
-            # The only data-dependent refusal of preprocess: no point left after the crops
-            # (arguments were validated above, and _sanitize left finite rows only). Anything else
-            # is re-raised.
-            inside = P.crop_mask(arr, plan["point_cloud_range"])
-            if calib is not None and image_shape is not None and np.any(inside):
-                inside &= P.fov_mask(arr, calib, image_shape)
-            if np.any(inside):
-                raise
+        pre = self._preprocess(arr, calib, image_shape)
+        if pre is None:
             return self._empty(clock, n_in, n_drop, 0, n_clamped), {}
         n_drop += pre.n_nonfinite  # 0: _sanitize dropped them already
-        pts = pre.points
         clock.lap("preprocess")
-        rec: Optional[Dict[str, np.ndarray]] = {"input_points": pts} if record else None
-        ov = overrides or {}
-        xyz = np.ascontiguousarray(pts[:, :3])
-        feeds = {"xyz": xyz}
-        if plan["feature_channels"]:
-            feeds["features"] = np.ascontiguousarray(pts[:, 3:])
-        terms = self._ort("sa0_pre", feeds)
-        n_sa = len(plan["sa_layers"])
-        point_terms = [
-            terms[f"point_terms_{s}"] for s in range(len(plan["sa_layers"][0]["scales"]))
-        ]
-        xyz_terms = [terms.get(f"xyz_terms_{s}") for s in range(len(point_terms))]
-        clock.lap("sa0.pre")
-        conf = feats = None
-        rows_total = 0
-        origin = pre.source_index  # raw input row each point of the current layer is a copy of
-        for i, layer in enumerate(plan["sa_layers"]):
-            tag = f"sa{i}"
-            idx = self._sample(layer, xyz, conf, feats, tag, rec)
-            if (
-                f"{tag}_sample_idx" in ov
-            ):  # sampling still ran (and was recorded) on this stage's inputs
-                idx = np.ascontiguousarray(ov[f"{tag}_sample_idx"], np.int64).reshape(-1)
-            new_xyz = np.ascontiguousarray(xyz[idx])
-            # Centres that are the same input point (a sampler pair picking the same index, or
-            # copies of one point carried down from the layer before) have bit-identical xyz and
-            # features, so their groups and pooled features are identical: compute each once
-            # (exact), copy back.
-            new_origin = origin[idx]
-            _, first, inverse = np.unique(new_origin, return_index=True, return_inverse=True)
-            dedup = first.shape[0] < idx.shape[0]
-            uidx = idx[first] if dedup else idx
-            clock.lap(f"{tag}.sample")
-            centres = np.ascontiguousarray(xyz[uidx]) if dedup else new_xyz
-            centre_terms = self._centre_terms(layer["graphs"]["mlp"], xyz_terms, uidx, centres)
-            pooled, t_rows = self._group_pool(
-                tag,
-                layer["scales"],
-                layer["graphs"]["mlp"],
-                xyz,
-                centres,
-                point_terms,
-                centre_terms,
-                rec,
-                clock,
-            )
-            if dedup:
-                pooled = [np.ascontiguousarray(p[inverse]) for p in pooled]
-                if rec is not None:
-                    for s in range(len(layer["scales"])):
-                        for k in (f"{tag}_scale{s}_idx", f"{tag}_scale{s}_idx_cnt"):
-                            rec[k] = rec[k][inverse]
-            origin = new_origin
-            rows_total += t_rows
-            if f"{tag}_features_pre_agg" in ov:
-                ref = np.asarray(ov[f"{tag}_features_pre_agg"], _F32)
-                cuts = np.cumsum([p.shape[1] for p in pooled])[:-1]
-                if rec is not None:
-                    rec[f"{tag}_features_pre_agg"] = np.concatenate(pooled, axis=1)
-                pooled = [np.ascontiguousarray(p) for p in np.split(ref, cuts, axis=1)]
-            elif rec is not None:
-                rec[f"{tag}_features_pre_agg"] = np.concatenate(pooled, axis=1)
-            post = self._ort(
-                layer["graphs"]["post"],
-                {**{f"pooled_{s}": p for s, p in enumerate(pooled)}, "xyz": new_xyz},
-            )
-            clock.lap(f"{tag}.post")
-            if rec is not None:
-                rec[f"{tag}_sample_idx"] = idx
-                rec[f"{tag}_xyz"] = new_xyz
-                rec[f"{tag}_features"] = post["features"]
-                if "conf_logits" in post:
-                    rec[f"{tag}_conf_logits"] = post["conf_logits"]
-            conf = post.get("conf_logits", conf if layer["confidence"] else None)
-            if f"{tag}_conf_logits" in ov:
-                conf = np.ascontiguousarray(ov[f"{tag}_conf_logits"], _F32).reshape(-1)
-            feats = post["features"]
-            xyz = new_xyz
-            if i < n_sa - 1:
-                n_next = len(plan["sa_layers"][i + 1]["scales"])
-                point_terms = [post[f"next_point_terms_{s}"] for s in range(n_next)]
-                xyz_terms = [post.get(f"next_xyz_terms_{s}") for s in range(n_next)]
-        # head SA around the vote points, over all points of the last SA layer
-        hs = plan["head_sa"]
-        vote_xyz = post["vote_xyz"]
-        if rec is not None:
-            rec["vote_xyz"] = vote_xyz
-        if "vote_xyz" in ov:
-            vote_xyz = np.ascontiguousarray(ov["vote_xyz"], _F32)
-        n_h = len(hs["scales"])
-        centre = self._ort(hs["graphs"]["pre"], {"vote_xyz": vote_xyz})
-        pooled, t_rows = self._group_pool(
-            "head_sa",
-            hs["scales"],
-            hs["graphs"]["mlp"],
-            xyz,
-            vote_xyz,
-            [post[f"head_point_terms_{s}"] for s in range(n_h)],
-            [centre[f"center_terms_{s}"] for s in range(n_h)],
-            rec,
-            clock,
-        )
-        rows_total += t_rows
-        if rec is not None:
-            rec["vote_offsets_raw"] = post["vote_offsets_raw"]
-            rec["head_sa_features"] = np.concatenate(pooled, axis=1)
-        if "head_sa_features" in ov:
-            ref = np.asarray(ov["head_sa_features"], _F32)
-            cuts = np.cumsum([p.shape[1] for p in pooled])[:-1]
-            pooled = [np.ascontiguousarray(p) for p in np.split(ref, cuts, axis=1)]
-        head = self._ort(hs["graphs"]["post"], {f"pooled_{s}": p for s, p in enumerate(pooled)})
-        clock.lap("head.post")
+        tap.put(input_points=pre.points)
+        src, post, rows_total = self._first_terms(pre, clock), None, 0
+        for i, layer in enumerate(self.pipeline.layers):
+            src, post, rows = self._sa_layer(i, layer, src, tap, clock)
+            rows_total += rows
+        head, vote_xyz, rows = self._head(src, post, tap, clock)
+        rows_total += rows
         cls_logits, codes = head["cls_logits"], head["reg_codes"]
         boxes = ops.decode_boxes(codes, vote_xyz, self.box_code, check_finite=False)
         cls_scores = _sigmoid(cls_logits)
@@ -715,43 +572,154 @@ class Detector:
             num_clamped=n_clamped,
             num_dropped_boxes=n_bad_boxes,
         )
-        if rec is not None:
-            rec.update(
-                head_shared_fc_features=head["shared_features"],
-                head_cls_logits=cls_logits,
-                head_reg_codes=codes,
-                head_box_preds=boxes,
-                head_cls_scores=cls_scores,
-                final_point_indices=keep,
-                ragged_rows=np.asarray(rows_total),
-            )
-            return det, rec
-        return det, {}
+        tap.put(
+            head_shared_fc_features=head["shared_features"],
+            head_cls_logits=cls_logits,
+            head_reg_codes=codes,
+            head_box_preds=boxes,
+            head_cls_scores=cls_scores,
+            final_point_indices=keep,
+            ragged_rows=np.asarray(rows_total),
+        )
+        return det, tap.recorded
 
-    def _sample(self, layer, xyz, conf, feats, tag, rec) -> np.ndarray:
+    def _preprocess(self, arr, calib, image_shape):
+        """The official crop and sampling (DESIGN §6) of the sanitised rows; None when no point is
+        left after the crops (the only data-dependent refusal of preprocess)."""
+        from .. import preprocess as P
+
+        plan = self.pipeline
+        try:
+            return P.preprocess(
+                arr,
+                point_cloud_range=plan.point_cloud_range,
+                num_points=plan.num_points,
+                num_features=self.num_features,
+                seed=self.seed,
+                calib=calib,
+                image_shape=image_shape,
+            )
+        except ValueError:
+            # Arguments were validated and _sanitize left finite rows only: anything but an empty
+            # crop is re-raised.
+            inside = P.crop_mask(arr, plan.point_cloud_range)
+            if calib is not None and image_shape is not None and np.any(inside):
+                inside &= P.fov_mask(arr, calib, image_shape)
+            if np.any(inside):
+                raise
+            return None
+
+    def _first_terms(self, pre, clock) -> "_Source":
+        """The network's input points and SA layer 0's hoisted first-layer terms (``sa_pre``)."""
+        plan = self.pipeline
+        pts = pre.points
+        xyz = np.ascontiguousarray(pts[:, :3])
+        feeds = {"xyz": xyz}
+        if plan.feature_channels:
+            feeds["features"] = np.ascontiguousarray(pts[:, 3:])
+        first = plan.layers[0]
+        terms = self._ort(first.graphs.pre, feeds)
+        point_terms = [terms[scale_tensor("point_terms", s)] for s in range(len(first.scales))]
+        clock.lap("sa0.pre")
+        # origin: the raw input row each point of the current layer is a copy of
+        return _Source(xyz, None, None, point_terms, pre.source_index)
+
+    def _sa_layer(self, i: int, layer: LayerPlan, src: "_Source", tap: "_Tap", clock):
+        """One SA layer: sample → group and pool every scale → ``sa{i}_post`` graph.
+
+        Returns (the next layer's source points, the post graph's outputs, MLP rows executed)."""
+        tag = f"sa{i}"
+        idx = self._sample(layer, src, tag, tap)
+        # the sampler still ran (and was recorded) on this stage's inputs
+        idx = tap.replace(f"{tag}_sample_idx", idx, np.int64, flat=True)
+        new_xyz = np.ascontiguousarray(src.xyz[idx])
+        # Centres that are the same input point (a sampler pair picking the same index, or
+        # copies of one point carried down from the layer before) have bit-identical xyz and
+        # features, so their groups and pooled features are identical: compute each once
+        # (exact), copy back.
+        new_origin = src.origin[idx]
+        _, first, inverse = np.unique(new_origin, return_index=True, return_inverse=True)
+        dedup = first.shape[0] < idx.shape[0]
+        uidx = idx[first] if dedup else idx
+        clock.lap(f"{tag}.sample")
+        centres = np.ascontiguousarray(src.xyz[uidx]) if dedup else new_xyz
+        mlp = layer.graphs.mlp
+        centre_terms = [K.center_terms(centres, w) for w in self._wx[mlp]]
+        pooled, balls, rows = self._group_pool(
+            layer.scales, mlp, src.xyz, centres, src.point_terms, centre_terms, tag, clock
+        )
+        if dedup:
+            pooled = [np.ascontiguousarray(p[inverse]) for p in pooled]
+        tap.put_balls(tag, balls, inverse if dedup else None)
+        pooled = tap.replace_scales(f"{tag}_features_pre_agg", pooled)
+        feeds = {scale_tensor("pooled", s): p for s, p in enumerate(pooled)}
+        post = self._ort(layer.graphs.post, {**feeds, "xyz": new_xyz})
+        clock.lap(f"{tag}.post")
+        tap.put(**{f"{tag}_sample_idx": idx, f"{tag}_xyz": new_xyz,
+                   f"{tag}_features": post["features"]})
+        if "conf_logits" in post:
+            tap.put(**{f"{tag}_conf_logits": post["conf_logits"]})
+        conf = post.get("conf_logits", src.conf if layer.confidence else None)
+        conf = tap.replace(f"{tag}_conf_logits", conf, _F32, flat=True)
+        layers = self.pipeline.layers
+        point_terms = None
+        if i < len(layers) - 1:
+            point_terms = [
+                post[scale_tensor("next_point_terms", s)] for s in range(len(layers[i + 1].scales))
+            ]
+        return _Source(new_xyz, post["features"], conf, point_terms, new_origin), post, rows
+
+    def _head(self, src: "_Source", post, tap: "_Tap", clock):
+        """Head SA around the vote points over all points of the last SA layer → ``head_post``.
+
+        Returns (the head graph's outputs, the vote points, MLP rows executed)."""
+        head = self.pipeline.head
+        vote_xyz = post["vote_xyz"]
+        tap.put(vote_xyz=vote_xyz)
+        vote_xyz = tap.replace("vote_xyz", vote_xyz, _F32)
+        n = len(head.scales)
+        centre = self._ort(head.graphs.pre, {"vote_xyz": vote_xyz})
+        pooled, balls, rows = self._group_pool(
+            head.scales,
+            head.graphs.mlp,
+            src.xyz,
+            vote_xyz,
+            [post[scale_tensor("head_point_terms", s)] for s in range(n)],
+            [centre[scale_tensor("center_terms", s)] for s in range(n)],
+            "head_sa",
+            clock,
+        )
+        tap.put_balls("head_sa", balls, None)
+        tap.put(vote_offsets_raw=post["vote_offsets_raw"])
+        pooled = tap.replace_scales("head_sa_features", pooled)
+        out = self._ort(head.graphs.post, {scale_tensor("pooled", s): p for s, p in enumerate(pooled)})
+        clock.lap("head.post")
+        return out, vote_xyz, rows
+
+    def _sample(self, layer: LayerPlan, src: "_Source", tag: str, tap: "_Tap") -> np.ndarray:
         parts = []
-        gamma = float(self.plan["weight_gamma"])
+        gamma = self.pipeline.weight_gamma  # S-FPS exponent and F-FPS feature weight
+        xyz = src.xyz
         n_src = xyz.shape[0]
-        for j, sp in enumerate(layer["samplers"]):
-            a, b, n = sp["start"], min(sp["end"], n_src), sp["num"]
+        for j, sp in enumerate(layer.samplers):
+            a, b, n = sp.start, min(sp.stop, n_src), sp.count
             if not 0 <= a < b or n > b - a:
                 raise ArtifactError(
                     f"{self.manifest['_path']}: field 'pipeline.sa_layers.{tag}.samplers' "
                     f"asks for {n} points from [{a}, {b}) of {n_src}"
                 )
-            if sp["method"] == "d-fps":
+            if sp.method == "d-fps":
                 picks = K.fps(xyz, n, a, b)
-            elif sp["method"] == "s-fps":
-                w = _sigmoid(conf)
+            elif sp.method == "s-fps":
+                w = _sigmoid(src.conf)
                 if gamma != 1.0:
                     w = (w ** _F32(gamma)).astype(_F32)
                 picks = K.sfps(xyz, w, n, a, b)
-                if rec is not None:
-                    rec[f"{tag}_sample{j}_sfps_weights"] = w[a:b]
+                tap.put(**{f"{tag}_sample{j}_sfps_weights": w[a:b]})
             else:
-                picks = K.ffps(xyz, feats, n, float(self.plan["ffps_gamma"]), a, b)
-            if rec is not None:
-                rec[f"{tag}_sample{j}_{sp['method'].replace('-', '')}_local_idx"] = picks - a
+                picks = K.ffps(xyz, src.feats, n, gamma, a, b)
+            if tap.on:
+                tap.put(**{f"{tag}_sample{j}_{sp.method.replace('-', '')}_local_idx": picks - a})
             parts.append(picks)
         return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
@@ -762,7 +730,7 @@ class Detector:
         scores = cls_scores.max(axis=1)
         labels = cls_scores.argmax(axis=1).astype(np.int64) + 1
         # "not below the threshold" so that a NaN score is counted with the non-finite boxes
-        live = ~(scores < _F32(post["score_thresh"]))
+        live = ~(scores < _F32(post.score_thresh))
         finite = np.isfinite(boxes).all(axis=1) & np.isfinite(cls_scores).all(axis=1)
         n_bad = int(np.count_nonzero(live & ~finite))
         cand = np.flatnonzero(live & finite)
@@ -772,9 +740,75 @@ class Detector:
         kept = K.nms_bev(
             boxes[cand, :7],
             scores[cand],
-            float(post["nms_thresh"]),
-            post["nms_pre_maxsize"],
-            post["nms_post_maxsize"],
+            float(post.nms_thresh),
+            post.nms_pre_maxsize,
+            post.nms_post_maxsize,
         )
         keep = cand[kept]
         return keep, scores[keep], labels[keep], n_bad
+
+
+class _Source(NamedTuple):
+    """The points entering an SA layer (or the head): xyz (N, 3), features (N, C) (None before
+    SA1), the confidence logits of the layer before (next S-FPS weights), the hoisted first-layer
+    terms of this layer's scales, and the raw input row each point is a copy of."""
+
+    xyz: np.ndarray
+    feats: Optional[np.ndarray]
+    conf: Optional[np.ndarray]
+    point_terms: Optional[List[np.ndarray]]
+    origin: np.ndarray
+
+
+class _Tap:
+    """What :meth:`Detector.run_with_intermediates` adds to a run: it records tensors under the
+    official case_a names and replaces stage inputs by given ones (layer-by-layer checks). The plain
+    run's tap (``_NO_TAP``) is off: nothing is recorded or replaced, and it holds no state, so
+    concurrent runs may share it."""
+
+    def __init__(self, record: bool = False, overrides: Optional[Dict[str, np.ndarray]] = None):
+        self._rec: Optional[Dict[str, np.ndarray]] = {} if record else None
+        self._ov = dict(overrides or {})
+
+    @property
+    def on(self) -> bool:
+        return self._rec is not None
+
+    @property
+    def recorded(self) -> Dict[str, np.ndarray]:
+        return self._rec if self._rec is not None else {}
+
+    def put(self, **tensors) -> None:
+        if self._rec is not None:
+            self._rec.update(tensors)
+
+    def put_balls(self, tag: str, balls, inverse: Optional[np.ndarray]) -> None:
+        """Each scale's groups (expanded to every centre through `inverse` when copies of one point
+        were grouped once) and the MLP rows the scale ran."""
+        if self._rec is None:
+            return
+        for s, (idx, cnt) in enumerate(balls):
+            self._rec[f"{tag}_scale{s}_rows"] = np.asarray(int(cnt.sum()))
+            self._rec[f"{tag}_scale{s}_idx"] = idx if inverse is None else idx[inverse]
+            self._rec[f"{tag}_scale{s}_idx_cnt"] = cnt if inverse is None else cnt[inverse]
+
+    def replace(self, key: str, value, dtype, *, flat: bool = False):
+        """`value`, or the override given for `key` as a contiguous `dtype` array."""
+        if key not in self._ov:
+            return value
+        v = np.ascontiguousarray(self._ov[key], dtype)
+        return v.reshape(-1) if flat else v
+
+    def replace_scales(self, key: str, pooled: List[np.ndarray]) -> List[np.ndarray]:
+        """Record the scales' pooled features concatenated under `key`; return the override for
+        `key` split into the same per-scale widths, else `pooled`."""
+        if self._rec is not None:
+            self._rec[key] = np.concatenate(pooled, axis=1)
+        if key not in self._ov:
+            return pooled
+        ref = np.asarray(self._ov[key], _F32)
+        cuts = np.cumsum([p.shape[1] for p in pooled])[:-1]
+        return [np.ascontiguousarray(p) for p in np.split(ref, cuts, axis=1)]
+
+
+_NO_TAP = _Tap()
