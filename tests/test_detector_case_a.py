@@ -63,11 +63,11 @@ def _near_boundary(ref, centre_key, src_key, radius, centre, margin=1e-3):
 
 def test_end_to_end_indices_identical(end_to_end, case_a, detector):
     _, rec = end_to_end
-    for i, layer in enumerate(detector.plan["sa_layers"]):
+    for i, layer in enumerate(detector.pipeline.layers):
         assert_same_indices(
             rec[f"sa{i}_sample_idx"], case_a[f"sa{i}_sample_idx"][0], name=f"sa{i}_sample_idx"
         )
-        for s in range(len(layer["scales"])):
+        for s in range(len(layer.scales)):
             assert_same_indices(
                 rec[f"sa{i}_scale{s}_idx_cnt"],
                 case_a[f"sa{i}_scale{s}_idx_cnt"][0],
@@ -90,10 +90,10 @@ def test_end_to_end_head_groups(end_to_end, case_a, detector):
     requires every head group to be identical.
     """
     _, rec = end_to_end
-    for s, sc in enumerate(detector.plan["head_sa"]["scales"]):
+    for s, sc in enumerate(detector.pipeline.head.scales):
         got, want = rec[f"head_sa_scale{s}_idx_cnt"], case_a[f"head_sa_scale{s}_idx_cnt"][0]
         for m in np.flatnonzero(got != want):
-            assert _near_boundary(case_a, "vote_xyz", "sa2_xyz", sc["r_out"], m), (
+            assert _near_boundary(case_a, "vote_xyz", "sa2_xyz", sc.r_out, m), (
                 f"head scale {s} centre {m}: count {got[m]} != official {want[m]} and no point "
                 "near the ball"
             )
@@ -128,7 +128,7 @@ def test_layer_by_layer(detector, case_a_dir, case_a):
     """Every stage fed the official inputs of that stage; outputs compared with the official
     outputs."""
     ref = case_a
-    n_sa = len(detector.plan["sa_layers"])
+    n_sa = len(detector.pipeline.layers)
     ov = {f"sa{i}_sample_idx": ref[f"sa{i}_sample_idx"][0] for i in range(n_sa)}
     ov.update({f"sa{i}_features_pre_agg": ref[f"sa{i}_features_pre_agg"][0].T for i in range(n_sa)})
     ov.update(

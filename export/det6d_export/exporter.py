@@ -320,10 +320,10 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
     for name, (role, model) in models.items():
         file = f"{name}.onnx"
         onnx.save(model, str(out / file))
-        if precision == "int8-head" and name == "head_mlp":
+        if precision == "int8-head" and name == plan.head.graphs.mlp:
             from onnxruntime.quantization import QuantType, quantize_dynamic
 
-            log("      quantising head_mlp to int8 (dynamic, per-channel weights)")
+            log(f"      quantising {name} to int8 (dynamic, per-channel weights)")
             tmp = out / f"{name}.fp32.onnx"
             (out / file).replace(tmp)
             quantize_dynamic(

@@ -56,6 +56,7 @@ from typing import Optional
 import numpy as np
 
 from .box_code import MIN_DIM, PITCH_MODES, ROLL_MODES, BoxCode
+from .ops._validate import check_finite
 
 __all__ = [
     "MIN_DIM",
@@ -87,8 +88,6 @@ def encode_boxes(
     b = np.asarray(boxes, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
     _check_pair(b, "boxes", (7, 9), p)
-    from .ops._validate import check_finite  # here: det6d_rt.ops imports this module
-
     check_finite(b, "boxes")
     check_finite(p, "points")
     n = b.shape[0]
