@@ -430,6 +430,31 @@ def test_non_finite_boxes_are_dropped_before_nms_and_counted(detector):
     assert np.isfinite(boxes[keep]).all() and np.isfinite(s).all()
 
 
+def test_decode_follows_the_artifacts_box_code(tmp_path, scene):
+    """The runtime decodes with the artifact config's BoxCode: for the shipped direct pitch + roll
+    code (det6d_car_sim, 32 columns) the boxes' pitch and roll are the regressed columns, as the
+    plain numpy decoder gives them (not 0, not a width-inferred rule)."""
+    from det6d_export.exporter import export_artifact
+    from det6d_export.random_checkpoint import write_random_checkpoint
+
+    from det6d_rt import Detector
+    from det6d_rt import config as C
+    from det6d_rt.box_coder import decode_boxes_numpy
+
+    cfg = C.from_yaml(C.CONFIG_DIR / "det6d_car_sim.yaml")
+    ckpt = write_random_checkpoint(tmp_path / "sim.pth", cfg.to_dict(), seed=2)
+    det = Detector(export_artifact(ckpt, out=tmp_path / "sim.det6d", log=lambda s: None), 2)
+    assert det.box_code.pitch == "direct" and det.box_code.roll == "direct"
+    out, rec = det.run_with_intermediates(scene)
+    codes = rec["head_reg_codes"]
+    assert codes.shape[1] == 32
+    want = decode_boxes_numpy(codes, rec["vote_xyz"], det.box_code)
+    np.testing.assert_array_equal(rec["head_box_preds"][:, 6:], want[:, 6:])
+    np.testing.assert_array_equal(rec["head_box_preds"][:, 7], codes[:, 30])
+    np.testing.assert_array_equal(rec["head_box_preds"][:, 8], codes[:, 31])
+    assert np.count_nonzero(out.boxes[:, 8]) == len(out) > 0
+
+
 def test_num_threads_is_capped_at_the_hardware(artifact):
     from det6d_rt import Detector, _ext
 

@@ -330,7 +330,6 @@ class Detector:
 
     def _load_fused(self, choice) -> Dict[str, List[Any]]:
         """{graph: per scale packed layers (ops.pack_mlp)} of the MLP graphs the fused op runs."""
-
         mlp_graphs = [layer.graphs.mlp for layer in self.pipeline.layers]
         mlp_graphs.append(self.pipeline.head.graphs.mlp)
         names = self.AUTO_FUSED if choice == "auto" else None if choice == "all" else choice
@@ -350,8 +349,8 @@ class Detector:
                     f"fused_mlp: {sorted(names - set(mlp_graphs))} are not per-neighbour MLP "
                     f"graphs of this artifact ({mlp_graphs})"
                 )
-        mw = self.manifest.get("mlp_weights")
-        if choice == "none" or mw is None or not ops.mlp_max_has_fast_path():
+        mw = self.manifest["mlp_weights"]  # required (load_manifest)
+        if choice == "none" or not ops.mlp_max_has_fast_path():
             return {}
         arrays = self._arrays
         wanted = [
