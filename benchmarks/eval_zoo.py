@@ -345,6 +345,24 @@ def format_markdown(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+CARD_BEGIN = "<!-- eval_zoo.py: begin -->"
+CARD_END = "<!-- eval_zoo.py: end -->"
+
+
+def write_card_section(card: Path, table: str) -> Path:
+    """Put `table` between the card's markers (the rest of the card is left as written)."""
+    text = card.read_text(encoding="utf-8") if card.is_file() else ""
+    block = f"{CARD_BEGIN}\n{table.rstrip()}\n{CARD_END}"
+    if CARD_BEGIN in text and CARD_END in text.split(CARD_BEGIN, 1)[1]:
+        head, rest = text.split(CARD_BEGIN, 1)
+        text = head + block + rest.split(CARD_END, 1)[1]
+    else:
+        text = (text.rstrip() + "\n\n" if text.strip() else "") + block + "\n"
+    card.parent.mkdir(parents=True, exist_ok=True)
+    card.write_text(text, encoding="utf-8")
+    return card
+
+
 def _angles(text: str) -> List[float]:
     try:
         return [float(v) for v in text.split(",") if v.strip()]
@@ -375,6 +393,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-frames", type=int, help="first N frames of every set (smoke tests)")
     ap.add_argument("--threads", type=int, default=None, help="Detector threads (default: all)")
     ap.add_argument("--out", type=Path, help="write the markdown table here")
+    ap.add_argument("--card", type=Path, help="a model card (README.md) whose section between "
+                    f"'{CARD_BEGIN}' and '{CARD_END}' is replaced by the table (appended when "
+                    "the markers are missing)")
     ap.add_argument("--json", type=Path, help="write every figure as JSON here")
     a = ap.parse_args(argv)
     if (a.model is None) != a.ceiling_only:
@@ -443,6 +464,8 @@ def main(argv=None) -> int:
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(table)
+    if a.card:
+        write_card_section(a.card, table)
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=1, default=float))

@@ -201,3 +201,18 @@ def test_eval_zoo_ceiling_only_needs_no_model(tmp_path):
         ez.main(["--data", str(tmp_path)])  # neither a model nor --ceiling-only
     with pytest.raises(SystemExit):
         ez.main(["--ceiling-only", "--data", str(tmp_path), "--sets", "sim_flat", "--no-curve"])
+
+
+def test_eval_zoo_card_section_is_replaced_in_place(tmp_path):
+    ez = _eval_zoo()
+    card = tmp_path / "README.md"
+    card.write_text("# model\n\nintro\n\n## Metrics\n\nold text\n\n## Limits\n\nsim only\n")
+    ez.write_card_section(card, "| t | 1 |\n")  # no markers yet: appended
+    assert card.read_text().endswith(f"{ez.CARD_BEGIN}\n| t | 1 |\n{ez.CARD_END}\n")
+    text = card.read_text().replace(f"{ez.CARD_BEGIN}\n| t | 1 |\n{ez.CARD_END}\n", "")
+    # markers inside the card: only what lies between them changes
+    card.write_text(f"# model\n\n## Metrics\n\n{ez.CARD_BEGIN}\nold\n{ez.CARD_END}\n\n## Limits\n")
+    ez.write_card_section(card, "| t | 2 |\n")
+    assert card.read_text() == (f"# model\n\n## Metrics\n\n{ez.CARD_BEGIN}\n| t | 2 |\n"
+                                f"{ez.CARD_END}\n\n## Limits\n")
+    assert "old text" in text  # the first card kept its own prose
