@@ -203,6 +203,45 @@ def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
     return json.loads(res_path.read_text())
 
 
+def tilt_errors(art: Path, folder: Path, max_frames: Optional[int] = None) -> dict:
+    """The paper's qualitative claim as a number: on `folder` (sim_slopes), the angle between
+    each detected car's up axis and the local ground's normal under it, over the detections
+    matched to a labelled car (BEV IoU ≥ 0.5, greedy by score). The simulator puts every car on
+    a plane fitted to the terrain under its footprint (``det6d_rt.sim.render._pose_on``), so a
+    label's up axis is that ground normal, in the (tilted) sensor frame."""
+    from det6d_rt import Detector
+    from det6d_rt.boxes import rotation_matrices
+    from det6d_rt.data.calib import Calibration
+    from det6d_rt.data.kitti import anno_to_lidar_boxes, read_label, read_velodyne
+    from det6d_rt.demo import match_ground_truth
+
+    det = Detector(art)
+    ids = (folder / "ImageSets" / "test.txt").read_text().split()[:max_frames]
+    errs, ground = [], []
+    for fid in ids:
+        calib = Calibration.from_file(folder / "calib" / f"{fid}.txt")
+        anno = read_label(folder / "label_2" / f"{fid}.txt")
+        cars = np.asarray(anno["name"]) == "Car"
+        gt = anno_to_lidar_boxes({k: (np.asarray(v)[cars] if np.ndim(v) else v)
+                                  for k, v in anno.items()}, calib)
+        res = det.run(read_velodyne(folder / "velodyne" / f"{fid}.bin"), calib=calib,
+                      image_shape=(375, 1242))
+        m = match_ground_truth(res.boxes, res.scores, gt, min_iou=0.5)
+        k = np.flatnonzero(m >= 0)
+        if not len(k):
+            continue
+        up_d = rotation_matrices(res.boxes[k, 6], res.boxes[k, 7], res.boxes[k, 8])[:, :, 2]
+        up_g = rotation_matrices(gt[m[k], 6], gt[m[k], 7], gt[m[k], 8])[:, :, 2]
+        errs.append(np.degrees(np.arccos(np.clip((up_d * up_g).sum(1), -1.0, 1.0))))
+        ground.append(np.degrees(np.arccos(np.clip(up_g[:, 2], -1.0, 1.0))))
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    g = np.concatenate(ground) if ground else np.zeros(0)
+    return {"matched": int(e.size), "frames": len(ids),
+            "mean_deg": float(e.mean()) if e.size else float("nan"),
+            "median_deg": float(np.median(e)) if e.size else float("nan"),
+            "ground_tilt_mean_deg": float(g.mean()) if g.size else float("nan")}
+
+
 def _f(v, nd=2) -> str:
     return "–" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
 
@@ -236,6 +275,18 @@ def write_document(results: Dict[int, dict], runs: Path, out: Path, a) -> None:
         ceil = results[next(iter(results))]["sets"][s]["ceiling"]
         lines += ["", f"Ceiling (ground truth as detections): 3D mod {_f(ceil['3d_mod'])}; "
                   f"{results[next(iter(results))]['sets'][s]['frames']} frames.", ""]
+    tilt = {r: res["tilt"] for r, res in results.items() if res.get("tilt")}
+    if tilt:
+        lines += ["## Is the predicted tilt the local ground's? (sim_slopes)", "",
+                  "Angle between each detected car's up axis and the ground normal under it "
+                  "(detections matched to labelled cars at BEV IoU ≥ 0.5); the mean tilt of that "
+                  "ground from the sensor's up axis beside it.", "",
+                  "| row | matched cars | mean (deg) | median (deg) | ground tilt mean (deg) |",
+                  "|---|---|---|---|---|"]
+        for r, t in tilt.items():
+            lines.append(f"| {r} | {t['matched']} | {_f(t['mean_deg'])} | {_f(t['median_deg'])} "
+                         f"| {_f(t['ground_tilt_mean_deg'])} |")
+        lines.append("")
     png = plot_rows(results, runs / "ap_vs_slope_rows.png")
     if png:
         lines += ["## AP vs slope", "", f"![AP vs slope]({os.path.relpath(png, out.parent)})", ""]
@@ -347,7 +398,9 @@ def main(argv=None) -> int:
         if not final.is_file():
             print(f"row {row}: not trained yet ({final} missing)", file=sys.stderr)
             continue
-        res = evaluate_row(export_row(final, run, verify=not a.max_iters), run, a.data, a.runs, a)
+        art = export_row(final, run, verify=not a.max_iters)
+        res = evaluate_row(art, run, a.data, a.runs, a)
+        res["tilt"] = tilt_errors(art, a.data / "sim_slopes", a.eval_frames)
         timing = run / "timing.json"
         res["train_h"] = json.loads(timing.read_text())["train_s"] / 3600 if timing.is_file() \
             else None
