@@ -1,4 +1,4 @@
-"""Training step of det6d_rt.model: ragged (default) vs padded NCHW grouping, in the same run.
+"""Training step of det6d_rt.model: ragged (default) vs padded NCHW grouping, fused vs torch kernels.
 
 A full step per batch (forward with the point ops, the loss, backward, Adam step) in train mode,
 timed per frame at batch 1 and 2 (and ``--batch-size B``), the two formulations interleaved step
@@ -16,7 +16,15 @@ of squares of cls_logits + reg_codes + vote offsets + the SASA confidence logits
 gets a gradient); the printout says which. Weights: a fresh init (seed 0).
 
     PYTHONPATH=python python benchmarks/bench_train.py [--threads 2] [--cycles 1]
-        [--batch-size 4] [--groupings ragged,padded] [--device cpu|cuda] [--amp bf16]
+        [--batch-size 4] [--groupings ragged,padded] [--kernels fused,torch]
+        [--device cpu|cuda] [--amp bf16] [--profile]
+
+``--kernels fused,torch`` runs the ragged formulation twice per step, with the fused C++ kernels of
+``det6d_rt.model.ragged`` (BatchNorm + ReLU, segment max, hoisted gather) and with the torch ops
+they replace, interleaved like the groupings (configurations ``ragged/fused``, ``ragged/torch``).
+``--profile`` adds one torch.profiler step per configuration after the timed ones: the time of
+the BN + ReLU, segment-max and first-layer-gather phases, forward and backward (profiler
+overhead included; compare the configurations with each other, not with the step times).
 
 Machines here are shared: compare the two formulations of the same run, and read the load average
 and the CPU time printed with them (2 threads under load lose much of their time to OpenMP
@@ -128,7 +136,7 @@ def _wrap_point_ops() -> None:
 
 
 class Stepper:
-    """One model + Adam; ``step(grouping)`` runs a full training step and records its phases."""
+    """One model + Adam; ``step(config)`` runs a full training step and records its phases."""
 
     def __init__(self, cfg, batch: int, device: str, amp: str, threads: int):
         import torch
@@ -157,9 +165,17 @@ class Stepper:
         if self.device.startswith("cuda"):
             self.torch.cuda.synchronize()
 
-    def step(self, grouping: str) -> float:
-        torch = self.torch
+    def step(self, config: str) -> float:
+        """config: a grouping, or "ragged/fused" | "ragged/torch" (the kernels of model.ragged)."""
+        from det6d_rt.model import ragged
+
+        grouping, _, kern = config.partition("/")
         self.model.grouping = grouping
+        with ragged.use_kernels(kern or "fused"):
+            return self._step(config)
+
+    def _step(self, grouping: str) -> float:
+        torch = self.torch
         n = len(self.all_points)
         sel = [(self.cursor + i) % n for i in range(self.batch)]
         points = torch.stack([self.all_points[i] for i in sel])
@@ -213,7 +229,7 @@ def rss_child(args) -> None:
     cfg, _ = _setup(args)
     st = Stepper(cfg, args.rss_batch, args.device, args.amp, args.threads)
     for _ in range(2):
-        st.step(args.rss_grouping)
+        st.step(args.rss_grouping)  # a configuration: grouping[/kernels]
     print(json.dumps({"peak_rss_mb": vm_hwm_mb()}))
 
 
@@ -242,6 +258,12 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=None, help="also time this batch size")
     ap.add_argument("--groupings", default="ragged,padded")
+    ap.add_argument("--kernels", default="fused",
+                    help="kernels of the ragged formulation, comma-separated: fused (C++, the "
+                         "default) and/or torch (the torch ops); both: compared step by step")
+    ap.add_argument("--profile", action="store_true",
+                    help="one profiled step per configuration: BN+ReLU / segment max / gather "
+                         "phase times, forward and backward")
     ap.add_argument("--config", default="det6d_car")
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:i]")
     ap.add_argument("--amp", default="none", choices=["none", "bf16"])
@@ -272,7 +294,14 @@ def main() -> None:
     cfg, simd = _setup(args)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {args.device}: torch.cuda.is_available() is False")
-    groupings = [g for g in args.groupings.split(",") if g]
+    kerns = [k for k in args.kernels.split(",") if k]
+    bad = [k for k in kerns if k not in ("fused", "torch")]
+    if bad or not kerns:
+        raise SystemExit(f"--kernels: expected fused and/or torch, got {args.kernels!r}")
+    groupings = []
+    for g in (g for g in args.groupings.split(",") if g):
+        groupings += [f"{g}/{k}" for k in kerns] if g == "ragged" and len(kerns) > 1 else (
+            [f"{g}/{kerns[0]}"] if g == "ragged" else [g])
     batches = sorted({1, 2} | ({args.batch_size} if args.batch_size else set()))
     env = environment()
     dev_name = (torch.cuda.get_device_name(torch.device(args.device))
@@ -310,7 +339,7 @@ def main() -> None:
                                     "median_ms": {k: float(np.median(v)) for k, v in ph.items()},
                                     "samples_ms": {k: list(v) for k, v in ph.items()},
                                     "peak_rss_mb": rss}
-            rows.append({"grouping": g, "batch": b, "step s/frame": med["step"] / b / 1e3,
+            rows.append({"config": g, "batch": b, "step s/frame": med["step"] / b / 1e3,
                          "cpu s/frame": med["cpu"] / b / 1e3,
                          "forward": med["forward"] / b / 1e3,
                          "point ops": med["  point ops (in forward)"] / b / 1e3,
@@ -321,18 +350,81 @@ def main() -> None:
         del st
     print(f"per frame, seconds (means over the interleaved steps, every sample frame once per "
           f"cycle); load average now {os.getloadavg()[0]:.2f}:")
-    print_table(rows, ["grouping", "batch", "step s/frame", "cpu s/frame", "forward", "point ops",
+    print_table(rows, ["config", "batch", "step s/frame", "cpu s/frame", "forward", "point ops",
                        "loss", "backward", "opt step", "frames/s", "peak RSS MB", "n"])
-    if {"ragged", "padded"} <= set(groupings):
-        for b in batches:
-            r, p = results[f"ragged_b{b}"], results[f"padded_b{b}"]
-            print(f"batch {b}: padded / ragged step time = "
-                  f"{p['mean_ms']['step'] / r['mean_ms']['step']:.2f}x")
+    for b in batches:
+        fused = results.get(f"ragged/fused_b{b}")
+        for other in ("ragged/torch", "padded"):
+            o = results.get(f"{other}_b{b}")
+            if fused and o:
+                print(f"batch {b}: {other} / ragged/fused step time = "
+                      f"{o['mean_ms']['step'] / fused['mean_ms']['step']:.2f}x "
+                      f"(per-step ratios: median {np.median(_ratios(o, fused)):.2f}x)")
+    if args.profile:
+        prof = {g: profile_phases(cfg, max(batches), args, g) for g in groupings}
+        results["profile"] = prof
+        print(f"one profiled step per configuration, batch {max(batches)}, ms per step "
+              f"(forward: the ragged functions' wall time incl. their torch ops; backward: their "
+              f"autograd nodes; load average {os.getloadavg()[0]:.2f}):")
+        print_table([{"config": g, **v} for g, v in prof.items()],
+                    ["config"] + list(next(iter(prof.values()))))
     path = write_json(f"bench_train_{args.device.split(':')[0]}_{args.amp}", {
         "threads": args.threads, "device": args.device, "device_name": dev_name, "amp": args.amp,
         "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "config": args.config, "malloc": malloc, "load_average_end": os.getloadavg()[0], "results": results})
     print(f"wrote {path}")
+
+
+def _ratios(a: dict, b: dict) -> list:
+    """Per-step ratios a / b of two interleaved configurations (same frames, same moment)."""
+    return [x / y for x, y in zip(a["samples_ms"]["step"], b["samples_ms"]["step"])]
+
+
+# autograd nodes of the phases: the torch ops (ReluBackward0 includes the few ReLUs outside the
+# grouped MLPs) and the fused kernels' Functions
+_BACKWARD_NODES = {
+    "BN+ReLU": ("NativeBatchNormBackward0", "ReluBackward0", "ThresholdBackward0",
+                "BatchNormRowsBackward"),
+    "segment max": ("SegmentMaxBackward", "SegmentMaxFusedBackward"),
+    "gather": ("IndexSelectBackward0", "HoistedGatherBackward"),
+}
+
+
+def profile_phases(cfg, batch: int, args, config: str) -> dict:
+    """One step of `config` under torch.profiler: ms of the BN+ReLU, segment-max and gather
+    phases (forward: record_function around model.ragged's batch_norm_rows / segment_max /
+    hoisted_gather; backward: the phase's autograd nodes) and of the whole step."""
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    from det6d_rt.model import ragged
+
+    wrapped = {}
+    for name, label in (("batch_norm_rows", "BN+ReLU"), ("segment_max", "segment max"),
+                        ("hoisted_gather", "gather")):
+        fn = getattr(ragged, name)
+        wrapped[name] = fn
+
+        def timed(*a, _fn=fn, _label=label, **k):
+            with record_function(f"bench::{_label}"):
+                return _fn(*a, **k)
+        setattr(ragged, name, timed)
+    try:
+        st = Stepper(cfg, batch, args.device, args.amp, args.threads)
+        st.step(config)  # warm-up
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            t0 = time.perf_counter()
+            st.step(config)
+            total = (time.perf_counter() - t0) * 1e3
+    finally:
+        for name, fn in wrapped.items():
+            setattr(ragged, name, fn)
+    ev = {e.key: e.cpu_time_total / 1e3 for e in prof.key_averages()}
+    out = {"step (profiled)": total}
+    for label, nodes in _BACKWARD_NODES.items():
+        out[f"{label} fwd"] = ev.get(f"bench::{label}", 0.0)
+        out[f"{label} bwd"] = sum(ev.get(f"autograd::engine::evaluate_function: {n}", 0.0)
+                                  for n in nodes)
+    return out
 
 
 def _child_rss(args, grouping: str, batch: int):

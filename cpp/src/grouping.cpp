@@ -69,11 +69,13 @@ void hoisted_chunk(const float* __restrict pt, const float* __restrict ct, std::
 
 // acc[q] = max of values[r * c + q0 + q] over rows [r0, r1) (r0 < r1), q < w. A row replaces the
 // running max when it is greater, or when it is the first NaN (v != v while acc is not NaN): a NaN
-// propagates (as numpy's max) and the first row at the max, or the first NaN, wins. With
-// kArg, rank[q] is that row's rank in the segment (int32: 8 lanes beside the 8 floats of an AVX2
-// register; segments are checked to be shorter than 2^31 rows). W is std::integral_constant for the
-// register blocks (a compile-time trip count) and std::int64_t for the tail; always_inline puts it
-// into each ISA clone of the caller.
+// propagates (as numpy's max) and the first row at the max, or the first NaN, holds it. With kArg,
+// rank[q] is then that row's rank in the segment, from a second sweep over the rows (still in L1),
+// last to first, keeping the smallest rank equal to the max (or NaN when the max is): tracking the
+// rank inside the max loop doubles the live registers of a block and ran 3-5x slower. int32
+// ranks (8 lanes beside the 8 floats of an AVX2 register; segments are checked to be shorter than
+// 2^31 rows). W is std::integral_constant for the register blocks (a compile-time trip count) and
+// std::int64_t for the tail; always_inline puts it into each ISA clone of the caller.
 template <bool kArg, typename W>
 inline __attribute__((always_inline)) void rows_max(const float* __restrict values, std::int64_t c,
                                                     std::int64_t r0, std::int64_t r1,
@@ -82,15 +84,21 @@ inline __attribute__((always_inline)) void rows_max(const float* __restrict valu
   const float* v = values + r0 * c + q0;
   const std::int64_t width = w;
   for (std::int64_t q = 0; q < width; ++q) acc[q] = v[q];
-  if (kArg)
-    for (std::int64_t q = 0; q < width; ++q) rank[q] = 0;
   for (std::int64_t r = r0 + 1; r < r1; ++r) {
     v = values + r * c + q0;
-    const std::int32_t k = static_cast<std::int32_t>(r - r0);
     for (std::int64_t q = 0; q < width; ++q) {
       const bool take = v[q] > acc[q] || (v[q] != v[q] && acc[q] == acc[q]);
       acc[q] = take ? v[q] : acc[q];
-      if (kArg) rank[q] = take ? k : rank[q];
+    }
+  }
+  if (!kArg) return;
+  for (std::int64_t q = 0; q < width; ++q) rank[q] = 0;
+  for (std::int64_t r = r1 - 1; r >= r0; --r) {  // the max is in some row: rank is set
+    v = values + r * c + q0;
+    const std::int32_t k = static_cast<std::int32_t>(r - r0);
+    for (std::int64_t q = 0; q < width; ++q) {
+      const bool hit = v[q] == acc[q] || (v[q] != v[q] && acc[q] != acc[q]);
+      rank[q] = hit ? k : rank[q];
     }
   }
 }

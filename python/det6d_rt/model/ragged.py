@@ -26,7 +26,7 @@ averages they feed) weight dense and sparse neighbourhoods differently from the 
 mode (running statistics) both formulations compute the same function. Gradients are equal when
 BN is frozen (tests/test_model_train.py).
 
-**Fused CPU kernels** (``set_kernels("fused")``, the default where ``det6d_rt._ext`` is built):
+**Fused CPU kernels** (``set_kernels("fused")``, the default; C++ in ``det6d_rt._ext``):
 on CPU float32 tensors the memory-bound steps run as C++ kernels with a backward of their own
 (:class:`BatchNormRows`: train-mode BatchNorm + ReLU in two passes forward and two backward, the
 ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one pass, the gradient rows
@@ -52,10 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-try:  # the compiled core; without it (a numpy-only install) every step runs as torch ops
-    from .. import _ext as _cext
-except ImportError:  # pragma: no cover - the build always has it
-    _cext = None
+from .. import _ext as _cext
 
 __all__ = [
     "RaggedGroups",
@@ -75,15 +72,13 @@ __all__ = [
 ]
 
 KERNELS = ("fused", "torch")
-_kernels = ["fused" if _cext is not None and hasattr(_cext, "batch_norm_rows_train") else "torch"]
+_kernels = ["fused"]
 
 
 def set_kernels(kind: str) -> None:
-    """"fused": the C++ kernels on CPU float32 tensors (default where built); "torch": torch ops."""
+    """"fused": the C++ kernels on CPU float32 tensors (the default); "torch": the torch ops."""
     if kind not in KERNELS:
         raise ValueError(f"kind: expected one of {KERNELS}, got {kind!r}")
-    if kind == "fused" and (_cext is None or not hasattr(_cext, "batch_norm_rows_train")):
-        raise RuntimeError("kind: 'fused' needs the compiled det6d_rt._ext, which is not built")
     _kernels[0] = kind
 
 
