@@ -58,6 +58,13 @@ def _parser() -> argparse.ArgumentParser:
         "--no-verify", action="store_true", help="skip the torch-vs-runtime verification"
     )
     p.add_argument(
+        "--no-mlp-graphs",
+        action="store_true",
+        help="fused-only artifact (~30%% smaller; what the model zoo ships): leave out the "
+        "per-neighbour MLP graphs whose weights mlp_weights.npz already holds; the runtime runs "
+        "them in its fused C++ op on every CPU",
+    )
+    p.add_argument(
         "--int8-head",
         action="store_true",
         help="opt-in fast path: int8 (dynamic) head SA MLPs; NOT exact (boxes/scores move "
@@ -139,6 +146,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             log=log,
             precision="int8-head" if args.int8_head else "fp32",
             verify=verify,
+            mlp_graphs=not args.no_mlp_graphs,
         )
     except VerificationFailed as e:
         print(f"det6d-export: {e}", file=sys.stderr)

@@ -252,8 +252,15 @@ def export_artifact(
     log: Callable[[str], None] = print,
     precision: str = "fp32",
     verify: Optional[Callable[[Path], bool]] = None,
+    mlp_graphs: bool = True,
 ) -> Path:
     """Write the artifact; return its directory.
+
+    mlp_graphs: False writes a *fused-only* artifact: the per-neighbour MLP graphs whose layers are
+    in ``mlp_weights`` (those the runtime's fused C++ op runs) are left out — they hold the same
+    weights a second time, ~4.5 MB of the default model's 15 MB — and listed in
+    ``mlp_weights.fused_only``; the runtime then runs them in the fused op on every CPU (its
+    portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. For shipping.
 
     precision: ``"fp32"`` (default, exact up to float summation order) or ``"int8-head"`` (opt-in:
     the head SA MLPs — half of the FLOPs — dynamically quantised to int8 with per-channel weights by
@@ -291,7 +298,8 @@ def export_artifact(
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        _write(tmp, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log)
+        _write(tmp, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log,
+               mlp_graphs)
         if verify is not None:
             try:
                 ok = verify(tmp)
@@ -313,11 +321,17 @@ def export_artifact(
     return out
 
 
-def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log):
+def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, precision, log,
+           mlp_graphs=True):
     import det6d_rt
 
     graphs: Dict[str, Any] = {}
+    arrays, index, centre = mlp_weight_arrays(folded, plan, precision)
+    fused_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
+                                        if role in ("sa_mlp", "head_mlp") and n in index]
     for name, (role, model) in models.items():
+        if name in fused_only:
+            continue
         file = f"{name}.onnx"
         onnx.save(model, str(out / file))
         if precision == "int8-head" and name == plan.head.graphs.mlp:
@@ -337,7 +351,6 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
             **G.io_names(model),
             "sha256": sha256_file(out / file),
         }
-    arrays, index, centre = mlp_weight_arrays(folded, plan, precision)
     np.savez(out / WEIGHTS_FILE, **arrays)
     weights = {
         "file": WEIGHTS_FILE,
@@ -345,6 +358,8 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
         "mlps": index,
         "center_terms": centre,
     }
+    if fused_only:
+        weights["fused_only"] = fused_only
     n_params = int(
         sum(
             v.size

@@ -64,6 +64,29 @@ def _diff(a, r) -> Tuple[float, float]:
     return d, d / max(float(np.abs(r).max()), 1e-12)
 
 
+class _WeightsMLP:
+    """A fused-only MLP graph (no ONNX file) computed from the artifact's ``mlp_weights`` arrays in
+    float64 numpy, in the graph's place: ReLU of the hoisted first layer, then each stored layer
+    with its ReLU. So verification still checks those weights against the unfolded checkpoint
+    (the fused C++ kernel itself is tested against a numpy reference in test_runtime_mlp)."""
+
+    def __init__(self, graph: str, layers_per_scale, arrays):
+        self.graph, self.layers, self.arrays = graph, layers_per_scale, arrays
+
+    def run(self, _names, feeds):
+        from det6d_rt.runtime.artifact import scale_tensor
+
+        out = []
+        for s, n in enumerate(self.layers):
+            h = np.maximum(np.asarray(feeds[scale_tensor("rows", s)], np.float64), 0.0)
+            for l in range(n):
+                key = f"{self.graph}.s{s}.l{l}"
+                h = np.maximum(h @ self.arrays[f"{key}.wt"].astype(np.float64)
+                               + self.arrays[f"{key}.b"], 0.0)
+            out.append(h)
+        return out
+
+
 def check_graphs(
     artifact: Path,
     checkpoint: Path,
@@ -89,6 +112,11 @@ def check_graphs(
         )
         for n, g in man["graphs"].items()
     }
+    from det6d_rt.runtime.artifact import load_mlp_weights
+
+    arrays = load_mlp_weights(man)
+    for g in man["mlp_weights"].get("fused_only", []):
+        sess[g] = _WeightsMLP(g, man["mlp_weights"]["mlps"][g], arrays)
     results = []
 
     def record(name, got, want):
@@ -182,6 +210,25 @@ def check_graphs(
     return results
 
 
+def _kept_sets_tied(out, ref, k_rt: np.ndarray, k_ref: np.ndarray):
+    """(ok, number of boxes kept by one side only, max abs box / score difference over the boxes
+    both kept) for kept sets that differ; ok when the difference is explained by score ties."""
+    only_rt = ~np.isin(k_rt, k_ref)
+    only_ref = ~np.isin(k_ref, k_rt)
+    s_rt, s_ref = np.asarray(out.scores, np.float64), np.asarray(ref["final_scores"], np.float64)
+    n_diff = int(only_rt.sum() + only_ref.sum())
+    tied = only_rt.sum() == only_ref.sum() and all(
+        np.abs(s_ref[only_ref] - v).min() <= SCORE_ATOL for v in s_rt[only_rt])
+    pos = {int(k): i for i, k in enumerate(k_ref)}
+    both = [(i, pos[int(k)]) for i, k in enumerate(k_rt) if int(k) in pos]
+    a = s = 0.0
+    if both:
+        i_rt, i_ref = map(np.asarray, zip(*both))
+        a = float(np.abs(np.asarray(out.boxes)[i_rt] - np.asarray(ref["final_boxes"])[i_ref]).max())
+        s = float(np.abs(s_rt[i_rt] - s_ref[i_ref]).max())
+    return bool(tied) and a <= BOX_ATOL and s <= SCORE_ATOL, n_diff, a, s
+
+
 def _chan_last(ref: Dict[str, np.ndarray], key: str) -> np.ndarray:
     """Official layouts → the runtime's: (1, C, M) features → (M, C); (1, M[, K]) → (M[, K])."""
     v = np.asarray(ref[key])
@@ -257,16 +304,28 @@ def compare_with_model(
         ]
     )
     if same:
-        rec_index("final kept set", mine["final_point_indices"], ref["final_point_indices"], 0.0)
-        if mine["final_point_indices"].shape == ref["final_point_indices"].shape:
+        k_rt = np.asarray(mine["final_point_indices"])
+        k_ref = np.asarray(ref["final_point_indices"])
+        if k_rt.shape == k_ref.shape and (k_rt == k_ref).all():
+            rec_index("final kept set", k_rt, k_ref, 0.0)
             a = float(np.abs(out.boxes - ref["final_boxes"]).max()) if len(out) else 0.0
             s = float(np.abs(out.scores - ref["final_scores"]).max()) if len(out) else 0.0
             ok = a <= BOX_ATOL and s <= SCORE_ATOL
-            results.append(("final boxes/scores", a, s, ok))
-            log(
-                f"  {'ok  ' if ok else 'FAIL'} {'final boxes / scores':<34s} max abs {a:.2e} / "
-                f"{s:.2e}"
-            )
+        else:
+            # NMS visits the candidates by score: two within fp32 noise of each other (an
+            # untrained model scores most boxes alike) may be visited in either order, and the
+            # kept sets then differ legitimately. Accepted when every box kept by one side only
+            # has a score within SCORE_ATOL of a box kept by the other side only, and the boxes
+            # both kept agree.
+            ok, n_diff, a, s = _kept_sets_tied(out, ref, k_rt, k_ref)
+            results.append(("final kept set", float(n_diff), n_diff / max(k_ref.size, 1), ok))
+            log(f"  {'ok  ' if ok else 'FAIL'} {'final kept set':<34s} {n_diff} of {k_ref.size} "
+                f"differ{' (score ties within ' + format(SCORE_ATOL, 'g') + ')' if ok else ''}")
+        results.append(("final boxes/scores", a, s, ok))
+        log(
+            f"  {'ok  ' if ok else 'FAIL'} {'final boxes / scores':<34s} max abs {a:.2e} / "
+            f"{s:.2e}"
+        )
     log("  stage by stage (runtime replays the model's sample indices and vote points):")
     ov = {f"sa{i}_sample_idx": _chan_last(ref, f"sa{i}_sample_idx") for i in range(n_sa)}
     ov["vote_xyz"] = _chan_last(ref, "vote_xyz")

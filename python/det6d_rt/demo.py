@@ -40,7 +40,8 @@ def _random_sources() -> List[Path]:
     here = Path(__file__).resolve().parent
     files = sorted(Path(det6d_export.__file__).resolve().parent.glob("*.py"))
     files += sorted((here / "model").glob("*.py"))
-    files += [here / "runtime" / "artifact.py", here / "config.py", here / "box_coder.py"]
+    files += [here / "runtime" / "artifact.py", here / "config.py", here / "box_coder.py",
+              here / "box_code.py"]
     return files + [here / "configs" / "det6d_car.yaml"]
 
 

@@ -356,6 +356,17 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                 raise ArtifactError(
                     f"{manifest_path}: field '{where}mlps.{g}' must be a list of layer counts"
                 )
+        fused_only = mw.get("fused_only", [])
+        if not isinstance(fused_only, list) or not all(isinstance(g, str) for g in fused_only):
+            raise ArtifactError(
+                f"{manifest_path}: field '{where}fused_only' must be a list of graph names"
+            )
+        for g in fused_only:
+            if g not in mlps or g in graphs:
+                raise ArtifactError(
+                    f"{manifest_path}: field '{where}fused_only' lists '{g}', which must be in "
+                    f"'{where}mlps' and not in 'graphs' (a fused-only graph has no ONNX file)"
+                )
         _check_file(directory, file, digest, where, "weights", manifest_path, verify_checksums)
     else:
         raise ArtifactError(

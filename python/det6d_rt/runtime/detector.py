@@ -350,17 +350,29 @@ class Detector:
                     f"graphs of this artifact ({mlp_graphs})"
                 )
         mw = self.manifest["mlp_weights"]  # required (load_manifest)
-        if choice == "none" or not ops.mlp_max_has_fast_path():
-            return {}
+        # Graphs of a fused-only artifact have no ONNX file: the fused op runs them on every CPU
+        # (its portable kernel where there is no AVX2), whatever `choice` prefers.
+        fused_only = list(mw.get("fused_only", []))
+        if fused_only and (choice == "none" or (
+                names is not None and choice != "auto" and not set(fused_only) <= names)):
+            raise ValueError(
+                f"fused_mlp: {choice!r} would run {fused_only} in onnxruntime, but this artifact "
+                "is fused-only (det6d-export --no-mlp-graphs: those graphs have no ONNX file); "
+                "expected 'auto', 'all' or a set including them"
+            )
+        fast = choice != "none" and ops.mlp_max_has_fast_path()
         arrays = self._arrays
         wanted = [
-            g for g in mw["mlps"] if g in self._sessions and (names is None or g in names)
+            g for g in mw["mlps"]
+            if g in fused_only
+            or (fast and g in self._sessions and (names is None or g in names))
         ]
         file = self.path / mw["file"]
         out = {}
         for g in wanted:
             # the scales' first-layer widths, from the graph's inputs rows_s (T, C1)
-            shapes = {i.name: i.shape for i in self._sessions[g].get_inputs()}
+            sess = self._sessions.get(g)
+            shapes = {i.name: i.shape for i in sess.get_inputs()} if sess is not None else {}
             w_in = {}
             for s in range(len(mw["mlps"][g])):
                 shape = shapes.get(scale_tensor("rows", s))
@@ -402,8 +414,9 @@ class Detector:
         needed = [plan.layers[0].graphs.pre]
         needed += [n for l in plan.layers for n in (l.graphs.mlp, l.graphs.post)]
         needed += [plan.head.graphs.pre, plan.head.graphs.mlp, plan.head.graphs.post]
+        fused_only = self.manifest["mlp_weights"].get("fused_only", [])
         for n in needed:
-            if n not in self.manifest["graphs"]:
+            if n not in self.manifest["graphs"] and n not in fused_only:
                 raise ArtifactError(
                     f"{self.manifest['_path']}: field 'graphs.{n}' is missing (needed by the "
                     "pipeline)"

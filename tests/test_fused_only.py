@@ -1,0 +1,134 @@
+"""Fused-only artifacts (``det6d-export --no-mlp-graphs``, what the model zoo ships: the per-neighbour
+MLP weights once, in mlp_weights.npz, ~30 % smaller) and the verifier's tolerance for NMS score ties."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from det6d_rt import ops
+from det6d_rt.runtime import ArtifactError
+
+MLPS = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
+
+
+@pytest.fixture(scope="module")
+def artifacts(tmp_path_factory):
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from det6d_export.exporter import export_artifact
+    from det6d_export.random_checkpoint import write_random_checkpoint
+
+    root = tmp_path_factory.mktemp("fused_only")
+    ckpt = write_random_checkpoint(root / "random.pth", seed=6)
+    full = export_artifact(ckpt, out=root / "full", log=lambda s: None)
+    lean = export_artifact(ckpt, out=root / "lean", log=lambda s: None, mlp_graphs=False)
+    return ckpt, full, lean
+
+
+def _size(folder, skip=()):
+    return sum(f.stat().st_size for f in folder.iterdir() if f.name not in skip)
+
+
+def test_fused_only_artifact_leaves_out_the_mlp_graphs(artifacts):
+    _, full, lean = artifacts
+    man = json.loads((lean / "manifest.json").read_text())
+    assert sorted(man["mlp_weights"]["fused_only"]) == sorted(MLPS)
+    assert not set(MLPS) & set(man["graphs"]) and not any((lean / f"{g}.onnx").exists()
+                                                            for g in MLPS)
+    saved = sum((full / f"{g}.onnx").stat().st_size for g in MLPS)
+    m = ("manifest.json",)  # the manifests differ by the graph entries only
+    assert _size(full, m) - _size(lean, m) == saved and _size(lean) < 12_000_000 < _size(full)
+
+
+def test_fused_only_gives_the_full_artifacts_detections(artifacts, rng):
+    from det6d_rt import Detector
+    from det6d_rt.data.synthetic import synthetic_scene
+
+    _, full, lean = artifacts
+    pts = synthetic_scene(30000, seed=2)
+    a = Detector(lean, num_threads=1)
+    assert all(a.backends[g] == "c++ fused" for g in MLPS)
+    ra = a.run(pts)
+    if ops.mlp_max_has_fast_path():  # both run the same fused kernel: the same bits
+        rb = Detector(full, num_threads=1).run(pts)
+        np.testing.assert_array_equal(ra.boxes, rb.boxes)
+        np.testing.assert_array_equal(ra.scores, rb.scores)
+    else:  # the portable fused kernel here, onnxruntime for the full artifact
+        rb = Detector(full, num_threads=1).run(pts)
+        assert len(ra) == len(rb) > 0
+        np.testing.assert_allclose(ra.scores, rb.scores, atol=1e-5)
+    with pytest.raises(ValueError, match=r"fused_mlp: 'none' would run .*fused-only"):
+        Detector(lean, fused_mlp="none")
+    with pytest.raises(ValueError, match="fused-only"):
+        Detector(lean, fused_mlp={"sa0_mlp"})
+
+
+def test_fused_only_manifest_errors(artifacts, tmp_path):
+    from det6d_rt.runtime.artifact import load_manifest
+
+    _, _, lean = artifacts
+    bad = tmp_path / "bad"
+    shutil.copytree(lean, bad)
+    man = json.loads((bad / "manifest.json").read_text())
+    man["mlp_weights"]["fused_only"] = ["sa0_post"]  # has an ONNX file, holds no MLP weights
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match=r"fused_only' lists 'sa0_post', which must be in"):
+        load_manifest(bad)
+    man["mlp_weights"]["fused_only"] = "head_mlp"
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match=r"fused_only' must be a list of graph names"):
+        load_manifest(bad)
+    man["mlp_weights"]["fused_only"] = ["sa0_mlp", "sa1_mlp", "sa2_mlp"]  # head_mlp: no file
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ArtifactError, match=r"'graphs.head_mlp' is missing"):
+        from det6d_rt import Detector
+
+        Detector(bad)
+
+
+def test_verifier_checks_the_fused_only_weights(artifacts, tmp_path):
+    from det6d_export.verify import check_graphs
+
+    ckpt, _, lean = artifacts
+    res = check_graphs(lean, ckpt, log=lambda s: None)
+    names = [r[0] for r in res]
+    assert all(any(n.startswith(g + ".values_") for n in names) for g in MLPS)
+    assert all(ok for *_, ok in res)
+    # a changed weight in mlp_weights.npz is caught (checksums off: the weights themselves)
+    bad = tmp_path / "bad"
+    shutil.copytree(lean, bad)
+    with np.load(bad / "mlp_weights.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["sa2_mlp.s1.l0.wt"] = arrays["sa2_mlp.s1.l0.wt"] * 1.01
+    np.savez(bad / "mlp_weights.npz", **arrays)
+    man = json.loads((bad / "manifest.json").read_text())
+    from det6d_rt.runtime.artifact import sha256_file
+
+    man["mlp_weights"]["sha256"] = sha256_file(bad / "mlp_weights.npz")
+    (bad / "manifest.json").write_text(json.dumps(man))
+    res = dict((r[0], r[3]) for r in check_graphs(bad, ckpt, log=lambda s: None))
+    assert not res["sa2_mlp.values_1"] and res["sa2_mlp.values_0"]
+
+
+def test_kept_sets_differing_by_score_ties_are_accepted():
+    from det6d_export.verify import SCORE_ATOL, _kept_sets_tied
+
+    boxes = np.arange(4 * 9, dtype=np.float32).reshape(4, 9)
+    ref = {"final_scores": np.array([0.9, 0.5, 0.143, 0.1]), "final_boxes": boxes}
+    # runtime kept candidate 7 instead of 5: both scored 0.143 up to 3e-8
+    out = SimpleNamespace(scores=np.array([0.9, 0.5, 0.143 + 3e-8, 0.1]), boxes=boxes.copy())
+    ok, n, a, s = _kept_sets_tied(out, ref, np.array([1, 2, 7, 9]), np.array([1, 2, 5, 9]))
+    assert ok and n == 2 and a == 0.0 and s < SCORE_ATOL
+    # a box kept by one side only whose score no box of the other side has: a real difference
+    out.scores[2] = 0.3
+    assert not _kept_sets_tied(out, ref, np.array([1, 2, 7, 9]), np.array([1, 2, 5, 9]))[0]
+    # one more box on one side: not a tie
+    assert not _kept_sets_tied(out, ref, np.array([1, 2, 7, 9]), np.array([1, 2, 9]))[0]
+    # the boxes both sides kept must still agree
+    out.scores[2] = 0.143
+    out.boxes[0, 0] += 1.0
+    assert not _kept_sets_tied(out, ref, np.array([1, 2, 7, 9]), np.array([1, 2, 5, 9]))[0]
