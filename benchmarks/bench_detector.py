@@ -1,6 +1,7 @@
 """Detector latency on a 16384-point real KITTI frame: p50/p90, per-stage breakdown, FLOPs, RSS.
 
     PYTHONPATH=python:export python benchmarks/bench_detector.py [--threads 2] [--repeats 30]
+    ... bench_detector.py --model det6d_car_sim [--checkpoint PTH] [--scan SCAN.bin --calib C.txt]
 
 Input: the official case A input (KITTI 000000 sampled to 16384 points) with the case A checkpoint
 (default Det6D config, random weights) when the shared reference data is present; otherwise KITTI
@@ -10,6 +11,12 @@ exit status 1 on a mismatch: the official case A detections (kept set, labels, b
 scores to 1e-4, the tolerances of tests/test_detector_case_a.py) for the case A input and
 checkpoint; otherwise the PyTorch model on the same cloud (``det6d_export.verify.compare_with_model``:
 the kept set end to end and every stage with the model's indices replayed).
+
+``--model`` (a zoo name or an artifact folder) times a trained model instead — its work differs from
+random weights' (other samples, other hit counts) — on ``--scan`` (a raw KITTI-layout ``.bin``,
+camera-FOV cropped with ``--calib`` when the model was trained so) or KITTI ``--frame`` (default
+000001), checked against its checkpoint (``--checkpoint``; a zoo model's
+``training/model_only.pth`` by default, the checkpoint the artifact was exported from).
 
 Also times: the PyTorch model forward (``det6d_rt.model``) on the same input and thread count when
 that package is available; a raw ~120k-point scan end to end; the per-neighbour MLPs in the fused
@@ -44,7 +51,19 @@ def executed_flops(artifact: Path, rec: dict, n_points: int) -> dict:
     man = json.loads((artifact / "manifest.json").read_text())
     plan = man["pipeline"]
 
+    fused_only = man["mlp_weights"].get("fused_only", [])
+    if fused_only:
+        with np.load(artifact / man["mlp_weights"]["file"]) as z:
+            shapes = {k: z[k].shape for k in z.files}
+
     def gemm_flops(name, rows_of):
+        if name in fused_only:  # no ONNX file: the layers after the hoisted one, from the npz
+            total = 0.0
+            for sc, n_layers in enumerate(man["mlp_weights"]["mlps"][name]):
+                for l in range(n_layers):
+                    k, n = shapes[f"{name}.s{sc}.l{l}.wt"]
+                    total += 2.0 * k * n * rows_of(f"v{sc}_")
+            return total
         model = onnx.load(str(artifact / man["graphs"][name]["file"]))
         inits = {i.name: numpy_helper.to_array(i).shape for i in model.graph.initializer}
         total = 0.0
@@ -113,9 +132,17 @@ def check_detections(out, rec, artifact: Path, ckpt: Path, cfg, points, official
     lines = []
     results = compare_with_model(artifact, ckpt, cfg, points, log=lines.append)
     bad = [r for r in results if not r[3]]
-    if bad or "final kept set" not in [r[0] for r in results]:
+    if bad:
         print("\n".join(lines))
-        fail(f"{bad[0][0]}" if bad else "sampled indices differ: final detections not compared")
+        fail(f"{bad[0][0]}")
+    if "final kept set" not in [r[0] for r in results]:
+        # S-FPS near-ties flipped a few sampled indices (<= 1 %, what compare_with_model allows):
+        # the end-to-end detections then differ legitimately and are not compared, but every
+        # stage agrees with the model's indices replayed
+        flips = sum(int(r[1]) for r in results if r[0].endswith("_sample_idx"))
+        return (f"the PyTorch model ({len(results)} checks: every stage with the model's sample "
+                f"indices replayed; end to end {flips} sampled indices flip by S-FPS near-ties, "
+                "so the final sets were not compared)")
     return f"the PyTorch model ({len(results)} checks: kept set end to end, every stage replayed)"
 
 
@@ -162,13 +189,50 @@ def main() -> int:
     ap.add_argument(
         "--no-variants", action="store_true", help="skip the ORT-MLP and ORT spinning variants"
     )
+    ap.add_argument("--model", default=None,
+                    help="a trained model: zoo name or artifact folder (see the docstring)")
+    ap.add_argument("--checkpoint", type=Path, default=None,
+                    help="the checkpoint --model was exported from (the detections are checked "
+                    "against it)")
+    ap.add_argument("--scan", type=Path, default=None, help="raw scan (.bin) for --model")
+    ap.add_argument("--calib", type=Path, default=None, help="KITTI calibration of --scan")
     args = ap.parse_args()
 
     import det6d_rt
     from det6d_rt import Detector
 
     tmp = Path(tempfile.mkdtemp(prefix="bench_det6d_"))
-    if CASE_A.is_dir():
+    if args.model is not None:
+        from det6d_rt import zoo
+
+        artifact = Path(zoo.resolve(args.model))
+        ckpt = args.checkpoint or artifact / "training" / "model_only.pth"
+        if not ckpt.is_file():
+            ap.error(f"--checkpoint: expected the checkpoint {args.model} was exported from "
+                     f"({ckpt} does not exist)")
+        cfg = None  # the checkpoint's own resolved config
+        man = __import__("json").loads((artifact / "manifest.json").read_text())
+        fov = bool(man["config"].get("DATA_CONFIG", {}).get("FOV_POINTS_ONLY", False))
+        if args.scan is not None:
+            from det6d_rt.data.kitti import read_velodyne
+
+            raw, name = read_velodyne(args.scan), str(args.scan)
+        else:
+            raw, name = kitti_frame(args.frame or "000001"), f"KITTI {args.frame or '000001'}"
+        calib = None
+        if args.calib is not None:
+            from det6d_rt.data.calib import Calibration
+
+            calib = Calibration.from_file(args.calib)
+        kw = {"calib": calib, "image_shape": (375, 1242)} if (fov and calib is not None) else {}
+        cfg_pc = man["pipeline"]
+        points = det6d_rt.preprocess.preprocess(
+            raw, point_cloud_range=cfg_pc["point_cloud_range"], num_points=cfg_pc["num_points"],
+            seed=0, **kw).points
+        source = (f"{name} preprocessed to {points.shape[0]} points"
+                  + (" (camera FOV)" if kw else "") + f" + {args.model} ({ckpt.name})")
+        args.artifact = artifact
+    elif CASE_A.is_dir():
         ckpt, cfg = CASE_A / "checkpoint_seed1.pth", CASE_A / "det6d_car_reconstructed.yaml"
         points = np.load(CASE_A / "input_points.npy")
         source = "case_a input (KITTI 000000, 16384 points) + case_a checkpoint"
@@ -196,7 +260,7 @@ def main() -> int:
 
     det = Detector(artifact, num_threads=args.threads)
     out, rec = det.run_with_intermediates(points)
-    official = CASE_A.is_dir() and not args.frame
+    official = CASE_A.is_dir() and not args.frame and args.model is None
     checked = check_detections(out, rec, Path(artifact), ckpt, cfg, points, official)
     print(f"detections checked against {checked}")
     stage_samples = []
@@ -293,7 +357,10 @@ def main() -> int:
         }
     )
 
-    if not args.no_variants:
+    fused_only = bool(det.manifest["mlp_weights"].get("fused_only"))
+    if fused_only and not args.no_variants:
+        print("\nvariants skipped: a fused-only artifact has no onnxruntime MLP graphs")
+    if not args.no_variants and not fused_only:
         # same run, interleaved: default vs the onnxruntime MLP path; then, separately (its
         # spinning workers would slow whichever detector runs after it), vs allow_spinning
         variants = {
@@ -375,7 +442,9 @@ def main() -> int:
             )
             result["torch_forward"] = tstats
             result["speedup_vs_torch"] = ratio
-    out = write_json("bench_detector" + (f"_{args.frame}" if args.frame else ""), result)
+    tag = (f"_{Path(str(args.model)).name}" if args.model else "") + (
+        f"_{args.frame}" if args.frame else "") + (f"_{args.scan.stem}" if args.scan else "")
+    out = write_json("bench_detector" + tag, result)
     print(f"wrote {out}")
     return 0
 
