@@ -52,8 +52,9 @@ def _bn(c, rng, momentum=0.1):
 # ------------------------------------------------------------------ numpy float64 references
 
 
-def _bn_ref(y, w, b, eps, relu, go):
-    """Loop reference of train-mode BN (+ ReLU): out, mean, biased var, dy, dw, db."""
+def _bn_ref(y, w, b, eps, relu, go, mask=None):
+    """Loop reference of train-mode BN (+ ReLU): out, mean, biased var, dy, dw, db. `mask`: the
+    ReLU's pass mask to use in the backward (default: pre-activation > 0 in float64)."""
     t, c = y.shape
     y = y.astype(np.float64)
     out = np.zeros((t, c))
@@ -66,7 +67,8 @@ def _bn_ref(y, w, b, eps, relu, go):
         inv = 1.0 / np.sqrt(v + eps)
         xhat = [(x - mu) * inv for x in col]
         pre = [xh * w[q] + b[q] for xh in xhat]
-        g = [go[r, q] if (not relu or pre[r] > 0) else 0.0 for r in range(t)]
+        keep = [pre[r] > 0 if mask is None else mask[r, q] for r in range(t)]
+        g = [go[r, q] if (not relu or keep[r]) else 0.0 for r in range(t)]
         for r in range(t):
             out[r, q] = max(pre[r], 0.0) if relu else pre[r]
         mean[q], var[q] = mu, v
@@ -115,20 +117,28 @@ def _gather_ref(p, q, src, offsets, up):
 # ------------------------------------------------------------------ BatchNorm + ReLU
 
 
-@pytest.mark.parametrize("t,c,relu", [(2, 3, True), (7, 5, False), (37, 9, True),
-                                      (4500, 3, True)])
-def test_bn_rows_against_numpy_loop(t, c, relu):
+@pytest.mark.parametrize("t,c,relu,loc,scale", [
+    (2, 3, True, 5, 2), (7, 5, False, 5, 2), (37, 9, True, 5, 2), (4500, 3, True, 5, 2),
+    (5000, 2, True, 300, 0.05),  # mean 6000 std: E[y²] - E[y]² would cancel; centred sums do not
+])
+def test_bn_rows_against_numpy_loop(t, c, relu, loc, scale):
     rng = np.random.default_rng(t + c)
-    y = (rng.normal(size=(t, c)) * 2 + 5).astype(np.float32)  # a mean well off 0
+    y = (rng.normal(size=(t, c)) * scale + loc).astype(np.float32)
     w = rng.uniform(0.5, 1.5, c).astype(np.float32)
     b = rng.uniform(-0.5, 0.5, c).astype(np.float32)
     go = rng.normal(size=(t, c)).astype(np.float32)
     out, mean, var = _ext.batch_norm_rows_train(y, w, b, 1e-5, relu)
     dy, dw, db = _ext.batch_norm_rows_backward(go, y, mean, var, w, b, 1e-5, relu)
-    r_out, r_mean, r_var, r_dy, r_dw, r_db = _bn_ref(y, w, b, 1e-5, relu, go)
-    np.testing.assert_allclose(mean, r_mean, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(var, r_var, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(out, r_out, rtol=0, atol=16 * U32 * (np.abs(r_out).max() + 1))
+    # the kernel's own ReLU mask: pre-activations within float32 rounding of 0 may fall either way
+    r_out, r_mean, r_var, r_dy, r_dw, r_db = _bn_ref(y, w, b, 1e-5, relu, go, mask=out > 0)
+    # float32 sums over blocks of 16 centred rows, added in float64: ~16 u relative
+    np.testing.assert_allclose(mean, r_mean, rtol=0, atol=32 * U32 * np.abs(y).max())
+    np.testing.assert_allclose(var, r_var, rtol=64 * U32, atol=0)
+    # out = y·a + b in float32 (as torch's kernel): terms of size |y|·|a| cancel to the output
+    inv = 1.0 / np.sqrt(r_var + 1e-5)
+    a = np.abs(w) * inv
+    np.testing.assert_allclose(out, r_out, rtol=0,
+                               atol=16 * U32 * (np.abs(y).max() * a.max() + np.abs(r_out).max()))
     if relu:  # the mask is the forward's ReLU: gradients only where it cut carry nothing
         cut = np.where(out > 0, 0.0, go).astype(np.float32)
         assert cut.any()
@@ -136,9 +146,12 @@ def test_bn_rows_against_numpy_loop(t, c, relu):
         assert not dy0.any() and not dw0.any() and not db0.any()
     np.testing.assert_allclose(db, r_db, rtol=1e-6, atol=1e-6 * t)
     np.testing.assert_allclose(dw, r_dw, rtol=1e-5, atol=1e-5 * np.sqrt(t))
-    # dy is a difference of terms of size w·invstd·|g| (they cancel exactly at T = 2)
-    term = float(np.max(w / np.sqrt(r_var + 1e-5)) * np.abs(go).max())
-    np.testing.assert_allclose(dy, r_dy, rtol=0, atol=16 * U32 * term)
+    # dy is a difference of terms of size w·invstd·|g| (they cancel exactly at T = 2), and
+    # (y - mean) is formed in float32 from values of size |y|
+    term = float(a.max() * np.abs(go).max())
+    proj = float(np.max(a * inv * np.abs(r_dw) / t))
+    np.testing.assert_allclose(dy, r_dy, rtol=0,
+                               atol=16 * U32 * (term + np.abs(y).max() * proj))
 
 
 @pytest.mark.parametrize("relu", [True, False])

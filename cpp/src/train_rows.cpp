@@ -27,27 +27,43 @@ std::int64_t part_begin(std::int64_t t, std::int64_t parts, std::int64_t p) {
   return t / parts * p + t % parts * p / parts;
 }
 
-// Σ y and Σ y² per channel over rows [r0, r1), float64. Four rows per sweep over the channels:
-// the accumulators are loaded and stored a quarter as often.
+// Rows per float32 partial sum: the reductions run in float32 SIMD (8 lanes, no conversions)
+// over blocks of 16 rows of centred values, and each block's sums are added into float64 totals.
+// A block sum of 16 terms carries a relative error of ~16 u = 1e-6; the float64 pass it replaced
+// was compute-bound (4 lanes, a conversion per element) and slower than torch's float32 kernel.
+constexpr std::int64_t kBlockRows = 16;
+
+// Σ d and Σ d² per channel over rows [r0, r1), d = y - shift (float32; shift near the data keeps
+// Σ d² - (Σ d)² / n free of cancellation): float32 block sums into float64 s1, s2. f1, f2: C
+// floats of scratch.
 DET6D_TARGET_CLONES
 void sums_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1,
-               double* __restrict s1, double* __restrict s2) {
+               const float* __restrict shift, double* __restrict s1, double* __restrict s2,
+               float* __restrict f1, float* __restrict f2) {
   for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
-  std::int64_t r = r0;
-  for (; r + 4 <= r1; r += 4) {
-    const float* a = y + r * c;
-    for (std::int64_t q = 0; q < c; ++q) {
-      const double x0 = a[q], x1 = a[c + q], x2 = a[2 * c + q], x3 = a[3 * c + q];
-      s1[q] += (x0 + x1) + (x2 + x3);
-      s2[q] += (x0 * x0 + x1 * x1) + (x2 * x2 + x3 * x3);
+  for (std::int64_t rb = r0; rb < r1; rb += kBlockRows) {
+    const std::int64_t re = std::min(rb + kBlockRows, r1);
+    for (std::int64_t q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
+    std::int64_t r = rb;
+    for (; r + 2 <= re; r += 2) {
+      const float* a = y + r * c;
+      for (std::int64_t q = 0; q < c; ++q) {
+        const float d0 = a[q] - shift[q], d1 = a[c + q] - shift[q];
+        f1[q] += d0 + d1;
+        f2[q] += d0 * d0 + d1 * d1;
+      }
     }
-  }
-  for (; r < r1; ++r) {
-    const float* a = y + r * c;
+    for (; r < re; ++r) {
+      const float* a = y + r * c;
+      for (std::int64_t q = 0; q < c; ++q) {
+        const float d0 = a[q] - shift[q];
+        f1[q] += d0;
+        f2[q] += d0 * d0;
+      }
+    }
     for (std::int64_t q = 0; q < c; ++q) {
-      const double x0 = a[q];
-      s1[q] += x0;
-      s2[q] += x0 * x0;
+      s1[q] += f1[q];
+      s2[q] += f2[q];
     }
   }
 }
@@ -98,21 +114,30 @@ void apply_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std:
     apply_rows<false>(y, c, r0, r1, a, b, out);
 }
 
-// g = grad_out masked by the ReLU (relu), Σ g and Σ g·y per channel over rows [r0, r1), float64.
+// g = grad_out masked by the ReLU (relu), Σ g and Σ g·(y - mean) per channel over rows [r0, r1):
+// float32 block sums (as sums_part) into float64 sg, sgd; f1, f2: C floats of scratch.
 template <bool kRelu>
 inline __attribute__((always_inline)) void grad_sums_rows(
     const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0,
-    std::int64_t r1, const float* __restrict a, const float* __restrict b, double* __restrict sg,
-    double* __restrict sgy) {
-  for (std::int64_t q = 0; q < c; ++q) sg[q] = sgy[q] = 0.0;
-  for (std::int64_t r = r0; r < r1; ++r) {
-    const float* gr = go + r * c;
-    const float* yr = y + r * c;
+    std::int64_t r1, const float* __restrict a, const float* __restrict b,
+    const float* __restrict mean, double* __restrict sg, double* __restrict sgd,
+    float* __restrict f1, float* __restrict f2) {
+  for (std::int64_t q = 0; q < c; ++q) sg[q] = sgd[q] = 0.0;
+  for (std::int64_t rb = r0; rb < r1; rb += kBlockRows) {
+    const std::int64_t re = std::min(rb + kBlockRows, r1);
+    for (std::int64_t q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
+    for (std::int64_t r = rb; r < re; ++r) {
+      const float* gr = go + r * c;
+      const float* yr = y + r * c;
+      for (std::int64_t q = 0; q < c; ++q) {
+        const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
+        f1[q] += g;
+        f2[q] += g * (yr[q] - mean[q]);
+      }
+    }
     for (std::int64_t q = 0; q < c; ++q) {
-      const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
-      const double gd = g;
-      sg[q] += gd;
-      sgy[q] += gd * static_cast<double>(yr[q]);  // exact product of two floats in float64
+      sg[q] += f1[q];
+      sgd[q] += f2[q];
     }
   }
 }
@@ -120,12 +145,13 @@ inline __attribute__((always_inline)) void grad_sums_rows(
 DET6D_TARGET_CLONES
 void grad_sums_part(const float* __restrict go, const float* __restrict y, std::int64_t c,
                     std::int64_t r0, std::int64_t r1, const float* __restrict a,
-                    const float* __restrict b, bool relu, double* __restrict sg,
-                    double* __restrict sgy) {
+                    const float* __restrict b, bool relu, const float* __restrict mean,
+                    double* __restrict sg, double* __restrict sgd, float* __restrict f1,
+                    float* __restrict f2) {
   if (relu)
-    grad_sums_rows<true>(go, y, c, r0, r1, a, b, sg, sgy);
+    grad_sums_rows<true>(go, y, c, r0, r1, a, b, mean, sg, sgd, f1, f2);
   else
-    grad_sums_rows<false>(go, y, c, r0, r1, a, b, sg, sgy);
+    grad_sums_rows<false>(go, y, c, r0, r1, a, b, mean, sg, sgd, f1, f2);
 }
 
 // grad_y = (g - m1 - (y - mean) * m2) * k per channel (float32).
@@ -158,25 +184,21 @@ void grad_part(const float* __restrict go, const float* __restrict y, std::int64
     grad_rows<false>(go, y, c, r0, r1, a, b, mean, m1, m2, k, gy);
 }
 
-// Per-part float64 sums (two arrays of C per part), then their sum in part order into s1, s2.
+// Per-part float64 sums (two arrays of C per part, and 2 C floats of scratch), computed by
+// part(r0, r1, s1, s2, f1, f2) on the threads; returns them, the parts in row order.
 template <typename PartFn>
-void reduce_parts(std::int64_t t, std::int64_t c, PartFn&& part, double* s1, double* s2) {
+std::vector<double> part_sums(std::int64_t t, std::int64_t c, PartFn&& part) {
   const std::int64_t parts = row_parts(t);
   std::vector<double> acc(static_cast<size_t>(parts * 2 * c));
   parallel_for(parts, 1, [&](std::int64_t pb, std::int64_t pe) {
+    std::vector<float> scratch(static_cast<size_t>(2 * c));
     for (std::int64_t p = pb; p < pe; ++p) {
       double* a = acc.data() + p * 2 * c;
-      part(part_begin(t, parts, p), part_begin(t, parts, p + 1), a, a + c);
+      part(part_begin(t, parts, p), part_begin(t, parts, p + 1), a, a + c, scratch.data(),
+           scratch.data() + c);
     }
   });
-  for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
-  for (std::int64_t p = 0; p < parts; ++p) {
-    const double* a = acc.data() + p * 2 * c;
-    for (std::int64_t q = 0; q < c; ++q) {
-      s1[q] += a[q];
-      s2[q] += a[c + q];
-    }
-  }
+  return acc;
 }
 
 // Rows in parts of >= 2048 (enough work per thread start), the same split as the reductions.
@@ -213,17 +235,36 @@ void check_rows(std::int64_t t, double eps) {
 void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, double* mean,
                            double* var) {
   DET6D_CHECK(t >= 1, "y: expected at least 1 row, got ", t);
-  reduce_parts(
-      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2) {
-        sums_part(y, c, r0, r1, s1, s2);
-      },
-      mean, var);
-  const double n = static_cast<double>(t);
-  for (std::int64_t q = 0; q < c; ++q) {
-    const double m = mean[q] / n;
-    mean[q] = m;
-    var[q] = std::max(0.0, var[q] / n - m * m);  // E[y²] - E[y]² in float64; rounding can dip < 0
+  const std::int64_t parts = row_parts(t);
+  // each part's values centred on its first row (close to the data: no cancellation)
+  const std::vector<double> acc = part_sums(
+      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2, float* f1, float* f2) {
+        sums_part(y, c, r0, r1, y + r0 * c, s1, s2, f1, f2);
+      });
+  // parts merged in order (Chan et al.): mean and M2 = Σ (y - mean)², float64
+  std::vector<double> m2(static_cast<size_t>(c));
+  double n = 0.0;
+  for (std::int64_t p = 0; p < parts; ++p) {
+    const std::int64_t r0 = part_begin(t, parts, p);
+    const double np = static_cast<double>(part_begin(t, parts, p + 1) - r0);
+    const double* s1 = acc.data() + p * 2 * c;
+    const double* s2 = s1 + c;
+    const double tot = n + np;
+    for (std::int64_t q = 0; q < c; ++q) {
+      const double mp = static_cast<double>(y[r0 * c + q]) + s1[q] / np;
+      const double m2p = std::max(0.0, s2[q] - s1[q] * s1[q] / np);
+      if (p == 0) {
+        mean[q] = mp;
+        m2[q] = m2p;
+      } else {
+        const double delta = mp - mean[q];
+        mean[q] += delta * (np / tot);
+        m2[q] += m2p + delta * delta * (n * np / tot);
+      }
+    }
+    n = tot;
   }
+  for (std::int64_t q = 0; q < c; ++q) var[q] = m2[q] / n;
 }
 
 void batch_norm_rows_apply(const float* y, std::int64_t t, std::int64_t c, const double* mean,
@@ -242,22 +283,28 @@ void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_
                               float* grad_y, float* grad_gamma, float* grad_beta) {
   check_rows(t, eps);
   const Affine f = coefficients(c, mean, var, gamma, beta, eps);
-  std::vector<double> sg(static_cast<size_t>(c)), sgy(static_cast<size_t>(c));
-  reduce_parts(
-      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2) {
-        grad_sums_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, s1, s2);
-      },
-      sg.data(), sgy.data());
-  const double n = static_cast<double>(t);
   std::vector<float> meanf(static_cast<size_t>(c)), m1(static_cast<size_t>(c)),
       m2(static_cast<size_t>(c)), k(static_cast<size_t>(c));
+  for (std::int64_t q = 0; q < c; ++q) meanf[q] = static_cast<float>(mean[q]);
+  const std::vector<double> acc = part_sums(
+      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2, float* f1, float* f2) {
+        grad_sums_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, meanf.data(), s1,
+                       s2, f1, f2);
+      });
+  const std::int64_t parts = row_parts(t);
+  const double n = static_cast<double>(t);
   for (std::int64_t q = 0; q < c; ++q) {
+    double sg = 0.0, sgd = 0.0;
+    for (std::int64_t p = 0; p < parts; ++p) {
+      sg += acc[p * 2 * c + q];
+      sgd += acc[p * 2 * c + c + q];
+    }
     const double invstd = 1.0 / std::sqrt(var[q] + eps);
-    const double sgx = (sgy[q] - mean[q] * sg[q]) * invstd;  // Σ g·x̂
-    grad_beta[q] = static_cast<float>(sg[q]);
+    // Σ g·x̂ = invstd · Σ g·(y - mean): the sums used the float32 mean, hence the correction
+    const double sgx = (sgd + (static_cast<double>(meanf[q]) - mean[q]) * sg) * invstd;
+    grad_beta[q] = static_cast<float>(sg);
     grad_gamma[q] = static_cast<float>(sgx);
-    meanf[q] = static_cast<float>(mean[q]);
-    m1[q] = static_cast<float>(sg[q] / n);
+    m1[q] = static_cast<float>(sg / n);
     m2[q] = static_cast<float>(sgx / n * invstd);
     k[q] = static_cast<float>(static_cast<double>(gamma[q]) * invstd);
   }

@@ -6,20 +6,25 @@
 // work needs. These kernels read y once for the statistics and once to normalise; the backward
 // reads (grad_out, y) twice and writes grad_y once, the ReLU mask recomputed from y.
 //
-// batch_norm_rows_stats: mean (C) and biased var (C) in float64 = sums of y and y² in float64 over a
-//                        fixed partition of the rows (parts depend on T only, combined in order),
-//                        so results do not depend on the thread count or the scheduling.
+// batch_norm_rows_stats: mean (C) and biased var (C) in float64. The rows are split into parts that
+//                        depend on T only (never on the thread count); within a part the values
+//                        centred on the part's first row are summed (Σ d, Σ d²) in float32 over
+//                        blocks of 16 rows and the block sums added in float64; the parts are
+//                        merged in order (mean, Σ (y - mean)², Chan et al.). Relative error ~1e-6
+//                        (float32 block sums), the same bits on any machine load.
 // batch_norm_rows_apply: out = y * a + b (float32; relu: max(., 0)), with per channel
 //                        a = float(gamma / sqrt(var + eps)), b = float(beta - mean * gamma /
 //                        sqrt(var + eps)) computed in float64.
 // batch_norm_rows_backward: with x̂ = (y - mean) / sqrt(var + eps) and g = grad_out (relu: 0 where
 //                        y * a + b <= 0, the same float32 expression as the forward, so the mask is
 //                        the forward's ReLU mask bit for bit):
-//                        grad_beta = Σ g, grad_gamma = Σ g·x̂ (float64 sums, same partition),
+//                        grad_beta = Σ g, grad_gamma = Σ g·x̂ (Σ g·(y - mean) in float32
+//                        blocks added in float64, the same partition),
 //                        grad_y = gamma / sqrt(var + eps) · (g - Σg / T - x̂ · Σ g·x̂ / T).
 //
-// Preconditions (std::invalid_argument naming the argument): t >= 1 for apply / backward, var >= 0
-// and eps >= 0 with var + eps > 0. Channel data are not checked for finiteness (a NaN propagates).
+// Preconditions (std::invalid_argument naming the argument): t >= 1 and eps >= 0. mean and var are
+// those batch_norm_rows_stats returned (not checked); channel data are not checked for finiteness
+// (a NaN propagates).
 // Threading: parallel_for over the row parts; re-entrant, no global state.
 #pragma once
 
