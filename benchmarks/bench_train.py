@@ -174,7 +174,7 @@ class Stepper:
         with ragged.use_kernels(kern or "fused"):
             return self._step(config)
 
-    def _step(self, grouping: str) -> float:
+    def _step(self, config: str) -> float:
         torch = self.torch
         n = len(self.all_points)
         sel = [(self.cursor + i) % n for i in range(self.batch)]
@@ -202,8 +202,8 @@ class Stepper:
         t4 = time.perf_counter()
         ph_cpu = (time.process_time() - c0) * 1e3
         if not torch.isfinite(loss):
-            raise SystemExit(f"{grouping}: non-finite loss {float(loss)}")
-        ph = self.phases[grouping]
+            raise SystemExit(f"{config}: non-finite loss {float(loss)}")
+        ph = self.phases[config]
         for k, v in (("forward", t1 - t0), ("loss", t2 - t1), ("backward", t3 - t2),
                      ("optimiser step", t4 - t3), ("step", t4 - t0)):
             ph[k].append(v * 1e3)

@@ -434,3 +434,25 @@ def test_kernel_argument_errors_name_the_argument():
         _ext.gather_rows_hoisted(p, q, src, off[:2])
     with pytest.raises(ValueError, match="kind: expected one of"):
         ragged.set_kernels("cuda")
+
+
+def test_eval_outputs_do_not_depend_on_the_kernels():
+    """Eval mode: BN takes the torch path, segment max and the gather are exact, so a grouped
+    MLP's output is the same bits with either kernels."""
+    rng = np.random.default_rng(12)
+    seq = torch.nn.Sequential(torch.nn.Conv2d(5, 8, 1, bias=False), torch.nn.BatchNorm2d(8),
+                              torch.nn.ReLU(), torch.nn.Conv2d(8, 6, 1, bias=False),
+                              torch.nn.BatchNorm2d(6), torch.nn.ReLU())
+    for i in (1, 4):
+        seq[i].running_mean.uniform_(-0.2, 0.2)
+        seq[i].running_var.uniform_(0.5, 2.0)
+    seq.eval()
+    g = _groups([5, 0, 9, 1, 12], 30, rng)
+    x = torch.from_numpy(rng.normal(size=(30, 5)).astype(np.float32) * 10)
+    c = torch.from_numpy(rng.normal(size=(5, 3)).astype(np.float32) * 10)
+    outs = {}
+    for kind in ("fused", "torch"):
+        with ragged.use_kernels(kind), torch.no_grad():
+            outs[kind] = ragged.ragged_mlp_max(seq, x, c, g)
+    assert torch.equal(outs["fused"], outs["torch"])
+    assert (outs["fused"][1] == 0).all() and (outs["fused"] != 0).any()

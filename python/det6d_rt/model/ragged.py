@@ -29,12 +29,12 @@ BN is frozen (tests/test_model_train.py).
 **Fused CPU kernels** (``set_kernels("fused")``, the default; C++ in ``det6d_rt._ext``):
 on CPU float32 tensors the memory-bound steps run as C++ kernels with a backward of their own
 (:class:`BatchNormRows`: train-mode BatchNorm + ReLU in two passes forward and two backward, the
-ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one pass, the gradient rows
-written in one; :class:`HoistedGather`: ``P[src] - Q[seg]`` in one pass, its backward an
+ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one call, the gradient rows
+written in one pass; :class:`HoistedGather`: ``P[src] - Q[seg]`` in one pass, its backward an
 index-add and a per-segment sum). The torch ops they replace (batch_norm, relu and their
 backwards, zero fills, index_select / index_add, scatter_reduce) each make a full (T, C) pass.
-Eval-mode BatchNorm, float64, bf16 autocast, CUDA, Sync / RowSync BatchNorm and anything unusual
-take the torch path unchanged; segment max and the gather are exact, so eval outputs do not
+Eval-mode BatchNorm, float64, bfloat16 (autocast), CUDA, Sync / RowSync BatchNorm and anything
+unusual take the torch path unchanged; segment max and the gather are exact, so eval outputs do not
 depend on the kernels. ``set_kernels("torch")`` restores the torch ops everywhere (benchmarks,
 tests). All kernel reductions use a row partition fixed by the shapes: results are the same bits
 whatever the thread count (``det6d_rt.ops.set_num_threads``).
@@ -247,8 +247,9 @@ def _first_arg(m: torch.Tensor, x: torch.Tensor, seg: torch.Tensor,
 
 class SegmentMaxFused(torch.autograd.Function):
     """:class:`SegmentMax` as C++ kernels (CPU float32): ``_ext.segment_max`` finds the max and,
-    when a gradient is needed, the first arg-max row in the same pass (a NaN max: the first NaN
-    row); the backward writes the (T, C) gradient (zeros and the routed values) in one pass."""
+    when a gradient is needed, the first arg-max row in the same call (per segment, a second
+    sweep over its rows while they are in cache; a NaN max: the first NaN row); the backward
+    writes the (T, C) gradient (zeros and the routed values) in one pass."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
