@@ -1,4 +1,4 @@
-"""Training step of det6d_rt.model: ragged (default) vs padded NCHW grouping, fused vs torch kernels.
+"""Training step of det6d_rt.model: ragged (default) vs padded grouping, fused vs torch kernels.
 
 A full step per batch (forward with the point ops, the loss, backward, Adam step) in train mode,
 timed per frame at batch 1 and 2 (and ``--batch-size B``), the two formulations interleaved step

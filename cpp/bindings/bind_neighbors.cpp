@@ -254,8 +254,8 @@ void bind_neighbors(py::module_& m) {
         require_shape(grad, "grad", {s, -1}, "(S, C) matching offsets");
         const py::ssize_t c = grad.shape(1);
         require_shape(argmax, "argmax", {s, c}, "(S, C) matching grad");
-        DET6D_CHECK(rows == offsets.data()[s], "rows: expected the last offset (", offsets.data()[s],
-                    "), got ", rows);
+        const std::int64_t last = offsets.data()[s];
+        DET6D_CHECK(rows == last, "rows: expected the last offset (", last, "), got ", rows);
         auto res = empty<float>({rows, c});
         {
           py::gil_scoped_release release;
