@@ -2,6 +2,8 @@
 
 #include <cmath>
 
+#include <Eigen/Core>
+
 namespace det6d {
 
 namespace {
@@ -33,16 +35,20 @@ void decode_boxes(const float* codes, const float* points, Index n, const BoxCod
   const float factor = static_cast<float>(cfg.factor_rad);
   const int pitch_col = 6 + 2 * nb;
   const int roll_col = pitch_col + pitch_columns(cfg.pitch);
+  // Row views of the caller's buffers (no copies). The arithmetic stays per element, in the
+  // official decoder's float32 order: Eigen's vectorised exp is a different approximation than
+  // std::exp, and its maxCoeff leaves the NaN case open where the first-maximum loop does not.
+  using RowsF = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  using Rows3 = Eigen::Matrix<float, Eigen::Dynamic, 3, Eigen::RowMajor>;
+  using Rows9 = Eigen::Matrix<float, Eigen::Dynamic, 9, Eigen::RowMajor>;
+  const Eigen::Map<const RowsF> code(codes, n, width);
+  const Eigen::Map<const Rows3> centre(points, n, 3);
+  Eigen::Map<Rows9> box(out, n, 9);
   for (Index i = 0; i < n; ++i) {
-    const float* c = codes + i * width;
-    const float* p = points + i * 3;
-    float* o = out + i * 9;
-    o[0] = c[0] + p[0];
-    o[1] = c[1] + p[1];
-    o[2] = c[2] + p[2];
-    o[3] = std::exp(c[3]);
-    o[4] = std::exp(c[4]);
-    o[5] = std::exp(c[5]);
+    const auto c = code.row(i);
+    auto o = box.row(i);
+    o.head<3>() = c.head<3>() + centre.row(i);
+    for (int k = 3; k < 6; ++k) o[k] = std::exp(c[k]);
     int best = 0;  // first maximum, as torch.argmax on CPU
     for (int k = 1; k < nb; ++k)
       if (c[6 + k] > c[6 + best]) best = k;

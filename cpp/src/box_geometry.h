@@ -2,6 +2,9 @@
 // shared by box_iou.cpp and nms.cpp. Double precision throughout.
 #pragma once
 
+#include <array>
+
+#include "det6d/boxes.h"
 #include "det6d/common.h"
 
 namespace det6d {
@@ -31,12 +34,12 @@ double bev_iou(const BevBox& a, const BevBox& b);
 // Full-pose box: centre, rotation, half dims, its 8 corners, bounding sphere and bounds.
 struct SolidBox {
   double row[9];  // the box itself (pitch, roll 0 for 7 columns): the order key of solid_overlap
-  double c[3];
-  double r[9];  // row-major; column k is the box's local axis k in the LiDAR frame
-  double h[3];  // half dims
-  double corner[8][3];
+  Vec3 c;
+  Mat3 r;  // column k is the box's local axis k in the LiDAR frame
+  Vec3 h;  // half dims
+  std::array<Vec3, 8> corner;  // offsets from the centre (clipping works centre-relative)
   double radius;  // half diagonal
-  double lo[3], hi[3];
+  Vec3 lo, hi;
   double volume;
   bool upright;  // ry == 0 and rx == 0 exactly: the yaw-only fast path applies
   bool valid;    // dx, dy, dz > 0

@@ -5,6 +5,8 @@
 #include <stdexcept>
 #include <vector>
 
+#include <Eigen/Geometry>  // cross products
+
 #include "box_geometry.h"
 #include "det6d/boxes.h"
 #include "det6d/parallel.h"
@@ -38,7 +40,7 @@ constexpr int kMaxFaces = 16;
 constexpr int kMaxFaceVerts = 32;
 
 struct Polyhedron {
-  double v[kMaxVerts][3];
+  Vec3 v[kMaxVerts];
   int nv = 0;
   int face_len[kMaxFaces];
   int face[kMaxFaces][kMaxFaceVerts];
@@ -48,8 +50,6 @@ struct Polyhedron {
 // Faces of a box in OpenPCDet corner order, counter-clockwise seen from outside.
 const int kBoxFaces[6][4] = {{0, 1, 2, 3}, {4, 7, 6, 5}, {0, 4, 5, 1},
                              {2, 6, 7, 3}, {0, 3, 7, 4}, {1, 5, 6, 2}};
-const double kCornerSign[8][3] = {{1, 1, -1}, {1, -1, -1}, {-1, -1, -1}, {-1, 1, -1},
-                                  {1, 1, 1},  {1, -1, 1},  {-1, -1, 1},  {-1, 1, 1}};
 
 inline double cross2(double ax, double ay, double bx, double by) { return ax * by - ay * bx; }
 
@@ -69,13 +69,13 @@ inline double pseudo_angle(double x, double y) {
 enum class ClipResult { kUnchanged, kEmpty, kClipped };
 
 // Keeps the part of `in` with n·x ≤ d (outward normal n) in `out`.
-ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, double eps,
+ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double eps,
                            Polyhedron& out) {
   double s[kMaxVerts];
   signed char cls[kMaxVerts];
   bool any_in = false, any_out = false;
   for (int i = 0; i < in.nv; ++i) {
-    s[i] = (n[0] * in.v[i][0] + n[1] * in.v[i][1] + n[2] * in.v[i][2]) - d;
+    s[i] = n.dot(in.v[i]) - d;
     cls[i] = s[i] > eps ? 1 : (s[i] < -eps ? -1 : 0);
     any_in |= cls[i] < 0;
     any_out |= cls[i] > 0;
@@ -91,8 +91,7 @@ ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, doub
       continue;
     }
     remap[i] = out.nv;
-    for (int a = 0; a < 3; ++a) out.v[out.nv][a] = in.v[i][a];
-    ++out.nv;
+    out.v[out.nv++] = in.v[i];
   }
   // Cap candidates: the vertices on the plane and the new edge points.
   int cap[kMaxVerts];
@@ -108,8 +107,7 @@ ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, doub
       if (key_in[k] == i_in && key_out[k] == j_out) return key_idx[k];
     if (out.nv >= kMaxVerts) capacity_error("vertex");
     const double t = s[i_in] / (s[i_in] - s[j_out]);  // s_in < -eps < eps < s_out: t in (0, 1)
-    for (int a = 0; a < 3; ++a)
-      out.v[out.nv][a] = in.v[i_in][a] + t * (in.v[j_out][a] - in.v[i_in][a]);
+    out.v[out.nv] = in.v[i_in] + t * (in.v[j_out] - in.v[i_in]);
     key_in[nkeys] = i_in;
     key_out[nkeys] = j_out;
     key_idx[nkeys] = out.nv;
@@ -138,26 +136,17 @@ ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, doub
     if (out.nf >= kMaxFaces) capacity_error("face count");
     if (ncap > kMaxFaceVerts) capacity_error("cap");
     // Order the cap counter-clockwise about n (outward): basis (u, w) with u × w = n.
-    double u[3];
-    if (std::fabs(n[0]) < 0.9) {  // u = normalize(n × e_x)
-      u[0] = 0.0, u[1] = n[2], u[2] = -n[1];
-    } else {  // u = normalize(n × e_y)
-      u[0] = -n[2], u[1] = 0.0, u[2] = n[0];
-    }
-    const double un = std::sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2]);
-    for (double& c : u) c /= un;
-    const double w[3] = {n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2],
-                         n[0] * u[1] - n[1] * u[0]};
-    double g[3] = {0.0, 0.0, 0.0};
-    for (int k = 0; k < ncap; ++k)
-      for (int a = 0; a < 3; ++a) g[a] += out.v[cap[k]][a];
-    for (double& c : g) c /= ncap;
+    Vec3 u = std::fabs(n[0]) < 0.9 ? Vec3(0.0, n[2], -n[1])   // n × e_x
+                                   : Vec3(-n[2], 0.0, n[0]);  // n × e_y
+    u /= u.norm();  // not normalized(): that multiplies by 1 / norm, another rounding
+    const Vec3 w = n.cross(u);
+    Vec3 g = Vec3::Zero();
+    for (int k = 0; k < ncap; ++k) g += out.v[cap[k]];
+    g /= static_cast<double>(ncap);
     double ang[kMaxVerts];
     for (int k = 0; k < ncap; ++k) {
-      const double* p = out.v[cap[k]];
-      const double q[3] = {p[0] - g[0], p[1] - g[1], p[2] - g[2]};
-      ang[k] = pseudo_angle(q[0] * u[0] + q[1] * u[1] + q[2] * u[2],
-                            q[0] * w[0] + q[1] * w[1] + q[2] * w[2]);
+      const Vec3 q = out.v[cap[k]] - g;
+      ang[k] = pseudo_angle(q.dot(u), q.dot(w));
     }
     for (int k = 1; k < ncap; ++k) {  // insertion sort: ncap ≤ 12 in practice
       const double ak = ang[k];
@@ -180,13 +169,9 @@ ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, doub
 double polyhedron_volume(const Polyhedron& p) {
   double vol = 0.0;
   for (int f = 0; f < p.nf; ++f) {
-    const double* a = p.v[p.face[f][0]];
-    for (int k = 1; k + 1 < p.face_len[f]; ++k) {
-      const double* b = p.v[p.face[f][k]];
-      const double* c = p.v[p.face[f][k + 1]];
-      vol += a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2]) +
-             a[2] * (b[0] * c[1] - b[1] * c[0]);
-    }
+    const Vec3& a = p.v[p.face[f][0]];
+    for (int k = 1; k + 1 < p.face_len[f]; ++k)
+      vol += a.dot(p.v[p.face[f][k]].cross(p.v[p.face[f][k + 1]]));
   }
   return vol / 6.0;
 }
@@ -232,27 +217,21 @@ inline bool bev_before(const BevBox& a, const BevBox& b) {
   return a.rz < b.rz;
 }
 
+using Vec2 = Eigen::Vector2d;
+
 // One Sutherland–Hodgman pass against the half-plane sign · coord[axis] <= h.
-inline int clip_axis(const double* px, const double* py, int n, int axis, double sign, double h,
-                     double* qx, double* qy) {
+inline int clip_axis(const Vec2* p, int n, int axis, double sign, double h, Vec2* q) {
   double side[kMaxPolygon];
-  const double* u = axis == 0 ? px : py;
-  for (int k = 0; k < n; ++k) side[k] = h - sign * u[k];
+  for (int k = 0; k < n; ++k) side[k] = h - sign * p[k][axis];
   int m = 0;
   for (int k = 0; k < n; ++k) {
     const int j = k + 1 == n ? 0 : k + 1;
     const bool in_k = side[k] >= 0.0, in_j = side[j] >= 0.0;
-    if (in_k) qx[m] = px[k], qy[m] = py[k], ++m;
+    if (in_k) q[m++] = p[k];
     if (in_k != in_j) {  // sides differ in sign, so the denominator is non-zero
       const double t = side[k] / (side[k] - side[j]);
-      if (axis == 0) {
-        qx[m] = sign * h;  // on the clipping line exactly
-        qy[m] = py[k] + t * (py[j] - py[k]);
-      } else {
-        qx[m] = px[k] + t * (px[j] - px[k]);
-        qy[m] = sign * h;
-      }
-      ++m;
+      q[m] = p[k] + t * (p[j] - p[k]);
+      q[m++][axis] = sign * h;  // on the clipping line exactly
     }
   }
   return m;
@@ -261,23 +240,25 @@ inline int clip_axis(const double* px, const double* py, int n, int axis, double
 // Area of rectangle a ∩ rectangle b, clipping a's corners in b's local frame, where b is the
 // axis-aligned [-hx, hx] × [-hy, hy].
 double overlap_in_frame(const BevBox& a, const BevBox& b) {
-  const double dx = a.cx - b.cx, dy = a.cy - b.cy;
-  const double ox = b.c * dx + b.s * dy, oy = -b.s * dx + b.c * dy;  // a's centre in b's frame
+  Eigen::Matrix2d to_b;  // LiDAR → b's frame
+  to_b << b.c, b.s, -b.s, b.c;
+  const Vec2 o = to_b * Vec2(a.cx - b.cx, a.cy - b.cy);  // a's centre in b's frame
   const double c = a.c * b.c + a.s * b.s, s = a.s * b.c - a.c * b.s;  // cos, sin of rz_a - rz_b
-  const double lx[4] = {a.hx, a.hx, -a.hx, -a.hx}, ly[4] = {-a.hy, a.hy, a.hy, -a.hy};  // CCW
-  double px[kMaxPolygon], py[kMaxPolygon], qx[kMaxPolygon], qy[kMaxPolygon];
-  for (int k = 0; k < 4; ++k) {
-    px[k] = ox + (c * lx[k] - s * ly[k]);
-    py[k] = oy + (s * lx[k] + c * ly[k]);
-  }
-  int n = clip_axis(px, py, 4, 0, 1.0, b.hx, qx, qy);
-  if (n > 0) n = clip_axis(qx, qy, n, 0, -1.0, b.hx, px, py);
-  if (n > 0) n = clip_axis(px, py, n, 1, 1.0, b.hy, qx, qy);
-  if (n > 0) n = clip_axis(qx, qy, n, 1, -1.0, b.hy, px, py);
+  Eigen::Matrix2d rot;  // a's frame → b's
+  rot << c, -s, s, c;
+  const Vec2 corners[4] = {{a.hx, -a.hy}, {a.hx, a.hy}, {-a.hx, a.hy}, {-a.hx, -a.hy}};  // CCW
+  Vec2 p[kMaxPolygon], q[kMaxPolygon];
+  for (int k = 0; k < 4; ++k) p[k] = o + rot * corners[k];
+  int n = clip_axis(p, 4, 0, 1.0, b.hx, q);
+  if (n > 0) n = clip_axis(q, n, 0, -1.0, b.hx, p);
+  if (n > 0) n = clip_axis(p, n, 1, 1.0, b.hy, q);
+  if (n > 0) n = clip_axis(q, n, 1, -1.0, b.hy, p);
   if (n < 3) return 0.0;
   double area2 = 0.0;  // shoelace about the first vertex for precision
-  for (int k = 1; k + 1 < n; ++k)
-    area2 += cross2(px[k] - px[0], py[k] - py[0], px[k + 1] - px[0], py[k + 1] - py[0]);
+  for (int k = 1; k + 1 < n; ++k) {
+    const Vec2 e = p[k] - p[0], f = p[k + 1] - p[0];
+    area2 += cross2(e[0], e[1], f[0], f[1]);
+  }
   return std::max(0.0, 0.5 * area2);
 }
 
@@ -300,24 +281,17 @@ void make_solid_box(const double* row, int width, SolidBox& o) {
   for (int k = 0; k < 7; ++k) o.row[k] = row[k];
   o.row[kBoxRy] = ry;
   o.row[kBoxRx] = rx;
-  rotation_matrix(row[kBoxRz], ry, rx, o.r);
-  for (int a = 0; a < 3; ++a) {
-    o.c[a] = row[a];
-    o.h[a] = 0.5 * row[kBoxDx + a];
-    o.lo[a] = o.c[a];
-    o.hi[a] = o.c[a];
-  }
+  o.r = rotation_matrix(row[kBoxRz], ry, rx);
+  o.c = Eigen::Map<const Vec3>(row);
+  o.h = 0.5 * Eigen::Map<const Vec3>(row + kBoxDx);
+  o.lo = o.c;
+  o.hi = o.c;
   for (int k = 0; k < 8; ++k) {
-    const double l0 = kCornerSign[k][0] * o.h[0], l1 = kCornerSign[k][1] * o.h[1],
-                 l2 = kCornerSign[k][2] * o.h[2];
-    for (int a = 0; a < 3; ++a) {
-      // Offsets from the centre first: polyhedron clipping works in centre-relative coordinates.
-      o.corner[k][a] = o.r[a * 3 + 0] * l0 + o.r[a * 3 + 1] * l1 + o.r[a * 3 + 2] * l2;
-      o.lo[a] = std::min(o.lo[a], o.c[a] + o.corner[k][a]);
-      o.hi[a] = std::max(o.hi[a], o.c[a] + o.corner[k][a]);
-    }
+    o.corner[k] = o.r * corner_sign(k).cwiseProduct(o.h);
+    o.lo = o.lo.cwiseMin(o.c + o.corner[k]);
+    o.hi = o.hi.cwiseMax(o.c + o.corner[k]);
   }
-  o.radius = std::sqrt(o.h[0] * o.h[0] + o.h[1] * o.h[1] + o.h[2] * o.h[2]);
+  o.radius = o.h.norm();
   o.valid = row[kBoxDx] > 0.0 && row[kBoxDy] > 0.0 && row[kBoxDz] > 0.0;
   o.volume = o.valid ? row[kBoxDx] * row[kBoxDy] * row[kBoxDz] : 0.0;
   o.upright = ry == 0.0 && rx == 0.0;
@@ -328,31 +302,19 @@ namespace {
 
 // True if one of the 6 face normals of a or b separates the boxes (strictly, beyond eps): the
 // cheap half of the separating-axis test, which rejects most near misses before any clipping.
-bool face_axes_separate(const SolidBox& a, const SolidBox& b, const double* dc, double eps) {
-  double rel[3][3];  // rel[i][j] = a_axis_i · b_axis_j
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j)
-      rel[i][j] = a.r[0 * 3 + i] * b.r[0 * 3 + j] + a.r[1 * 3 + i] * b.r[1 * 3 + j] +
-                  a.r[2 * 3 + i] * b.r[2 * 3 + j];
-  for (int i = 0; i < 3; ++i) {  // a's axes
-    const double d = a.r[0 * 3 + i] * dc[0] + a.r[1 * 3 + i] * dc[1] + a.r[2 * 3 + i] * dc[2];
-    const double rb = std::fabs(rel[i][0]) * b.h[0] + std::fabs(rel[i][1]) * b.h[1] +
-                      std::fabs(rel[i][2]) * b.h[2];
-    if (std::fabs(d) > a.h[i] + rb + eps) return true;
-  }
-  for (int j = 0; j < 3; ++j) {  // b's axes
-    const double d = b.r[0 * 3 + j] * dc[0] + b.r[1 * 3 + j] * dc[1] + b.r[2 * 3 + j] * dc[2];
-    const double ra = std::fabs(rel[0][j]) * a.h[0] + std::fabs(rel[1][j]) * a.h[1] +
-                      std::fabs(rel[2][j]) * a.h[2];
-    if (std::fabs(d) > b.h[j] + ra + eps) return true;
-  }
+bool face_axes_separate(const SolidBox& a, const SolidBox& b, const Vec3& dc, double eps) {
+  const Mat3 rel = a.r.transpose() * b.r;  // rel(i, j) = a's axis i · b's axis j
+  const Mat3 abs_rel = rel.cwiseAbs();
+  for (int i = 0; i < 3; ++i)  // a's axes
+    if (std::fabs(a.r.col(i).dot(dc)) > a.h[i] + abs_rel.row(i).dot(b.h) + eps) return true;
+  for (int j = 0; j < 3; ++j)  // b's axes
+    if (std::fabs(b.r.col(j).dot(dc)) > b.h[j] + abs_rel.col(j).dot(a.h) + eps) return true;
   return false;
 }
 
 double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
-  // Coordinates relative to a's centre.
-  const double dc[3] = {b.c[0] - a.c[0], b.c[1] - a.c[1], b.c[2] - a.c[2]};
-  const double dist = std::sqrt(dc[0] * dc[0] + dc[1] * dc[1] + dc[2] * dc[2]);
+  const Vec3 dc = b.c - a.c;  // coordinates relative to a's centre
+  const double dist = dc.norm();
   if (dist >= a.radius + b.radius) return 0.0;
   // A separating face plane means an empty (or, within eps, flat) intersection: volume 0.
   const double eps = kPlaneRelEps * (dist + a.radius + b.radius);
@@ -361,8 +323,7 @@ double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
   Polyhedron* cur = &p[0];
   Polyhedron* nxt = &p[1];
   cur->nv = 8;
-  for (int k = 0; k < 8; ++k)
-    for (int c = 0; c < 3; ++c) cur->v[k][c] = a.corner[k][c];
+  for (int k = 0; k < 8; ++k) cur->v[k] = a.corner[k];
   cur->nf = 6;
   for (int f = 0; f < 6; ++f) {
     cur->face_len[f] = 4;
@@ -370,9 +331,8 @@ double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
   }
   for (int axis = 0; axis < 3; ++axis) {
     for (int sign = -1; sign <= 1; sign += 2) {
-      const double nrm[3] = {sign * b.r[0 * 3 + axis], sign * b.r[1 * 3 + axis],
-                             sign * b.r[2 * 3 + axis]};
-      const double d = (nrm[0] * dc[0] + nrm[1] * dc[1] + nrm[2] * dc[2]) + b.h[axis];
+      const Vec3 nrm = static_cast<double>(sign) * b.r.col(axis);
+      const double d = nrm.dot(dc) + b.h[axis];
       const ClipResult res = clip_polyhedron(*cur, nrm, d, eps, *nxt);
       if (res == ClipResult::kEmpty) return 0.0;
       if (res == ClipResult::kClipped) std::swap(cur, nxt);
