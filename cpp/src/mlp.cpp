@@ -17,6 +17,7 @@
 #include <memory>
 #include <vector>
 
+#include "aligned.h"
 #include "det6d/common.h"
 #include "det6d/parallel.h"
 
@@ -42,32 +43,16 @@ inline int tile_rows(int groups) { return groups <= 2 ? 12 : 6; }
 constexpr std::int64_t kTargetRows = 96;
 constexpr std::int64_t kKc = 2048;
 
-std::int64_t round_up(std::int64_t v, std::int64_t m) { return (v + m - 1) / m * m; }
-
-// float buffer whose data() is 64-byte aligned, so every 16-float group is one cache line (an
-// unaligned zmm load that splits two lines costs about twice as much). Not zero-filled unless
-// asked: the per-call worker blocks (up to 1.3 MB each for the head) are written before read.
-class AlignedFloats {
- public:
-  void resize(std::int64_t n, bool zero = false) {
-    v_.reset(zero ? new float[static_cast<size_t>(n + kLanes)]()
-                  : new float[static_cast<size_t>(n + kLanes)]);
-    const auto addr = reinterpret_cast<std::uintptr_t>(v_.get());
-    p_ = v_.get() + ((64 - addr % 64) % 64) / sizeof(float);
-  }
-  float* data() { return p_; }
-  const float* data() const { return p_; }
-
- private:
-  std::unique_ptr<float[]> v_;
-  float* p_ = nullptr;
-};
+using detail::round_up;
+// AlignedBuffer is not zero-filled unless asked: the per-call worker blocks (up to 1.3 MB each
+// for the head) are written before they are read.
+using detail::AlignedBuffer;
 
 // One layer, weights packed panel by panel: panel p covers columns [64 p, 64 p + width_p), holds
 // (cin, 16 * groups_p) floats (zero padded) and a bias of 16 * groups_p floats (zero padded).
 struct PackedLayer {
   std::int64_t cin = 0, cout = 0, ld = 0;  // ld: row stride of this layer's output block
-  AlignedFloats w, b;
+  AlignedBuffer<float> w, b;
   std::vector<std::int64_t> w_off, b_off, col0;
   std::vector<int> groups;
 };
@@ -88,8 +73,8 @@ PackedLayer pack(const DenseLayer& l) {
     wn += l.cin * g * kLanes;
     bn += g * kLanes;
   }
-  p.w.resize(wn, true);  // zero padding columns
-  p.b.resize(bn, true);
+  p.w.reset(wn, true);  // zero padding columns
+  p.b.reset(bn, true);
   for (size_t q = 0; q < p.groups.size(); ++q) {
     const std::int64_t c0 = p.col0[q], pw = p.groups[q] * kLanes;
     const std::int64_t width = std::min<std::int64_t>(pw, l.cout - c0);
@@ -486,21 +471,21 @@ void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* cent
   // way: 112-113 MB for a 5-frame KITTI run).
   struct Workspace {
     std::unique_ptr<float[]> xbuf;
-    AlignedFloats hbuf[2];
+    AlignedBuffer<float> hbuf[2];
     std::vector<float*> orow;
   };
   std::vector<Workspace> spaces(static_cast<size_t>(workers));
   for (auto& ws : spaces) {
     ws.xbuf.reset(new float[static_cast<size_t>(cap * c0)]);
     if (num_layers > 0) {
-      ws.hbuf[0].resize(cap * max_ld);
-      ws.hbuf[1].resize(cap * max_ld);
+      ws.hbuf[0].reset(cap * max_ld);
+      ws.hbuf[1].reset(cap * max_ld);
     }
     ws.orow.resize(static_cast<size_t>(cap));
   }
   auto worker = [&](Workspace& ws) {
     std::unique_ptr<float[]>& xbuf = ws.xbuf;
-    AlignedFloats* hbuf = ws.hbuf;
+    AlignedBuffer<float>* hbuf = ws.hbuf;
     std::vector<float*>& orow = ws.orow;
     auto flush = [&](std::int64_t rows) {
       {

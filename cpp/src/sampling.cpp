@@ -21,6 +21,7 @@
 #include <utility>
 #include <vector>
 
+#include "aligned.h"
 #include "det6d/parallel.h"
 
 #if defined(__GNUC__) && !defined(__clang__)
@@ -39,27 +40,8 @@ constexpr std::int32_t kBigIdx = std::numeric_limits<std::int32_t>::max();
 // Pad entries have temp = score = -1 so they never win an argmax over real values (>= 0).
 constexpr float kPadValue = -1.0f;
 
-Index round_up(Index v, Index k) { return (v + k - 1) / k * k; }
-
-// 64-byte aligned buffer (full-vector loads never cross a cache line).
-template <typename T>
-class ABuf {
- public:
-  void reset(Index n) {
-    const size_t bytes = static_cast<size_t>(round_up(std::max<Index>(n, 1) * sizeof(T), 64));
-    p_.reset(static_cast<T*>(::operator new[](bytes, std::align_val_t{64})));
-  }
-  T* data() { return p_.get(); }
-  const T* data() const { return p_.get(); }
-  T& operator[](Index i) { return p_.get()[i]; }
-  const T& operator[](Index i) const { return p_.get()[i]; }
-
- private:
-  struct Del {
-    void operator()(T* p) const { ::operator delete[](p, std::align_val_t{64}); }
-  };
-  std::unique_ptr<T, Del> p_;
-};
+using detail::round_up;
+using detail::AlignedBuffer;
 
 // DET6D_SCALAR_FPS forces the scalar fallback (used to check it against the vector path).
 #if (defined(__GNUC__) || defined(__clang__)) && !defined(DET6D_SCALAR_FPS)
@@ -197,15 +179,15 @@ struct Leaves {
   Index groups = 0;          // num_pad / kW
   Index groups_pad = 0;      // groups rounded up to kW
   std::vector<Index> begin;  // leaf l owns entries [begin[l], begin[l + 1]), a multiple of kW
-  ABuf<float> x, y, z, t;    // coordinates and current min distance
-  ABuf<float> w, s;          // S-FPS only: weights and current scores
-  ABuf<std::int32_t> orig;   // local index of each entry (kBigIdx for pads)
+  AlignedBuffer<float> x, y, z, t;    // coordinates and current min distance
+  AlignedBuffer<float> w, s;          // S-FPS only: weights and current scores
+  AlignedBuffer<std::int32_t> orig;   // local index of each entry (kBigIdx for pads)
   // Per leaf (index l) and per group (index g, the same layout): box, max temp (the pruning
   // bound), max score (S-FPS; equals max temp for D-FPS) and the lowest local index attaining it.
-  ABuf<float> bx0, bx1, by0, by1, bz0, bz1, tmax, smax;
-  ABuf<std::int32_t> sarg;
-  ABuf<float> gx0, gx1, gy0, gy1, gz0, gz1, gtmax, gsmax;
-  ABuf<std::int32_t> gsarg;
+  AlignedBuffer<float> bx0, bx1, by0, by1, bz0, bz1, tmax, smax;
+  AlignedBuffer<std::int32_t> sarg;
+  AlignedBuffer<float> gx0, gx1, gy0, gy1, gz0, gz1, gtmax, gsmax;
+  AlignedBuffer<std::int32_t> gsarg;
   std::vector<unsigned char> tiny;  // S-FPS: leaf holds a weight below 1e-12 (double path)
 };
 
@@ -755,7 +737,7 @@ template <int V>
 DET6D_FFPS_INLINE void ffps_kernel(const float* xyz, const float* feat, Index n, Index c, Index m,
                                    float gamma, Index offset, Index* out) {
   const Index np = round_up(n, kW);
-  ABuf<float> x, y, z, t, acc, f;
+  AlignedBuffer<float> x, y, z, t, acc, f;
   x.reset(np);
   y.reset(np);
   z.reset(np);
