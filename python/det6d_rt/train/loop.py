@@ -147,6 +147,9 @@ class Trainer:
         self.is_main = self.rank == 0
         if args.threads:
             torch.set_num_threads(int(args.threads))
+            from .. import ops
+
+            ops.set_num_threads(int(args.threads))  # the point ops and fused training kernels
         self.device = _device(args.device, self.rank)
         if args.amp not in (None, "bf16"):
             raise ValueError(f"--amp: expected bf16 (or nothing), got {args.amp!r}")
