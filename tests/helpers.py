@@ -49,3 +49,22 @@ def child_env(**extra) -> dict:
     env = {**os.environ, **{k: str(v) for k, v in extra.items()}}
     env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
     return env
+
+
+def random_artifact(folder, seed: int, name: str = "artifact", **export_kw):
+    """An artifact of the default config exported from seeded RANDOM weights into folder/name (the
+    checkpoint beside it, folder/random.pth); skips the test without the export extra. For the
+    mechanism tests (runtime, zoo, demo): the weights mean nothing."""
+    import pytest
+
+    pytest.importorskip("torch")
+    pytest.importorskip("onnx")
+    from pathlib import Path
+
+    from det6d_export.exporter import export_artifact
+    from det6d_export.random_checkpoint import write_random_checkpoint
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ckpt = write_random_checkpoint(folder / "random.pth", seed=seed)
+    return export_artifact(ckpt, out=folder / name, log=lambda s: None, **export_kw)

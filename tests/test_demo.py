@@ -13,18 +13,13 @@ import numpy as np
 import pytest
 from det6d_rt import demo, zoo
 from det6d_rt.sim.demo import DEMO, FILE, load_demo_scene
+from helpers import random_artifact
 
 
 @pytest.fixture(scope="module")
 def demo_zoo(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from det6d_export.exporter import export_artifact
-    from det6d_export.random_checkpoint import write_random_checkpoint
-
     root = tmp_path_factory.mktemp("demo_zoo")
-    ckpt = write_random_checkpoint(root / "random.pth", seed=5)
-    export_artifact(ckpt, out=root / "models" / demo.SHIPPED_MODEL, log=lambda s: None)
+    random_artifact(root / "models", seed=5, name=demo.SHIPPED_MODEL)
     return root / "models"
 
 

@@ -11,22 +11,20 @@ import numpy as np
 import pytest
 from det6d_rt import ops
 from det6d_rt.runtime import ArtifactError
+from helpers import random_artifact
 
 MLPS = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 
 
 @pytest.fixture(scope="module")
 def artifacts(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
     from det6d_export.exporter import export_artifact
-    from det6d_export.random_checkpoint import write_random_checkpoint
 
     root = tmp_path_factory.mktemp("fused_only")
-    ckpt = write_random_checkpoint(root / "random.pth", seed=6)
-    full = export_artifact(ckpt, out=root / "full", log=lambda s: None)
-    lean = export_artifact(ckpt, out=root / "lean", log=lambda s: None, mlp_graphs=False)
-    return ckpt, full, lean
+    full = random_artifact(root, seed=6, name="full")
+    lean = export_artifact(root / "random.pth", out=root / "lean", log=lambda s: None,
+                           mlp_graphs=False)
+    return root / "random.pth", full, lean
 
 
 def _size(folder, skip=()):

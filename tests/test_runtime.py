@@ -11,21 +11,14 @@ import threading
 import numpy as np
 import pytest
 
-from helpers import child_env
+from helpers import child_env, random_artifact
 
 ENV = child_env()  # the child imports the same det6d_rt as this process
 
 
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from det6d_export.exporter import export_artifact
-    from det6d_export.random_checkpoint import write_random_checkpoint
-
-    d = tmp_path_factory.mktemp("rt")
-    ckpt = write_random_checkpoint(d / "random.pth", seed=5)
-    return export_artifact(ckpt, out=d / "artifact", log=lambda s: None)
+    return random_artifact(tmp_path_factory.mktemp("rt"), seed=5)
 
 
 @pytest.fixture(scope="module")

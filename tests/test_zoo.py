@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from det6d_rt import zoo
 from det6d_rt.runtime import ArtifactError
+from helpers import random_artifact
 
 REPO = Path(__file__).resolve().parents[1]
 NAME = "random_weights_test"
@@ -21,15 +22,9 @@ NAME = "random_weights_test"
 
 @pytest.fixture(scope="module")
 def zoo_dir(tmp_path_factory):
-    pytest.importorskip("torch")
-    pytest.importorskip("onnx")
-    from det6d_export.exporter import export_artifact
-    from det6d_export.random_checkpoint import write_random_checkpoint
-
     root = tmp_path_factory.mktemp("zoo")
-    ckpt = write_random_checkpoint(root / "random.pth", seed=4)
-    export_artifact(ckpt, out=root / "models" / NAME, log=lambda s: None)
-    (root / "random.pth").unlink()
+    random_artifact(root / "models", seed=4, name=NAME)
+    (root / "models" / "random.pth").unlink()
     (root / "models" / "no_manifest").mkdir()
     (root / "models" / "no_manifest" / "README.md").write_text("not an artifact\n")
     bad = root / "models" / "broken"
