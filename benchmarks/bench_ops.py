@@ -6,8 +6,8 @@ same run on the same input, and returns table rows (median ms, ratios). Run:
     PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping] [--quick]
 
 (`taskset` pins the single-thread rows to one core; multi-thread rows are skipped when only one
-core is available; `DET6D_FPS_VECTOR_WIDTH=8` or `4` times the AVX2 / SSE2 FPS kernels on an
-AVX-512 machine; `DET6D_BQ_ISA=avx2` or `=scalar` does the same for the ball-query kernels.)
+core is available; `DET6D_ISA=avx2` or `=portable` times the AVX2 / portable kernels (8 / 4 FPS
+lanes, ball query, MLP) on a wider machine.)
 Machines here are shared and noisy: read medians and ratios, not absolute
 numbers. The JSON goes to benchmarks/results/bench_ops.json.
 """
@@ -435,7 +435,7 @@ def main(argv=None) -> None:
     ctx = make_context(args.quick)
     width = _ext._fps_vector_width()
     print(f"input: {ctx['source']} {ctx['points'].shape}; cores available: {_cores()}; "
-          f"FPS kernel lanes: {width} (DET6D_FPS_VECTOR_WIDTH=8/4 selects AVX2/SSE2)")
+          f"FPS kernel lanes: {width} (DET6D_ISA=avx2 / portable selects 8 / 4)")
     rows: List[Dict] = []
     for sec in SECTIONS:
         if sec.__name__.replace("section_", "") in args.sections:

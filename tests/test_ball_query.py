@@ -332,16 +332,16 @@ print("ok")
 """
 
 
-@pytest.mark.parametrize("isa", ["scalar", "avx2"])
+@pytest.mark.parametrize("isa", ["portable", "avx2"])
 def test_kernels_below_avx512(isa):
-    # Kernels are chosen at run time from the CPU; DET6D_BQ_ISA caps the choice so that the AVX2 and
+    # Kernels are chosen at run time from the CPU; DET6D_ISA caps the choice so that the AVX2 and
     # portable kernels, which machines without AVX-512 run, are checked here too. A fresh
     # interpreter, because the choice is made once per process.
     import os
     import subprocess
     import sys
 
-    env = dict(os.environ, DET6D_BQ_ISA=isa)
+    env = dict(os.environ, DET6D_ISA=isa)
     out = subprocess.run([sys.executable, "-c", _PORTABLE_CHECK], env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
@@ -432,7 +432,7 @@ def test_multi_equals_single_property(pts, balls):
         assert_same_indices(idx, ref_idx)
 
 
-@pytest.mark.parametrize("isa", ["native", "avx2", "scalar"])
+@pytest.mark.parametrize("isa", ["native", "avx2", "portable"])
 def test_multi_batch_threads_and_kernels(rng, isa):
     import os
     import subprocess
@@ -457,7 +457,7 @@ print("ok")
 """
     env = dict(os.environ)
     if isa != "native":
-        env["DET6D_BQ_ISA"] = isa
+        env["DET6D_ISA"] = isa
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
@@ -558,7 +558,7 @@ print("ok")
 """
 
 
-@pytest.mark.parametrize("isa", ["native", "avx2", "scalar"])
+@pytest.mark.parametrize("isa", ["native", "avx2", "portable"])
 def test_non_finite_points_and_centres_are_never_hits(isa):
     # The private kernel (the runtime passes network vote centres, which may be NaN) never indexes
     # out of bounds: a NaN / Inf point is never a hit and a NaN / Inf centre has none, exactly as if
@@ -569,7 +569,7 @@ def test_non_finite_points_and_centres_are_never_hits(isa):
 
     env = dict(os.environ)
     if isa != "native":
-        env["DET6D_BQ_ISA"] = isa
+        env["DET6D_ISA"] = isa
     out = subprocess.run([sys.executable, "-c", _NON_FINITE_CHECK], env=env, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -112,14 +112,14 @@ def test_threads_out_buffer_and_isa_paths_give_same_bits():
         "import os, sys, numpy as np; sys.path.insert(0, 'tests')\n"
         "from test_runtime_mlp import make_case\n"
         "from det6d_rt import ops\n"
-        "if os.environ['DET6D_MLP_ISA'] == 'scalar': assert not ops.mlp_max_has_fast_path()\n"
+        "if os.environ['DET6D_ISA'] == 'portable': assert not ops.mlp_max_has_fast_path()\n"
         "np.save(sys.argv[1], ops.mlp_max_hoisted(*make_case([32, 48, 80], m=301, seed=3)))\n"
         "np.save(sys.argv[1] + '.k.npy', ops.mlp_max_hoisted(*make_case([2050, 17], n=40, m=6)))\n"
     )
     wide = ops.mlp_max_hoisted(*make_case([2050, 17], n=40, m=6))
-    for isa in ("avx2", "scalar"):
+    for isa in ("avx2", "portable"):
         out = Path(os.environ.get("TMPDIR", "/tmp")) / f"mlp_{isa}_{os.getpid()}.npy"
-        env = child_env(DET6D_MLP_ISA=isa)
+        env = child_env(DET6D_ISA=isa)
         subprocess.run([sys.executable, "-c", code, str(out)], cwd=REPO, env=env, check=True)
         try:
             np.testing.assert_array_equal(np.load(out), one, err_msg=isa)

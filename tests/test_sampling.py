@@ -567,7 +567,7 @@ def test_private_module_rejects_bad_calls_without_crashing():
 
 # ------------------------------------------------------------------------------------------------
 # Every kernel width (AVX-512 / AVX2 / SSE2) gives the same picks. The width is chosen once per
-# process, so narrower paths run in a subprocess with DET6D_FPS_VECTOR_WIDTH.
+# process, so narrower paths run in a subprocess with DET6D_ISA (avx2: 8 lanes, portable: 4).
 
 
 def _exactness_suite(case_a: str = "") -> None:
@@ -641,7 +641,7 @@ def test_narrow_kernel_widths_give_the_same_picks(width, request):
     except pytest.skip.Exception:
         case_a = ""
     here = Path(__file__).resolve().parent
-    env = dict(os.environ, DET6D_FPS_VECTOR_WIDTH=str(width))
+    env = dict(os.environ, DET6D_ISA={8: "avx2", 4: "portable"}[width])
     env["PYTHONPATH"] = os.pathsep.join([str(here)] + [p for p in sys.path if p])
     code = f"from test_sampling import _exactness_suite; _exactness_suite({case_a!r})"
     res = subprocess.run(

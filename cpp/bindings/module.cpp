@@ -2,6 +2,9 @@
 // Each family lives in its own bind_<family>.cpp; adding an op means adding one def there.
 #include <pybind11/pybind11.h>
 
+#include <string>
+
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
 namespace py = pybind11;
@@ -21,6 +24,10 @@ PYBIND11_MODULE(_ext, m) {
         "Set the number of threads the C++ ops may use (>= 1).");
   m.def("get_num_threads", &det6d::get_num_threads, "Threads the C++ ops may use.");
   m.def("hardware_threads", &det6d::hardware_threads, "Hardware threads reported by the OS.");
+  m.def(
+      "cpu_isa", [] { return std::string(det6d::isa_name(det6d::cpu_isa())); },
+      "Instruction set the kernels use in this process: 'avx512', 'avx2' or 'portable' (the CPU's "
+      "widest, capped by the environment variable DET6D_ISA=avx2|portable).");
   det6d_py::bind_sampling(m);
   det6d_py::bind_neighbors(m);
   det6d_py::bind_boxes(m);

@@ -14,6 +14,7 @@
 #endif
 
 #include "det6d/common.h"
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
@@ -66,8 +67,8 @@ inline bool finite3(float x, float y, float z) {
 }
 
 // Bounds of the finite points; lo > hi (+Inf / -Inf) when there is none.
-DET6D_TARGET_CLONES
-void bounds(const float* xyz, std::int64_t n, float* lo, float* hi) {
+DET6D_MULTIVERSIONED(void, bounds, (const float* xyz, std::int64_t n, float* lo, float* hi),
+                      (xyz, n, lo, hi)) {
   const float inf = std::numeric_limits<float>::infinity();
   float lx = inf, ly = inf, lz = inf, hx = -inf, hy = -inf, hz = -inf;
   for (std::int64_t i = 0; i < n; ++i) {
@@ -92,8 +93,8 @@ inline std::int32_t axis_cell(float v, double o, double inv, double top) {
   return static_cast<std::int32_t>(u);
 }
 
-DET6D_TARGET_CLONES
-void point_buckets(const float* xyz, std::int64_t n, const Grid& g, std::uint32_t* out) {
+DET6D_MULTIVERSIONED(void, point_buckets, (const float* xyz, std::int64_t n, const Grid& g, std::uint32_t* out),
+                      (xyz, n, g, out)) {
   const double ox = g.origin[0], oy = g.origin[1], oz = g.origin[2], inv = g.inv_cell;
   const double tx = static_cast<double>(g.dims[0] - 1), ty = static_cast<double>(g.dims[1] - 1),
                tz = static_cast<double>(g.dims[2] - 1);
@@ -279,26 +280,14 @@ __attribute__((target("avx512f,popcnt"))) void scan_avx512(const Grid& g, const 
 
 #endif
 
-// Kernel level, chosen once per process from the CPU; DET6D_BQ_ISA=scalar|avx2 caps it (tests use
-// it to cover the portable and AVX2 kernels on an AVX-512 machine).
-enum class Isa { kScalar, kAvx2, kAvx512 };
-
-Isa detect_isa() {
-  Isa best = Isa::kScalar;
-#ifdef DET6D_BQ_X86
-  __builtin_cpu_init();
-  if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("popcnt")) best = Isa::kAvx2;
-  if (best == Isa::kAvx2 && __builtin_cpu_supports("avx512f")) best = Isa::kAvx512;
-#endif
-  const char* cap = std::getenv("DET6D_BQ_ISA");
-  if (cap != nullptr && std::strcmp(cap, "scalar") == 0) best = Isa::kScalar;
-  if (cap != nullptr && std::strcmp(cap, "avx2") == 0 && best == Isa::kAvx512) best = Isa::kAvx2;
-  return best;
-}
-
+// Kernel level: the process's cpu_isa() (det6d/cpu.h; DET6D_ISA caps it), portable where the
+// intrinsics kernels are not compiled.
 Isa kernel_isa() {
-  static const Isa isa = detect_isa();
-  return isa;
+#ifdef DET6D_BQ_X86
+  return cpu_isa();
+#else
+  return Isa::kPortable;
+#endif
 }
 
 #ifdef DET6D_BQ_X86

@@ -6,6 +6,7 @@
 #include <type_traits>
 
 #include "det6d/common.h"
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
 namespace det6d {
@@ -22,11 +23,8 @@ inline void check_index(std::int64_t j, std::int64_t n, std::int64_t b, std::int
 // Rows [p - centre, f] of centres [begin, end) of one cloud; the subtraction is the same single
 // float32 op as numpy's. po == nullptr: padded (all K slots, row i * K + s); else ragged (the
 // po[i + 1] - po[i] real hits, rows from po[i]).
-DET6D_TARGET_CLONES
-void gather_chunk(const float* __restrict px, const float* __restrict pf, std::int64_t c,
-                  const float* __restrict pc, const std::int64_t* pi, const std::int64_t* po,
-                  std::int64_t b, std::int64_t n, std::int64_t k, std::int64_t begin,
-                  std::int64_t end, float* __restrict out) {
+DET6D_MULTIVERSIONED(void, gather_chunk, (const float* __restrict px, const float* __restrict pf, std::int64_t c, const float* __restrict pc, const std::int64_t* pi, const std::int64_t* po, std::int64_t b, std::int64_t n, std::int64_t k, std::int64_t begin, std::int64_t end, float* __restrict out),
+                      (px, pf, c, pc, pi, po, b, n, k, begin, end, out)) {
   const std::int64_t w = 3 + c;
   for (std::int64_t i = begin; i < end; ++i) {
     const std::int64_t cnt = po != nullptr ? po[i + 1] - po[i] : k;
@@ -48,10 +46,8 @@ void gather_chunk(const float* __restrict px, const float* __restrict pf, std::i
 // dispatch costs nothing and the channel loops vectorise for the best ISA. k > 0: centre i's hits
 // are pi[i * k + s] (ball-query layout); k == 0: they are pi[po[i] + s] (one source row per
 // output row, the flat layout of the training step).
-DET6D_TARGET_CLONES
-void hoisted_chunk(const float* __restrict pt, const float* __restrict ct, std::int64_t c,
-                   const std::int64_t* pi, const std::int64_t* po, std::int64_t b, std::int64_t n,
-                   std::int64_t k, std::int64_t begin, std::int64_t end, float* __restrict rows) {
+DET6D_MULTIVERSIONED(void, hoisted_chunk, (const float* __restrict pt, const float* __restrict ct, std::int64_t c, const std::int64_t* pi, const std::int64_t* po, std::int64_t b, std::int64_t n, std::int64_t k, std::int64_t begin, std::int64_t end, float* __restrict rows),
+                      (pt, ct, c, pi, po, b, n, k, begin, end, rows)) {
   const char* name = k > 0 ? "indices" : "src";
   for (std::int64_t i = begin; i < end; ++i) {
     const std::int64_t cnt = po[i + 1] - po[i];
@@ -141,16 +137,13 @@ inline __attribute__((always_inline)) void segment_max_rows(const float* __restr
   }
 }
 
-DET6D_TARGET_CLONES
-void segment_max_chunk(const float* __restrict values, std::int64_t c, const std::int64_t* offsets,
-                       std::int64_t begin, std::int64_t end, float* __restrict out) {
+DET6D_MULTIVERSIONED(void, segment_max_chunk, (const float* __restrict values, std::int64_t c, const std::int64_t* offsets, std::int64_t begin, std::int64_t end, float* __restrict out),
+                      (values, c, offsets, begin, end, out)) {
   segment_max_rows<false>(values, c, offsets, begin, end, out, nullptr);
 }
 
-DET6D_TARGET_CLONES
-void segment_argmax_chunk(const float* __restrict values, std::int64_t c,
-                          const std::int64_t* offsets, std::int64_t begin, std::int64_t end,
-                          float* __restrict out, std::int64_t* __restrict argmax) {
+DET6D_MULTIVERSIONED(void, segment_argmax_chunk, (const float* __restrict values, std::int64_t c, const std::int64_t* offsets, std::int64_t begin, std::int64_t end, float* __restrict out, std::int64_t* __restrict argmax),
+                      (values, c, offsets, begin, end, out, argmax)) {
   segment_max_rows<true>(values, c, offsets, begin, end, out, argmax);
 }
 
@@ -175,10 +168,8 @@ void segment_max_backward_chunk(const float* __restrict grad, const std::int64_t
 // Index-add of the rows of segments [begin, end) whose source point lies in [j0, j1) into
 // grad_point (N, C), and minus the per-segment sum into grad_center. Rows are visited in order, so
 // each sum's order is that of the rows whatever the split (deterministic results).
-DET6D_TARGET_CLONES
-void hoisted_point_grad(const float* __restrict grad, const std::int64_t* src, std::int64_t t,
-                        std::int64_t c, std::int64_t n, std::int64_t j0, std::int64_t j1,
-                        float* __restrict grad_point) {
+DET6D_MULTIVERSIONED(void, hoisted_point_grad, (const float* __restrict grad, const std::int64_t* src, std::int64_t t, std::int64_t c, std::int64_t n, std::int64_t j0, std::int64_t j1, float* __restrict grad_point),
+                      (grad, src, t, c, n, j0, j1, grad_point)) {
   std::fill(grad_point + j0 * c, grad_point + j1 * c, 0.0f);
   for (std::int64_t r = 0; r < t; ++r) {
     const std::int64_t j = src[r];
@@ -191,9 +182,8 @@ void hoisted_point_grad(const float* __restrict grad, const std::int64_t* src, s
   }
 }
 
-DET6D_TARGET_CLONES
-void hoisted_center_grad(const float* __restrict grad, std::int64_t c, const std::int64_t* offsets,
-                         std::int64_t begin, std::int64_t end, float* __restrict grad_center) {
+DET6D_MULTIVERSIONED(void, hoisted_center_grad, (const float* __restrict grad, std::int64_t c, const std::int64_t* offsets, std::int64_t begin, std::int64_t end, float* __restrict grad_center),
+                      (grad, c, offsets, begin, end, grad_center)) {
   for (std::int64_t s = begin; s < end; ++s) {
     float* d = grad_center + s * c;
     for (std::int64_t q = 0; q < c; ++q) d[q] = 0.0f;

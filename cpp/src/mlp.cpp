@@ -19,6 +19,7 @@
 
 #include "aligned.h"
 #include "det6d/common.h"
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
@@ -319,20 +320,11 @@ void tile_avx2(const Tile& t, int rows, int groups) {
 #pragma GCC pop_options
 #endif  // DET6D_MLP_X86
 
-// 2: AVX-512F, 1: AVX2 + FMA, 0: portable. DET6D_MLP_ISA=avx2 / =scalar caps it (tests).
+// 2: AVX-512F, 1: AVX2 + FMA, 0: portable — the process's cpu_isa() (det6d/cpu.h; DET6D_ISA caps
+// it), portable where the intrinsics kernels are not compiled.
 int kernel_isa() {
 #ifdef DET6D_MLP_X86
-  static const int isa = [] {
-    __builtin_cpu_init();
-    int best = 0;
-    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) best = 1;
-    if (best == 1 && __builtin_cpu_supports("avx512f")) best = 2;
-    const char* env = std::getenv("DET6D_MLP_ISA");
-    if (env != nullptr && std::strcmp(env, "scalar") == 0) best = 0;
-    if (env != nullptr && std::strcmp(env, "avx2") == 0) best = std::min(best, 1);
-    return best;
-  }();
-  return isa;
+  return static_cast<int>(cpu_isa());
 #else
   return 0;
 #endif
@@ -353,9 +345,8 @@ void run_tile(const Tile& t, int rows, int groups, int isa) {
   tile_scalar(t, rows, groups);
 }
 
-DET6D_TARGET_CLONES
-void gather_rows(const float* pt, const float* ct, std::int64_t c0, const std::int64_t* idx,
-                 std::int64_t cnt, float* x) {
+DET6D_MULTIVERSIONED(void, gather_rows, (const float* pt, const float* ct, std::int64_t c0, const std::int64_t* idx, std::int64_t cnt, float* x),
+                      (pt, ct, c0, idx, cnt, x)) {
   for (std::int64_t r = 0; r < cnt; ++r) {
     if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
     const float* p = pt + idx[r] * c0;
@@ -367,8 +358,8 @@ void gather_rows(const float* pt, const float* ct, std::int64_t c0, const std::i
   }
 }
 
-DET6D_TARGET_CLONES
-void max_rows(const float* x, std::int64_t rows, std::int64_t c, float* out) {
+DET6D_MULTIVERSIONED(void, max_rows, (const float* x, std::int64_t rows, std::int64_t c, float* out),
+                      (x, rows, c, out)) {
   for (std::int64_t r = 0; r < rows; ++r) {
     for (std::int64_t j = 0; j < c; ++j) out[j] = x[r * c + j] > out[j] ? x[r * c + j] : out[j];
   }
@@ -378,8 +369,8 @@ void max_rows(const float* x, std::int64_t rows, std::int64_t c, float* out) {
 
 bool mlp_max_has_fast_path() { return kernel_isa() > 0; }
 
-DET6D_TARGET_CLONES
-void center_terms(const float* xyz, std::int64_t m, const float* wx, std::int64_t c, float* out) {
+DET6D_MULTIVERSIONED(void, center_terms, (const float* xyz, std::int64_t m, const float* wx, std::int64_t c, float* out),
+                      (xyz, m, wx, c, out)) {
   const float* w0 = wx;
   const float* w1 = wx + c;
   const float* w2 = wx + 2 * c;

@@ -2,8 +2,9 @@
 //
 // The hot loops use GCC/Clang vector extensions: templates on the lane count V, instantiated at the
 // native width of each ISA (V = 16 AVX-512, 8 AVX2, 4 SSE2/NEON) inside one entry point per ISA that
-// is picked at run time. (DET6D_TARGET_CLONES does not fit here: a fixed wide vector type that the
-// compiler must split for a narrower clone is lowered lane by lane through memory, ~8x slower.)
+// follows cpu_isa() (det6d/cpu.h). (DET6D_MULTIVERSIONED does not fit here: a fixed wide vector
+// type that the compiler must split for a narrower clone is lowered lane by lane through memory,
+// ~8x slower; so each width is its own instantiation.)
 // Every lane computes exactly the scalar expression of the reference (no reassociation, no FMA), so
 // all widths and the scalar fallback give identical bits.
 #include "det6d/sampling.h"
@@ -21,6 +22,7 @@
 #include <utility>
 #include <vector>
 
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 #include "kd_leaves.h"
 #include "simd_vec.h"
@@ -412,18 +414,16 @@ DET6D_FFPS_INLINE void ffps_kernel(const float* xyz, const float* feat, Index n,
 
 #if DET6D_HAVE_VEC && (defined(__x86_64__) || defined(__i386__))
 #define DET6D_X86_DISPATCH 1
+// Lanes of the process's cpu_isa() (det6d/cpu.h; DET6D_ISA caps it): 16 AVX-512, 8 AVX2, 4 SSE2.
 int vector_width() {
-  static const int width = [] {
-    __builtin_cpu_init();
-    int w = __builtin_cpu_supports("avx512f") ? 16 : __builtin_cpu_supports("avx2") ? 8 : 4;
-    // Tests and benchmarks may ask for a narrower path (never a wider one: that could fault).
-    if (const char* env = std::getenv("DET6D_FPS_VECTOR_WIDTH")) {
-      const int want = std::atoi(env);
-      if (want == 4 || want == 8) w = std::min(w, want);
-    }
-    return w;
-  }();
-  return width;
+  switch (cpu_isa()) {
+    case Isa::kAvx512:
+      return 16;
+    case Isa::kAvx2:
+      return 8;
+    default:
+      return 4;
+  }
 }
 #define DET6D_ISA_ENTRY(name, kernel, params, args)                                   \
   __attribute__((target("avx512f"))) void name##_w16 params { kernel<16> args; } \

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "det6d/common.h"
+#include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
 namespace det6d {
@@ -36,10 +37,8 @@ constexpr std::int64_t kBlockRows = 16;
 // Σ d and Σ d² per channel over rows [r0, r1), d = y - shift (float32; shift near the data keeps
 // Σ d² - (Σ d)² / n free of cancellation): float32 block sums into float64 s1, s2. f1, f2: C
 // floats of scratch.
-DET6D_TARGET_CLONES
-void sums_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1,
-               const float* __restrict shift, double* __restrict s1, double* __restrict s2,
-               float* __restrict f1, float* __restrict f2) {
+DET6D_MULTIVERSIONED(void, sums_part, (const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict shift, double* __restrict s1, double* __restrict s2, float* __restrict f1, float* __restrict f2),
+                      (y, c, r0, r1, shift, s1, s2, f1, f2)) {
   for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
   for (std::int64_t rb = r0; rb < r1; rb += kBlockRows) {
     const std::int64_t re = std::min(rb + kBlockRows, r1);
@@ -104,10 +103,8 @@ inline __attribute__((always_inline)) void apply_rows(const float* __restrict y,
   }
 }
 
-DET6D_TARGET_CLONES
-void apply_part(const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1,
-                const float* __restrict a, const float* __restrict b, bool relu,
-                float* __restrict out) {
+DET6D_MULTIVERSIONED(void, apply_part, (const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, float* __restrict out),
+                      (y, c, r0, r1, a, b, relu, out)) {
   if (relu)
     apply_rows<true>(y, c, r0, r1, a, b, out);
   else
@@ -142,12 +139,8 @@ inline __attribute__((always_inline)) void grad_sums_rows(
   }
 }
 
-DET6D_TARGET_CLONES
-void grad_sums_part(const float* __restrict go, const float* __restrict y, std::int64_t c,
-                    std::int64_t r0, std::int64_t r1, const float* __restrict a,
-                    const float* __restrict b, bool relu, const float* __restrict mean,
-                    double* __restrict sg, double* __restrict sgd, float* __restrict f1,
-                    float* __restrict f2) {
+DET6D_MULTIVERSIONED(void, grad_sums_part, (const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, double* __restrict sg, double* __restrict sgd, float* __restrict f1, float* __restrict f2),
+                      (go, y, c, r0, r1, a, b, relu, mean, sg, sgd, f1, f2)) {
   if (relu)
     grad_sums_rows<true>(go, y, c, r0, r1, a, b, mean, sg, sgd, f1, f2);
   else
@@ -172,12 +165,8 @@ inline __attribute__((always_inline)) void grad_rows(
   }
 }
 
-DET6D_TARGET_CLONES
-void grad_part(const float* __restrict go, const float* __restrict y, std::int64_t c,
-               std::int64_t r0, std::int64_t r1, const float* __restrict a,
-               const float* __restrict b, bool relu, const float* __restrict mean,
-               const float* __restrict m1, const float* __restrict m2, const float* __restrict k,
-               float* __restrict gy) {
+DET6D_MULTIVERSIONED(void, grad_part, (const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, const float* __restrict m1, const float* __restrict m2, const float* __restrict k, float* __restrict gy),
+                      (go, y, c, r0, r1, a, b, relu, mean, m1, m2, k, gy)) {
   if (relu)
     grad_rows<true>(go, y, c, r0, r1, a, b, mean, m1, m2, k, gy);
   else

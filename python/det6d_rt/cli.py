@@ -102,29 +102,21 @@ def info() -> None:
     lanes = {16: "AVX-512", 8: "AVX2", 4: "SSE2 / NEON", 1: "scalar"}
     w = _ext._fps_vector_width()  # measured from the extension: the FPS kernels' own choice
 
-    def level(env: str, avx2_name: str) -> str:
-        # the other kernels pick AVX-512 > AVX2 > portable from the CPU flags, capped by `env`
-        cap = os.environ.get(env, "")
-        if cap == "scalar" or "avx2" not in flags:
-            return "portable"
-        return "AVX-512" if "avx512f" in flags and cap != "avx2" else avx2_name
-
-    mlp = level("DET6D_MLP_ISA", "AVX2 + FMA") if _ext.mlp_max_has_fast_path() else "portable"
-    bq = level("DET6D_BQ_ISA", "AVX2")
+    # one choice for every kernel family (det6d/cpu.h): the CPU's widest, capped by DET6D_ISA
+    kernels = {"avx512": "AVX-512", "avx2": "AVX2 + FMA", "portable": "portable"}[_ext.cpu_isa()]
     try:
         affinity = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):  # pragma: no cover - non-Linux
         affinity = os.cpu_count() or 1
-    caps = [f"{k}={os.environ[k]}" for k in ("DET6D_MLP_ISA", "DET6D_BQ_ISA",
-                                             "DET6D_FPS_VECTOR_WIDTH") if k in os.environ]
+    cap = os.environ.get("DET6D_ISA")
     rows = [
         ("det6d_rt", f"{__version__} ({Path(__file__).resolve().parent})"),
         ("python", f"{platform.python_version()} ({sys.executable})"),
         ("numpy", np.__version__),
         ("onnxruntime", ort_v),
         ("cpu", f"{_cpu_model()} ({platform.machine()}; {' '.join(isa) or 'no AVX2 / AVX-512'})"),
-        ("simd", f"FPS {w} lanes ({lanes.get(w, '?')}); ball query {bq}; fused MLP {mlp}"
-                 + (f"; capped by {' '.join(caps)}" if caps else "")),
+        ("simd", f"{kernels} kernels (FPS {w} lanes, {lanes.get(w, '?')}; ball query, fused "
+                 f"MLP, loops)" + (f"; capped by DET6D_ISA={cap}" if cap else "")),
         ("threads", f"{_ext.hardware_threads()} hardware, {affinity} usable by this process, "
                     f"C++ ops now {_ext.get_num_threads()} (Detector(num_threads=...) sets it)"),
     ]

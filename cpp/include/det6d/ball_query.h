@@ -19,8 +19,8 @@
 // exactly as above and collects the hits; the first K in index order are then read back from a
 // bitmap over the hit indices (or sorted, for a few or very sparse hits). The grid only prunes
 // points that provably fail d2 < radius^2 (float32 rounding is monotone), so the result is the
-// reference's, element for element. AVX-512 / AVX2 kernels are chosen once at run time from the
-// CPU; the environment variable DET6D_BQ_ISA=avx2 or =scalar caps that choice (for tests).
+// reference's, element for element. AVX-512 / AVX2 / portable kernels follow cpu_isa()
+// (det6d/cpu.h: the CPU's widest, capped by DET6D_ISA).
 //
 // Threading: blocks of centres are dealt to parallel_for chunks (spread over the centre range for
 // balance); every centre's row is computed on its own, so results do not depend on the thread

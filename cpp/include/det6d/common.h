@@ -43,14 +43,4 @@ inline std::string format(const Args&... args) {
     if (!(cond)) throw std::invalid_argument(::det6d::format(__VA_ARGS__)); \
   } while (0)
 
-// Function multi-versioning for hot loops: GCC/Clang on x86-64 Linux compile one clone per listed
-// ISA and pick the best at load time (ifunc), so a wheel built for baseline x86-64 still uses
-// AVX2 / AVX-512 where the CPU has them. Elsewhere (or with DET6D_NATIVE_ARCH) it expands to nothing.
-// The clones are built with the same -ffp-contract=off, so FMA is never introduced implicitly and
-// every clone rounds exactly like the baseline.
-#if defined(__x86_64__) && defined(__linux__) && (defined(__GNUC__) || defined(__clang__)) && \
-    !defined(__AVX512F__)
-#define DET6D_TARGET_CLONES __attribute__((target_clones("avx512f", "avx2", "default")))
-#else
-#define DET6D_TARGET_CLONES
-#endif
+// CPU dispatch (one probe, one override variable): det6d/cpu.h.

@@ -20,7 +20,7 @@
 //
 // ISA: an AVX-512 kernel (6 rows x 64 columns register tile, packed weights) is chosen at run time
 // when the CPU has AVX-512F, else an AVX2 + FMA kernel (6 rows x 16 columns), else a portable
-// scalar loop; all three give the same bits. DET6D_MLP_ISA=avx2 / =scalar caps the choice (tests).
+// scalar loop, following cpu_isa() (det6d/cpu.h; DET6D_ISA caps it); all three give the same bits.
 // mlp_max_has_fast_path() reports whether a vectorised kernel runs.
 //
 // Threading: parallel_for workers take centres dynamically (one atomic counter), so uneven group

@@ -39,9 +39,9 @@
 
 namespace det6d {
 
-// Float lanes of the D/S/F-FPS kernels on this CPU, chosen once at first use: 16 (AVX-512), 8 (AVX2),
-// 4 (SSE2 / NEON) or 1 (scalar build). Environment DET6D_FPS_VECTOR_WIDTH=8 or 4 (read once) selects a
-// narrower path, for tests and benchmarks; every width gives the same picks.
+// Float lanes of the D/S/F-FPS kernels in this process: 16 (AVX-512), 8 (AVX2), 4 (SSE2 / NEON) from
+// cpu_isa() (det6d/cpu.h: DET6D_ISA=avx2 / portable narrows it), or 1 (scalar build); every width
+// gives the same picks.
 int fps_vector_width();
 
 // Throws std::invalid_argument unless batch >= 0, 0 <= start < end <= n, end - start < 2^31 and
