@@ -225,6 +225,11 @@ def run_demo(scan: Optional[Path] = None, *, artifact=None, calib: Optional[Path
     trained = "" if src.get("random_weights") else (
         f", trained {meta['it']} iterations" if "it" in meta else "")
     print(f"model    {model_name}{trained}")
+    card = Path(det.path) / "README.md"
+    if card.is_file():  # a zoo model's card: its title line says what state the model is in
+        title = next((l.lstrip("# ").strip() for l in card.read_text(encoding="utf-8").splitlines()
+                      if l.startswith("# ")), "")
+        print(f"card     {card}" + (f": {title}" if title else ""))
     try:
         det.run(points, **kw)  # warm-up; also where a malformed scan is refused
     except (ValueError, TypeError) as e:
