@@ -394,9 +394,9 @@ def main() -> int:
             per_run = [sum(t.get(f"{tag}.{s}", 0.0) for s in parts) for t in vstages[k]]
             return float(np.median(per_run))
 
-        tags = [f"sa{i}" for i in range(len(det.plan["sa_layers"]))] + ["head_sa"]
-        graphs = [l["graphs"]["mlp"] for l in det.plan["sa_layers"]] + [
-            det.plan["head_sa"]["graphs"]["mlp"]
+        tags = [f"sa{i}" for i in range(len(det.pipeline.layers))] + ["head_sa"]
+        graphs = [layer.graphs.mlp for layer in det.pipeline.layers] + [
+            det.pipeline.head.graphs.mlp
         ]
         rows = []
         for tag, g in zip(tags, graphs):

@@ -201,7 +201,7 @@ def evaluate_folder(det, folder: Path, ids: Sequence[str], *, counts: bool = Fal
     t0 = time.perf_counter()
     if det is not None:
         gts, dts, ms, calibs = run_frames(det, folder, ids, image_dir)
-        pc_range = det.plan["point_cloud_range"]
+        pc_range = list(det.pipeline.point_cloud_range)
     else:
         (gts, calibs), dts, ms = _labels(folder, ids), None, []
     t_run = time.perf_counter() - t0

@@ -131,7 +131,7 @@ def test_tiny_and_empty_inputs(detector, n):
         assert len(det) == 0
         return
     assert detector.post.nms_thresh < 1.0
-    full = detector.run(np.tile(p, (detector.plan["num_points"], 1)))
+    full = detector.run(np.tile(p, (detector.pipeline.num_points, 1)))
     assert len(det) <= 1
     np.testing.assert_array_equal(det.boxes, full.boxes)
     np.testing.assert_array_equal(det.scores, full.scores)
@@ -149,12 +149,12 @@ def test_two_million_points(detector, rng):
     the one of the in-range rows alone. In range: x and y inside the plan's range, inclusive,
     compared in float64 (README, preprocess)."""
     pts = rng.uniform([-80, -80, -3, 0], [80, 80, 2, 1], (2_000_000, 4)).astype(np.float32)
-    x0, y0, _, x1, y1, _ = (float(v) for v in detector.plan["point_cloud_range"])
+    x0, y0, _, x1, y1, _ = (float(v) for v in detector.pipeline.point_cloud_range)
     x, y = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64)
     inside = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
     det = detector.run(pts)
     assert det.num_input == 2_000_000 and det.num_in_range == np.count_nonzero(inside)
-    assert det.num_in_range > detector.plan["num_points"]  # the sampling path, not the padding one
+    assert det.num_in_range > detector.pipeline.num_points  # the sampling path, not the padding one
     alone = detector.run(pts[inside])
     assert alone.num_in_range == det.num_in_range
     np.testing.assert_array_equal(det.boxes, alone.boxes)

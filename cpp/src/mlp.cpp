@@ -37,10 +37,10 @@ constexpr int kPanelGroups = 4;   // column groups per panel (64 columns)
 // 16..32-column layers of SA1), so that 12..24 accumulators hide the FMA latency.
 constexpr int kMaxTileRows = 12;
 inline int tile_rows(int groups) { return groups <= 2 ? 12 : 6; }
-// Rows gathered per block (plus one group): 48..192 measured the same within noise. k blocks (a
-// panel slice kept in L1 across the row tiles) measured slower than whole-k runs once the k loop
-// was unrolled (head 256-512-1024 on one thread: 158 / 159 / 165 GFLOP/s for k blocks of 128 /
-// 256 / none), so kKc only splits inputs wider than any of the default config's.
+// Rows gathered per block (plus one group): the block size hardly matters. k blocks (a panel slice
+// kept in L1 across the row tiles) measured slower than whole-k runs once the k loop was unrolled,
+// so kKc only splits inputs wider than any of the default config's (figures: benchmarks/README.md,
+// "Design measurements").
 constexpr std::int64_t kTargetRows = 96;
 constexpr std::int64_t kKc = 2048;
 
@@ -152,7 +152,7 @@ void tile_avx512(const Tile& t) {
   }
   const float* x = t.x;
   const float* w = t.w;
-  // unrolled: +7% on long k runs of the 6 x 4 tile in isolation (168 -> 180 GFLOP/s, cin 512)
+  // unrolled: faster on long k runs of the 6 x 4 tile (benchmarks/README.md, "Design measurements")
 #pragma GCC unroll 4
   for (std::int64_t k = 0; k < t.cin; ++k, w += pw) {
     __m512 wv[NV];

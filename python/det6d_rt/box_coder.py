@@ -126,8 +126,7 @@ def encode_boxes(
 def decode_boxes_numpy(codes, points, config: Optional[BoxCode] = None) -> np.ndarray:
     """Decode codes (n, code_size) at points (n, 3) → boxes (n, 9), in float32 like the official code.
 
-    Plain numpy mirror of :func:`det6d_rt.ops.decode_boxes` (the fast path: ~3× faster at 256 rows,
-    call overhead included).
+    Plain numpy mirror of :func:`det6d_rt.ops.decode_boxes` (the fast path, a C++ op).
     """
     cfg = config or BoxCode()
     c = np.asarray(codes, dtype=np.float32)

@@ -385,5 +385,5 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
     manifest["_dir"] = str(directory)
     manifest["_path"] = str(manifest_path)
     manifest["_plan"] = plan
-    load_mlp_weights(manifest)  # finite float arrays (~25 ms for the default model)
+    load_mlp_weights(manifest)  # finite float arrays
     return manifest

@@ -10,11 +10,10 @@ Per frame (DESIGN.md §1, §7)::
     (C++)) → ORT aggregation / confidence / next layer's hoisted point terms → (last layer) vote →
     head SA (same scheme) → ORT shared / cls / reg FCs → decode → NMS.
 
-The fused op runs the per-neighbour MLPs at 150-170 GFLOP/s per core on the SA3 / head widths
-(the 6x64 register tile alone reaches 170-180, the FMA peak here is 208) and ~300 GFLOP/s on two
-threads, against 46-214 GFLOP/s in onnxruntime on ragged rows plus a (T, C) round trip through
-memory for the segment max (benchmarks/bench_detector.py prints the per-layer comparison). The
-per-centre first-layer terms c·W_x are formed for the sampled centres only (``ops.center_terms``,
+The fused op is the default because it runs the per-neighbour MLPs several times faster than
+onnxruntime on ragged rows, which also pays a (T, C) round trip through memory for the segment max
+(benchmarks/bench_detector.py prints the per-layer comparison; the design figures are in
+benchmarks/README.md, "Design measurements"). The per-centre first-layer terms c·W_x are formed for the sampled centres only (``ops.center_terms``,
 from the artifact's ``mlp_weights``).
 
 The Detector runs the typed plan of the artifact's config (``Detector.pipeline``, a
@@ -26,18 +25,16 @@ Threads: one budget ``num_threads`` for both onnxruntime and the C++ ops. The st
 the other, so each may use the whole budget; what must not happen is ORT's intra-op workers
 *spinning* while the C++ ops (or the other sessions) run. There are 10 small sessions (one per
 graph), each with ``intra_op_num_threads = num_threads`` and
-``session.intra_op.allow_spinning = 0``, so idle workers sleep. Measured on the case A frame
-(2 threads, the shared 2-core machine; process CPU time per frame, which the load inflates less
-than wall time): no spinning 420-440 ms, spinning 800 ms, one global ORT thread pool
-(``set_global_thread_pool_sizes``, spins) 580 ms; interleaved wall p50 366 vs 573 ms for no-spin
-vs spin. benchmarks/bench_detector.py repeats the spin comparison.
+``session.intra_op.allow_spinning = 0``, so idle workers sleep: spinning workers took CPU time
+from the C++ ops (benchmarks/bench_detector.py repeats the comparison; figures in
+benchmarks/README.md, "Design measurements").
 
 Sessions and the packed MLP weights (immutable ``ops.pack_mlp`` objects) are created once in the
 constructor; :meth:`Detector.run` holds no mutable state and may be called from several threads at
 once (onnxruntime sessions are thread-safe for ``run``; the C++ ops allocate their work blocks per
-call). The C++ op budget is process-wide: the last Detector constructed sets it. Fresh per-call
-buffers cost nothing measurable here: after warm-up a run takes 0-9 minor page faults (glibc keeps
-the freed blocks), so ``out=`` buffer pools and ``mallopt`` were measured and not adopted.
+call). The C++ op budget is process-wide: the last Detector constructed sets it. Buffers are fresh
+per call: after warm-up glibc reuses the freed blocks, so buffer pools were measured and not
+adopted (benchmarks/README.md, "Design measurements").
 
 Exact shortcuts (outputs change only by float summation order): only the ``cnt`` real hits of a
 group go through the MLPs (DESIGN §7.1), BN is folded (§7.2), the first layer is hoisted (§7.3), and
@@ -94,9 +91,9 @@ def _sanitize(arr: np.ndarray):
 
     Returns (points, rows dropped, rows clamped). A row is dropped when a value is NaN / Inf or a
     coordinate exceeds COORD_LIMIT in magnitude; feature columns are clamped to FEATURE_RANGE. The
-    common case (nothing to do) costs ~0.2 ms on a 115k-row KITTI scan: min / max of the whole
-    (contiguous) array bound the coordinates, and of a contiguous copy of the feature columns
-    (reductions over a 2-D strided view are ~10x slower).
+    common case (nothing to do) is checked cheaply: min / max of the whole (contiguous) array bound
+    the coordinates, and of a contiguous copy of the feature columns (reductions over a 2-D strided
+    view are much slower).
     """
     xyz, feat = arr[:, :3], arr[:, 3:]
     lo, hi = FEATURE_RANGE
@@ -137,7 +134,7 @@ def _register_shared_arena(ort) -> bool:
     """Register one process-wide CPU arena that every session may use (``use_env_allocators``).
 
     The graphs run one after the other, so one arena sized for the largest graph replaces ten
-    per-session arenas: peak RSS on case A 542 → 283 MB at the same CPU time (measured here).
+    per-session arenas: it halves the peak RSS at the same CPU time (benchmarks/README.md).
     Returns False if onnxruntime refuses (then each session keeps its own arena).
     """
     global _ARENA_REGISTERED
@@ -233,11 +230,10 @@ class Detector:
         artifact = zoo.resolve(artifact)
         self.manifest = load_manifest(artifact, verify_checksums=verify_checksums)
         self.path = Path(self.manifest["_dir"])
-        # What runs: the typed plan of the artifact's config (det6d_rt.config.Plan); `plan` is its
-        # JSON form as the manifest holds it (load_manifest checked that the two agree).
+        # What runs: the typed plan of the artifact's config (det6d_rt.config.Plan); the manifest's
+        # JSON `pipeline` field is its serialised form (load_manifest checked that the two agree).
         pipeline: Plan = self.manifest["_plan"]
         self.pipeline = pipeline
-        self.plan = self.manifest["pipeline"]
         self.box_code = pipeline.box_code
         self._check_graphs(pipeline)
         self.num_threads = (

@@ -13,9 +13,9 @@ __all__ = ["passive_openmp", "retain_malloc"]
 
 def passive_openmp() -> str:
     """``OMP_WAIT_POLICY=PASSIVE`` unless the user set a policy: idle OpenMP threads sleep instead of
-    spinning. Measured on the 2-core EPYC at load 5 (another job running): 3-14 s per dense-frame
-    step spinning, 1.9-2.9 s passive. libgomp reads it when it loads, so it must be set before
-    torch is imported; returns the policy in force."""
+    spinning: under load, spinning threads lose most of a training step (benchmarks/README.md,
+    "Design measurements"). libgomp reads it when it loads, so it must be set before torch is
+    imported; returns the policy in force."""
     if "torch" not in sys.modules:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return os.environ.get("OMP_WAIT_POLICY", "unset (torch was already imported)")
@@ -24,9 +24,9 @@ def passive_openmp() -> str:
 def retain_malloc() -> str:
     """glibc: keep freed memory for reuse (mmap threshold at its 32 MiB maximum, trim threshold
     1 GiB, top pad 256 MiB). A training step allocates and frees hundreds of MB of temporaries;
-    with the defaults each large one is a fresh mmap and every page faults in again (measured
-    here: ~10^5 minor faults and 0.2-0.4 s of system time per dense frame at 1 thread, ~10-25 %
-    of the step). Returns what was done, for the printout."""
+    with the defaults each large one is a fresh mmap and every page faults in again (a tenth to a
+    quarter of a step: benchmarks/README.md, "Design measurements"). Returns what was done, for
+    the printout."""
     import ctypes
 
     try:

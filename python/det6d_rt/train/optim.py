@@ -94,8 +94,8 @@ def build_optimizer(model: torch.nn.Module, o: OptimizationConfig,
     """AdamW over every parameter (OpenPCDet's adam_onecycle: Adam β=(0.9, 0.99), true wd on all)."""
     peak = o.lr if lr is None else float(lr)
     beta1 = o.moms[0] if o.optimizer == "adam_onecycle" else 0.9
-    # The fused kernel: one pass over all parameters. On the 2-core EPYC it takes ~12 ms a step for
-    # the 2.6 M parameters where the default per-tensor loop took ~1.3 s (and foreach ~0.1-0.45 s).
+    # The fused kernel: one pass over all parameters, two orders of magnitude faster on CPU than
+    # the default per-tensor loop (benchmarks/README.md, "Design measurements").
     try:
         return torch.optim.AdamW(model.parameters(), lr=peak, betas=(beta1, 0.99),
                                  weight_decay=o.weight_decay, fused=True)
