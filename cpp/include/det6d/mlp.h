@@ -21,7 +21,11 @@
 // ISA: an AVX-512 kernel (6 rows x 64 columns register tile, packed weights) is chosen at run time
 // when the CPU has AVX-512F, else an AVX2 + FMA kernel (6 rows x 16 columns), else a portable
 // scalar loop, following cpu_isa() (det6d/cpu.h; DET6D_ISA caps it); all three give the same bits.
-// mlp_max_has_fast_path() reports whether a vectorised kernel runs.
+// mlp_max_has_fast_path() reports whether a vectorised kernel runs. Why hand-written, not an Eigen
+// product: Eigen's GEMM (AVX2 + FMA) then bias, ReLU and the max pool runs the head's widest layer
+// (12288 rows, 512 -> 1024) at 46-50 GFLOP/s on one core of the 2-core EPYC, this fused op at 62-80
+// (gather included; benchmarks/README.md, "Design measurements"), and Eigen's separate passes would
+// also write the (T, C) rows out of cache.
 //
 // Threading: parallel_for workers take centres dynamically (one atomic counter), so uneven group
 // sizes balance; outputs are disjoint per centre. Re-entrant, no global state besides the one-time
