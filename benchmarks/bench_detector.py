@@ -211,7 +211,9 @@ def main() -> int:
             ap.error(f"--checkpoint: expected the checkpoint {args.model} was exported from "
                      f"({ckpt} does not exist)")
         cfg = None  # the checkpoint's own resolved config
-        man = __import__("json").loads((artifact / "manifest.json").read_text())
+        from det6d_rt.runtime.artifact import load_manifest
+
+        man = load_manifest(artifact)
         fov = bool(man["config"].get("DATA_CONFIG", {}).get("FOV_POINTS_ONLY", False))
         if args.scan is not None:
             from det6d_rt.data.kitti import read_velodyne
@@ -225,9 +227,9 @@ def main() -> int:
 
             calib = Calibration.from_file(args.calib)
         kw = {"calib": calib, "image_shape": (375, 1242)} if (fov and calib is not None) else {}
-        cfg_pc = man["pipeline"]
+        plan = man["_plan"]
         points = det6d_rt.preprocess.preprocess(
-            raw, point_cloud_range=cfg_pc["point_cloud_range"], num_points=cfg_pc["num_points"],
+            raw, point_cloud_range=plan.point_cloud_range, num_points=plan.num_points,
             seed=0, **kw).points
         source = (f"{name} preprocessed to {points.shape[0]} points"
                   + (" (camera FOV)" if kw else "") + f" + {args.model} ({ckpt.name})")

@@ -203,6 +203,19 @@ def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
     return json.loads(res_path.read_text())
 
 
+def _frame(folder: Path, fid: str):
+    """(scan (N, 4), calibration, Car boxes (G, 9) LiDAR) of one KITTI-layout frame."""
+    from det6d_rt.data.calib import Calibration
+    from det6d_rt.data.kitti import anno_to_lidar_boxes, read_label, read_velodyne
+
+    calib = Calibration.from_file(folder / "calib" / f"{fid}.txt")
+    anno = read_label(folder / "label_2" / f"{fid}.txt")
+    cars = np.asarray(anno["name"]) == "Car"
+    gt = anno_to_lidar_boxes({k: (np.asarray(v)[cars] if np.ndim(v) else v)
+                              for k, v in anno.items()}, calib)
+    return read_velodyne(folder / "velodyne" / f"{fid}.bin"), calib, gt
+
+
 def tilt_errors(art: Path, folder: Path, max_frames: Optional[int] = None) -> dict:
     """The paper's qualitative claim as a number: on `folder` (sim_slopes), the angle between
     each detected car's up axis and the local ground's normal under it, over the detections
@@ -211,21 +224,14 @@ def tilt_errors(art: Path, folder: Path, max_frames: Optional[int] = None) -> di
     label's up axis is that ground normal, in the (tilted) sensor frame."""
     from det6d_rt import Detector
     from det6d_rt.boxes import rotation_matrices
-    from det6d_rt.data.calib import Calibration
-    from det6d_rt.data.kitti import anno_to_lidar_boxes, read_label, read_velodyne
     from det6d_rt.demo import match_ground_truth
 
     det = Detector(art)
     ids = (folder / "ImageSets" / "test.txt").read_text().split()[:max_frames]
     errs, ground = [], []
     for fid in ids:
-        calib = Calibration.from_file(folder / "calib" / f"{fid}.txt")
-        anno = read_label(folder / "label_2" / f"{fid}.txt")
-        cars = np.asarray(anno["name"]) == "Car"
-        gt = anno_to_lidar_boxes({k: (np.asarray(v)[cars] if np.ndim(v) else v)
-                                  for k, v in anno.items()}, calib)
-        res = det.run(read_velodyne(folder / "velodyne" / f"{fid}.bin"), calib=calib,
-                      image_shape=(375, 1242))
+        pts, calib, gt = _frame(folder, fid)
+        res = det.run(pts, calib=calib, image_shape=(375, 1242))
         m = match_ground_truth(res.boxes, res.scores, gt, min_iou=0.5)
         k = np.flatnonzero(m >= 0)
         if not len(k):
@@ -332,23 +338,14 @@ def plot_rows(results: Dict[int, dict], path: Path) -> Optional[Path]:
 def scene_picture(results: Dict[int, dict], runs: Path, data: Path):
     """The first sim_slopes frame detected by row 1 and row 5 (or the first and last rows run):
     bird's-eye and side view per row, ground truth dashed. Returns (path, rows) or None."""
-    rows = sorted(results)
-    rows = [r for r in (1, 5) if r in results] if {1, 5} <= set(rows) else rows[:1] + rows[-1:]
-    rows = sorted(set(rows))
-    if not rows:
+    if not results:
         return None
+    rows = [1, 5] if {1, 5} <= set(results) else sorted({min(results), max(results)})
     from det6d_rt import Detector, viz
-    from det6d_rt.data.calib import Calibration
-    from det6d_rt.data.kitti import anno_to_lidar_boxes, read_label, read_velodyne
 
     folder = data / "sim_slopes"
     fid = (folder / "ImageSets" / "test.txt").read_text().split()[0]
-    pts = read_velodyne(folder / "velodyne" / f"{fid}.bin")
-    calib = Calibration.from_file(folder / "calib" / f"{fid}.txt")
-    anno = read_label(folder / "label_2" / f"{fid}.txt")
-    cars = np.asarray(anno["name"]) == "Car"
-    gt = anno_to_lidar_boxes({k: (np.asarray(v)[cars] if np.ndim(v) else v)
-                              for k, v in anno.items()}, calib)
+    pts, calib, gt = _frame(folder, fid)
     fig = viz.new_figure(figsize=(16, 5.5 * len(rows)), dpi=90)
     for i, r in enumerate(rows):
         run = runs / f"row{r}_{ROWS[r]['name']}"
