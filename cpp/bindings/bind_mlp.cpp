@@ -9,11 +9,14 @@ namespace det6d_py {
 
 namespace {
 
-det6d::PackedMlp make_packed(py::ssize_t c0, const py::list& weights, const py::list& biases) {
+// The layers of `weights` / `biases` checked and viewed as DenseLayer; `ws` / `bs` keep the arrays
+// alive until the packed form has copied them.
+std::vector<det6d::DenseLayer> dense_layers(py::ssize_t c0, const py::list& weights,
+                                            const py::list& biases, std::vector<CArray<float>>& ws,
+                                            std::vector<CArray<float>>& bs) {
   const size_t nl = py::len(weights);
   DET6D_CHECK(py::len(biases) == nl, "biases: expected one bias per weight (", nl, "), got ",
               py::len(biases));
-  std::vector<CArray<float>> ws, bs;  // alive until the weights are copied into the panels
   std::vector<det6d::DenseLayer> layers(nl);
   py::ssize_t cprev = c0;
   for (size_t l = 0; l < nl; ++l) {
@@ -36,7 +39,57 @@ det6d::PackedMlp make_packed(py::ssize_t c0, const py::list& weights, const py::
                  static_cast<std::int64_t>(co)};
     cprev = co;
   }
-  return det6d::PackedMlp(c0, layers.data(), static_cast<int>(nl));
+  return layers;
+}
+
+det6d::PackedMlp make_packed(py::ssize_t c0, const py::list& weights, const py::list& biases) {
+  std::vector<CArray<float>> ws, bs;
+  const auto layers = dense_layers(c0, weights, biases, ws, bs);
+  return det6d::PackedMlp(c0, layers.data(), static_cast<int>(layers.size()));
+}
+
+det6d::PackedMlpInt8 make_packed_int8(py::ssize_t c0, const py::list& weights,
+                                      const py::list& biases, CArray<float> act_scales) {
+  std::vector<CArray<float>> ws, bs;
+  const auto layers = dense_layers(c0, weights, biases, ws, bs);
+  const std::string want = "(" + std::to_string(layers.size()) + ",) one per layer";
+  require_shape(act_scales, "act_scales", {static_cast<py::ssize_t>(layers.size())}, want.c_str());
+  return det6d::PackedMlpInt8(c0, layers.data(), static_cast<int>(layers.size()),
+                              act_scales.data());
+}
+
+// Shape checks and the call of either packed form (fp32 or int8: the same op).
+template <class Packed>
+CArray<float> run_mlp_max(CArray<float> point_terms, CArray<float> center_terms,
+                          CArray<std::int64_t> indices, CArray<std::int64_t> counts,
+                          const Packed& mlp, const py::object& out) {
+  const py::ssize_t c0 = mlp.in_width();
+  const std::string want_c = "(N, " + std::to_string(c0) + ") matching the MLP's input";
+  require_shape(point_terms, "point_terms", {-1, c0}, want_c.c_str());
+  const py::ssize_t n = point_terms.shape(0);
+  require_shape(center_terms, "center_terms", {-1, c0}, "(M, C0) matching point_terms");
+  const py::ssize_t mm = center_terms.shape(0);
+  require_shape(indices, "indices", {mm, -1}, "(M, K) matching center_terms");
+  require_shape(counts, "counts", {mm}, "(M,) matching indices");
+  DET6D_CHECK(indices.shape(1) >= 1, "indices: expected shape (M, K) with K >= 1, got ",
+              shape_str(indices));
+  const py::ssize_t cl = mlp.out_width();
+  CArray<float> res;
+  if (out.is_none()) {
+    res = empty<float>({mm, cl});
+  } else {
+    DET6D_CHECK(CArray<float>::check_(out), "out: expected a C-contiguous float32 array");
+    res = py::reinterpret_borrow<CArray<float>>(out);
+    const std::string want = "(" + std::to_string(mm) + ", " + std::to_string(cl) + ")";
+    require_shape(res, "out", {mm, cl}, want.c_str());
+    DET6D_CHECK(res.writeable(), "out: expected a writeable array");
+  }
+  {
+    py::gil_scoped_release release;
+    det6d::mlp_max_hoisted(point_terms.data(), n, center_terms.data(), mm, indices.data(),
+                           counts.data(), indices.shape(1), mlp, res.mutable_data());
+  }
+  return res;
 }
 
 }  // namespace
@@ -49,43 +102,40 @@ void bind_mlp(py::module_& m) {
       .def_property_readonly("out_width", &det6d::PackedMlp::out_width)
       .def_property_readonly("num_layers", &det6d::PackedMlp::num_layers);
 
-  m.def(
-      "mlp_max_hoisted",
-      [](CArray<float> point_terms, CArray<float> center_terms, CArray<std::int64_t> indices,
-         CArray<std::int64_t> counts, const det6d::PackedMlp& mlp, const py::object& out) {
-        const py::ssize_t c0 = mlp.in_width();
-        const std::string want_c = "(N, " + std::to_string(c0) + ") matching the MLP's input";
-        require_shape(point_terms, "point_terms", {-1, c0}, want_c.c_str());
-        const py::ssize_t n = point_terms.shape(0);
-        require_shape(center_terms, "center_terms", {-1, c0}, "(M, C0) matching point_terms");
-        const py::ssize_t mm = center_terms.shape(0);
-        require_shape(indices, "indices", {mm, -1}, "(M, K) matching center_terms");
-        require_shape(counts, "counts", {mm}, "(M,) matching indices");
-        DET6D_CHECK(indices.shape(1) >= 1, "indices: expected shape (M, K) with K >= 1, got ",
-                    shape_str(indices));
-        const py::ssize_t cl = mlp.out_width();
-        CArray<float> res;
-        if (out.is_none()) {
-          res = empty<float>({mm, cl});
-        } else {
-          DET6D_CHECK(CArray<float>::check_(out), "out: expected a C-contiguous float32 array");
-          res = py::reinterpret_borrow<CArray<float>>(out);
-          const std::string want = "(" + std::to_string(mm) + ", " + std::to_string(cl) + ")";
-          require_shape(res, "out", {mm, cl}, want.c_str());
-          DET6D_CHECK(res.writeable(), "out: expected a writeable array");
-        }
-        {
-          py::gil_scoped_release release;
-          det6d::mlp_max_hoisted(point_terms.data(), n, center_terms.data(), mm, indices.data(),
-                                 counts.data(), indices.shape(1), mlp, res.mutable_data());
-        }
-        return res;
-      },
-      py::arg("point_terms").noconvert(), py::arg("center_terms").noconvert(),
-      py::arg("indices").noconvert(), py::arg("counts").noconvert(), py::arg("mlp"),
-      py::arg("out") = py::none(),
-      "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
-      " -> (M, C_L) float32.");
+  py::class_<det6d::PackedMlpInt8>(
+      m, "PackedMlpInt8",
+      "Dense ReLU layers quantised (s7 weights per column, u7 activations per layer) and packed "
+      "once for mlp_max_hoisted (immutable).")
+      .def(py::init(&make_packed_int8), py::arg("c0"), py::arg("weights"), py::arg("biases"),
+           py::arg("act_scales").noconvert())
+      .def_property_readonly("in_width", &det6d::PackedMlpInt8::in_width)
+      .def_property_readonly("out_width", &det6d::PackedMlpInt8::out_width)
+      .def_property_readonly("num_layers", &det6d::PackedMlpInt8::num_layers)
+      .def("act_scale", &det6d::PackedMlpInt8::act_scale, py::arg("layer"))
+      .def(
+          "weights",
+          [](const det6d::PackedMlpInt8& p, int l) {
+            DET6D_CHECK(l >= 0 && l < p.num_layers(), "layer: expected 0..", p.num_layers() - 1,
+                        ", got ", l);
+            // layer l's input is layer l-1's output
+            const py::ssize_t cout = p.layer_width(l);
+            const py::ssize_t cin = l > 0 ? p.layer_width(l - 1) : p.in_width();
+            auto wq = empty<std::int8_t>({cin, cout});
+            auto sw = empty<float>({cout});
+            p.weights(l, wq.mutable_data(), sw.mutable_data());
+            return py::make_tuple(wq, sw);
+          },
+          py::arg("layer"), "(quantised weights (cin, cout) int8, column scales (cout,) float32)");
+
+  m.def("mlp_max_hoisted", &run_mlp_max<det6d::PackedMlp>, py::arg("point_terms").noconvert(),
+        py::arg("center_terms").noconvert(), py::arg("indices").noconvert(),
+        py::arg("counts").noconvert(), py::arg("mlp"), py::arg("out") = py::none(),
+        "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
+        " -> (M, C_L) float32.");
+  m.def("mlp_max_hoisted", &run_mlp_max<det6d::PackedMlpInt8>, py::arg("point_terms").noconvert(),
+        py::arg("center_terms").noconvert(), py::arg("indices").noconvert(),
+        py::arg("counts").noconvert(), py::arg("mlp"), py::arg("out") = py::none(),
+        "The same on quantised rows (int8 mode, det6d/mlp.h).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {
@@ -101,6 +151,8 @@ void bind_mlp(py::module_& m) {
       },
       py::arg("xyz").noconvert(), py::arg("wx").noconvert(),
       "Per-centre first-layer terms (x*wx[0] + y*wx[1]) + z*wx[2] -> (M, C) float32.");
+  m.def("mlp_int8_path", &det6d::mlp_int8_path,
+        "'avx2' or 'portable': the int8 kernel of mlp_max_hoisted on this CPU (DET6D_ISA caps it).");
   m.def("mlp_max_has_fast_path", &det6d::mlp_max_has_fast_path,
         "True when mlp_max_hoisted runs a vectorised (AVX-512 or AVX2) kernel on this CPU.");
 }

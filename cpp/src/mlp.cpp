@@ -21,6 +21,7 @@
 #include "det6d/common.h"
 #include "det6d/cpu.h"
 #include "det6d/parallel.h"
+#include "mlp_blocks.h"
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #define DET6D_MLP_X86 1
@@ -427,135 +428,120 @@ void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* cent
   mlp_max_hoisted(point_terms, n, center_terms, m, indices, counts, k, mlp, out);
 }
 
+namespace {
+
+// One worker of mlp_max_hoisted: its row block, two hidden-layer blocks and the output row of every
+// block row (the last layer max-pools into it).
+struct Fp32Worker {
+  const float* point_terms;
+  const float* center_terms;
+  const std::int64_t* indices;
+  const std::int64_t* counts;
+  std::int64_t k, c0, c_last;
+  const std::vector<PackedLayer>* packed;
+  int fast;
+  float* out;
+  std::unique_ptr<float[]> xbuf;
+  AlignedBuffer<float> hbuf[2];
+  std::vector<float*> orow;
+
+  std::int64_t add(std::int64_t i, std::int64_t rows) {
+    float* o = out + i * c_last;
+    std::fill(o, o + c_last, 0.f);
+    const std::int64_t c = counts[i];
+    gather_rows(point_terms, center_terms + i * c0, c0, indices + i * k, c,
+                xbuf.get() + rows * c0);
+    if (packed->empty()) {
+      max_rows(xbuf.get() + rows * c0, c, c0, o);
+      return 0;
+    }
+    for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
+    return c;
+  }
+
+  void flush(std::int64_t rows) {
+    const int num_layers = static_cast<int>(packed->size());
+    const float* in = xbuf.get();
+    std::int64_t ldx = c0;
+    for (int l = 0; l < num_layers; ++l) {
+      const PackedLayer& p = (*packed)[static_cast<size_t>(l)];
+      const bool last = l + 1 == num_layers;
+      // Partial sums of the last layer live in hbuf too until the final k block pools them.
+      float* hout = hbuf[l & 1].data();
+      for (size_t q = 0; q < p.groups.size(); ++q) {
+        const int g = p.groups[q];
+        const std::int64_t pw = g * kLanes;
+        Tile t{};
+        t.ldx = ldx;
+        t.b = p.b.data() + p.b_off[q];
+        t.ldy = p.ld;
+        t.ncols = static_cast<int>(std::min<std::int64_t>(pw, p.cout - p.col0[q]));
+        float* shifted[kMaxTileRows];
+        const int tr = tile_rows(g);
+        // k blocks of <= kKc rows of the panel (kKc x 64 floats = 32 KB stay in L1 while every
+        // row tile of the block streams past); summation stays in k order.
+        for (std::int64_t k0 = 0; k0 < p.cin; k0 += kKc) {
+          t.cin = std::min<std::int64_t>(kKc, p.cin - k0);
+          t.w = p.w.data() + p.w_off[q] + k0 * pw;
+          t.first = k0 == 0;
+          t.final = k0 + t.cin == p.cin;
+          for (std::int64_t r0 = 0; r0 < rows; r0 += tr) {
+            const int rt = static_cast<int>(std::min<std::int64_t>(tr, rows - r0));
+            t.x = in + r0 * ldx + k0;
+            t.y = hout + r0 * p.ld + p.col0[q];
+            if (last && t.final) {
+              for (int r = 0; r < rt; ++r) {
+                shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
+              }
+              t.orow = shifted;
+            } else {
+              t.orow = nullptr;
+            }
+            run_tile(t, rt, g, fast);
+          }
+        }
+      }
+      in = hout;
+      ldx = p.ld;
+    }
+  }
+};
+
+}  // namespace
+
 void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
                      std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
                      std::int64_t k, const PackedMlp& mlp, float* out) {
   const std::int64_t c0 = mlp.in_width();
-  DET6D_CHECK(n >= 0 && m >= 0 && k >= 1, "mlp_max_hoisted: bad sizes N=", n, " M=", m, " K=", k);
-  const int num_layers = mlp.num_layers();
-  const std::int64_t c_last = mlp.out_width();
-  for (std::int64_t i = 0; i < m; ++i) {
-    const std::int64_t c = counts[i];
-    DET6D_CHECK(c >= 0 && c <= k, "counts: expected values in [0, ", k, "], got ", c,
-                " at centre ", i);
-    for (std::int64_t r = 0; r < c; ++r) {
-      const std::int64_t j = indices[i * k + r];
-      DET6D_CHECK(j >= 0 && j < n, "indices: expected values in [0, ", n, "), got ", j,
-                  " at centre ", i, " slot ", r);
-    }
-  }
+  detail::check_groups(n, m, indices, counts, k);
   if (m == 0) return;
   const std::vector<PackedLayer>& packed = mlp.impl_->layers;
   const std::int64_t max_ld = mlp.impl_->max_ld;
-  const int fast = kernel_isa();
   const std::int64_t cap = kTargetRows + k;
-  std::atomic<std::int64_t> next{0};
-  const std::int64_t workers = std::min<std::int64_t>(get_num_threads(), m);
-  std::int64_t total = 0;
-  for (std::int64_t i = 0; i < m; ++i) total += counts[i];
-  const std::int64_t avg = std::max<std::int64_t>(1, total / m);
-  const std::int64_t step = std::max<std::int64_t>(
-      1, std::min({kTargetRows / avg, m / (workers * 16), std::int64_t{64}}));
-
+  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
   // Work blocks are allocated here, in the calling thread, so they come from one malloc arena
   // rather than from arenas of the short-lived worker threads (peak RSS measured the same either
   // way: 112-113 MB for a 5-frame KITTI run).
-  struct Workspace {
-    std::unique_ptr<float[]> xbuf;
-    AlignedBuffer<float> hbuf[2];
-    std::vector<float*> orow;
-  };
-  std::vector<Workspace> spaces(static_cast<size_t>(workers));
-  for (auto& ws : spaces) {
-    ws.xbuf.reset(new float[static_cast<size_t>(cap * c0)]);
-    if (num_layers > 0) {
-      ws.hbuf[0].reset(cap * max_ld);
-      ws.hbuf[1].reset(cap * max_ld);
+  std::vector<Fp32Worker> workers(static_cast<size_t>(plan.workers));
+  for (auto& w : workers) {
+    w.point_terms = point_terms;
+    w.center_terms = center_terms;
+    w.indices = indices;
+    w.counts = counts;
+    w.k = k;
+    w.c0 = c0;
+    w.c_last = mlp.out_width();
+    w.packed = &packed;
+    w.fast = kernel_isa();
+    w.out = out;
+    w.xbuf.reset(new float[static_cast<size_t>(cap * c0)]);
+    if (!packed.empty()) {
+      w.hbuf[0].reset(cap * max_ld);
+      w.hbuf[1].reset(cap * max_ld);
     }
-    ws.orow.resize(static_cast<size_t>(cap));
+    w.orow.resize(static_cast<size_t>(cap));
   }
-  auto worker = [&](Workspace& ws) {
-    std::unique_ptr<float[]>& xbuf = ws.xbuf;
-    AlignedBuffer<float>* hbuf = ws.hbuf;
-    std::vector<float*>& orow = ws.orow;
-    auto flush = [&](std::int64_t rows) {
-      {
-        const float* in = xbuf.get();
-        std::int64_t ldx = c0;
-        for (int l = 0; l < num_layers; ++l) {
-          const PackedLayer& p = packed[static_cast<size_t>(l)];
-          const bool last = l + 1 == num_layers;
-          // Partial sums of the last layer live in hbuf too until the final k block pools them.
-          float* hout = hbuf[l & 1].data();
-          for (size_t q = 0; q < p.groups.size(); ++q) {
-            const int g = p.groups[q];
-            const std::int64_t pw = g * kLanes;
-            Tile t{};
-            t.ldx = ldx;
-            t.b = p.b.data() + p.b_off[q];
-            t.ldy = p.ld;
-            t.ncols = static_cast<int>(std::min<std::int64_t>(pw, p.cout - p.col0[q]));
-            float* shifted[kMaxTileRows];
-            const int tr = tile_rows(g);
-            // k blocks of <= kKc rows of the panel (kKc x 64 floats = 32 KB stay in L1 while every
-            // row tile of the block streams past); summation stays in k order.
-            for (std::int64_t k0 = 0; k0 < p.cin; k0 += kKc) {
-              t.cin = std::min<std::int64_t>(kKc, p.cin - k0);
-              t.w = p.w.data() + p.w_off[q] + k0 * pw;
-              t.first = k0 == 0;
-              t.final = k0 + t.cin == p.cin;
-              for (std::int64_t r0 = 0; r0 < rows; r0 += tr) {
-                const int rt = static_cast<int>(std::min<std::int64_t>(tr, rows - r0));
-                t.x = in + r0 * ldx + k0;
-                t.y = hout + r0 * p.ld + p.col0[q];
-                if (last && t.final) {
-                  for (int r = 0; r < rt; ++r) {
-                    shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
-                  }
-                  t.orow = shifted;
-                } else {
-                  t.orow = nullptr;
-                }
-                run_tile(t, rt, g, fast);
-              }
-            }
-          }
-          in = hout;
-          ldx = p.ld;
-        }
-      }
-    };
-    // Centres are claimed a block at a time (one atomic per block: per-centre claims made the two
-    // cores fight over the counter's cache line in SA1, ~8 rows per centre); rows are flushed
-    // through the layers whenever the block holds >= kTargetRows.
-    std::int64_t rows = 0;
-    for (;;) {
-      const std::int64_t i0 = next.fetch_add(step, std::memory_order_relaxed);
-      if (i0 >= m) break;
-      const std::int64_t i1 = std::min(m, i0 + step);
-      for (std::int64_t i = i0; i < i1; ++i) {
-        float* o = out + i * c_last;
-        std::fill(o, o + c_last, 0.f);
-        const std::int64_t c = counts[i];
-        gather_rows(point_terms, center_terms + i * c0, c0, indices + i * k, c,
-                    xbuf.get() + rows * c0);
-        if (num_layers == 0) {
-          max_rows(xbuf.get() + rows * c0, c, c0, o);
-          continue;
-        }
-        for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
-        rows += c;
-        if (rows >= kTargetRows) {
-          flush(rows);
-          rows = 0;
-        }
-      }
-    }
-    if (rows > 0) flush(rows);
-  };
-  parallel_for(workers, 1, [&](std::int64_t b, std::int64_t e) {
-    for (std::int64_t w = b; w < e; ++w) worker(spaces[static_cast<size_t>(w)]);
-  });
+  detail::run_blocks(m, kTargetRows, plan, workers);
 }
 
 }  // namespace det6d

@@ -80,6 +80,61 @@ void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* cent
                      const std::int64_t* counts, std::int64_t k, const DenseLayer* layers,
                      int num_layers, float* out);
 
+// ---- int8 mode (the reduced-precision fast path) ------------------------------------------------
+//
+// The same op on quantised rows: activations u7 (0..kInt8ActMax) with one scale per layer input
+// (calibrated on scans: the caller passes them), weights s7 (-kInt8WeightMax..kInt8WeightMax) with
+// one scale per output column, products summed exactly in int32. Every value is defined in float32
+// and int32, so a numpy emulation reproduces it bit for bit:
+//   gather   x = max(point_terms[j] - center_terms[m], 0); q0 = rint(min(x * inv_0, 127))
+//   weights  sw[c] = max_k |wt[k, c]| / 64 (1 for an all-zero column);
+//            wq = clip(rint(wt / sw[c]), -64, 64); mult_l[c] = s_l * sw[c]; inv_l = 1 / s_l
+//   layer l  acc = Σ_k q[k] wq[k, c] (int32, exact); y = float(acc) * mult_l[c] + bias_l[c]
+//            (a product, then a sum: no FMA); hidden: q = rint(min(max(y, 0) * inv_{l+1}, 127));
+//            last: out[m] = max over the group's rows of max(y, 0) (fp32), 0 for an empty group.
+// rint rounds half to even; a NaN row value becomes 0 at its ReLU. The ranges are what makes the
+// AVX2 kernel exact: it multiplies u8 x s8 pairs into int16 (vpmaddubsw), adds two such int16
+// pair sums, then widens to int32 (vpmaddwd) — four products per int16 lane, and 4 * 127 * 64 =
+// 32512 < 32767, so nothing saturates and the int32 sums are the exact dot products whatever the
+// order. That int16 stage is why 7 bits and not 8: it halves the widening instructions against a
+// u8 x s7 scheme (2.0x the FMA rate in a register-only loop on the Zen 3 EPYC, against 1.3x;
+// benchmarks/README.md, "Design measurements"). AVX-512 machines run the AVX2 kernel.
+constexpr int kInt8ActMax = 127;
+constexpr int kInt8WeightMax = 64;
+
+class PackedMlpInt8 {
+ public:
+  // act_scales: num_layers positive finite scales, s_l of the input of layer l (row values
+  // x ≈ s_l * q). Requires num_layers >= 1.
+  PackedMlpInt8(std::int64_t c0, const DenseLayer* layers, int num_layers, const float* act_scales);
+  ~PackedMlpInt8();
+  PackedMlpInt8(PackedMlpInt8&&) noexcept;
+  PackedMlpInt8& operator=(PackedMlpInt8&&) noexcept;
+  PackedMlpInt8(const PackedMlpInt8&) = delete;
+  PackedMlpInt8& operator=(const PackedMlpInt8&) = delete;
+  std::int64_t in_width() const;
+  std::int64_t out_width() const;
+  int num_layers() const;
+  float act_scale(int l) const;
+  std::int64_t layer_width(int l) const;  // C_l, the output width of layer l
+  // The quantised weights of layer l, (cin, cout) row-major, and their column scales sw (cout,).
+  void weights(int l, std::int8_t* wq, float* sw) const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+  friend void mlp_max_hoisted(const float*, std::int64_t, const float*, std::int64_t,
+                              const std::int64_t*, const std::int64_t*, std::int64_t,
+                              const PackedMlpInt8&, float*);
+};
+
+void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
+                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
+                     std::int64_t k, const PackedMlpInt8& mlp, float* out);
+
+// "avx2" or "portable": the int8 kernel this process runs (cpu_isa(), capped by DET6D_ISA).
+const char* mlp_int8_path();
+
 // Per-centre hoisted terms of a first layer: out (M, C)[m, c] = (x_m * wx[0, c] + y_m * wx[1, c])
 // + z_m * wx[2, c], each product and sum rounded to float32 in that order (the build uses
 // -ffp-contract=off), i.e. bit for bit numpy's (x * w0 + y * w1) + z * w2. xyz (M, 3), wx (3, C)

@@ -25,7 +25,14 @@ from .neighbors import (  # noqa: F401
     group_ragged_hoisted,
     segment_max,
 )
-from .mlp import center_terms, mlp_max_has_fast_path, mlp_max_hoisted, pack_mlp  # noqa: F401
+from .mlp import (  # noqa: F401
+    center_terms,
+    mlp_int8_path,
+    mlp_max_has_fast_path,
+    mlp_max_hoisted,
+    pack_mlp,
+    pack_mlp_int8,
+)
 from .geometry import (  # noqa: F401  (box ops, issue 3)
     boxes_to_corners,
     decode_boxes,

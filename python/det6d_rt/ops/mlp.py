@@ -5,7 +5,9 @@ small MLPs where onnxruntime's per-call overheads dominate: rows of a few centre
 through every layer in cache and are max-pooled in the last layer's epilogue, so no ``(T, C)``
 intermediate is written. Outputs equal that chain up to float summation order. ``pack_mlp`` packs
 the layers once (reusable, immutable); ``center_terms`` forms the per-centre hoisted terms
-``c · W_xᵀ`` the op subtracts.
+``c · W_xᵀ`` the op subtracts. ``pack_mlp_int8`` packs the same layers for the int8 mode: weights
+quantised per output column, activations per layer with calibrated scales, exact int32 sums (the
+arithmetic: ``det6d/mlp.h``, "int8 mode"); ``mlp_max_hoisted`` runs either packed form.
 """
 
 from __future__ import annotations
@@ -19,9 +21,22 @@ from .. import _ext
 from ._validate import as_array, check_int, shape_str
 from .neighbors import _ints
 
-__all__ = ["center_terms", "mlp_max_hoisted", "mlp_max_has_fast_path", "pack_mlp"]
+__all__ = [
+    "INT8_ACT_MAX",
+    "INT8_WEIGHT_MAX",
+    "center_terms",
+    "mlp_int8_path",
+    "mlp_max_hoisted",
+    "mlp_max_has_fast_path",
+    "pack_mlp",
+    "pack_mlp_int8",
+]
 
 PackedMlp = _ext.PackedMlp
+PackedMlpInt8 = _ext.PackedMlpInt8
+# The int8 mode's ranges (det6d/mlp.h): activations 0..127, weights -64..64.
+INT8_ACT_MAX = 127
+INT8_WEIGHT_MAX = 64
 
 
 def _layers(value, name: str) -> list:
@@ -52,6 +67,12 @@ def pack_mlp(weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], c0: Op
     PackedMlp
         Immutable; ``in_width``, ``out_width``, ``num_layers``.
     """
+    c0, ws, bs = _checked_layers(weights, biases, c0)
+    return _ext.PackedMlp(c0, ws, bs)
+
+
+def _checked_layers(weights, biases, c0):
+    """(c0, weights, biases) as float32 arrays whose widths chain; errors name the argument."""
     weights, biases = _layers(weights, "weights"), _layers(biases, "biases")
     if len(weights) != len(biases):
         raise ValueError(
@@ -77,7 +98,39 @@ def pack_mlp(weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], c0: Op
             raise ValueError(f"biases[{l}]: expected shape ({cin},), got {shape_str(b.shape)}")
         ws.append(w)
         bs.append(b)
-    return _ext.PackedMlp(c0, ws, bs)
+    return c0, ws, bs
+
+
+def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None):
+    """Pack dense ReLU layers for the int8 mode of :func:`mlp_max_hoisted`.
+
+    Parameters
+    ----------
+    weights, biases, c0 : as :func:`pack_mlp` (at least one layer)
+    act_scales : (L,) positive float
+        Scale of each layer's input rows (layer 0: the gathered ``relu(point_terms - center_terms)``
+        rows; layer l: layer l-1's ReLU output), so that a value x is stored as
+        ``rint(min(x / s, 127))``; values above ``127 s`` saturate. Calibrate them on scans
+        (:func:`det6d_rt.runtime.quantize.calibrate`).
+
+    Returns
+    -------
+    PackedMlpInt8
+        Immutable; ``in_width``, ``out_width``, ``num_layers``, ``act_scale(l)``, and
+        ``weights(l)`` → (the quantised (C_{l-1}, C_l) int8 weights, their (C_l,) column scales).
+    """
+    c0, ws, bs = _checked_layers(weights, biases, c0)
+    if not ws:
+        raise ValueError("weights: the int8 mode expects at least one layer after the hoisted one")
+    sc = as_array(act_scales, "act_scales", np.float32, ndims=(1,), expected=f"({len(ws)},)",
+                  finite=False)
+    if sc.shape != (len(ws),):
+        raise ValueError(
+            f"act_scales: expected shape ({len(ws)},) (one per layer), got {shape_str(sc.shape)}"
+        )
+    if not (np.all(np.isfinite(sc)) and np.all(sc > 0)):
+        raise ValueError(f"act_scales: expected positive finite scales, got {sc.tolist()}")
+    return _ext.PackedMlpInt8(c0, ws, bs, sc)
 
 
 def mlp_max_hoisted(
@@ -103,7 +156,8 @@ def mlp_max_hoisted(
         and they must lie in [0, N).
     counts : (M,) integer
         Real hits per group, in [0, K].
-    weights : sequence of (C_{l-1}, C_l) float32, or a :func:`pack_mlp` result
+    weights : sequence of (C_{l-1}, C_l) float32, or a :func:`pack_mlp` / :func:`pack_mlp_int8`
+        result (the latter: the int8 mode)
         Transposed weights ``W_lᵀ`` of the layers after the hoisted one (may be empty); every
         layer is followed by a ReLU.
     biases : sequence of (C_l,) float32
@@ -120,7 +174,7 @@ def mlp_max_hoisted(
         point_terms, "point_terms", np.float32, ndims=(2,), expected="(N, C0)", finite=False
     )
     c0 = point_terms.shape[1]
-    if isinstance(weights, PackedMlp):
+    if isinstance(weights, (PackedMlp, PackedMlpInt8)):
         if biases is not None:
             raise ValueError("biases: expected None with a packed MLP (its biases are packed)")
         mlp = weights
@@ -176,6 +230,12 @@ def center_terms(xyz, wx) -> np.ndarray:
     if wx.shape[0] != 3:
         raise ValueError(f"wx: expected shape (3, C), got {shape_str(wx.shape)}")
     return _ext.center_terms(xyz, wx)
+
+
+def mlp_int8_path() -> str:
+    """``"avx2"`` or ``"portable"``: the int8 kernel on this CPU (``DET6D_ISA`` caps it; both give
+    the same bits)."""
+    return str(_ext.mlp_int8_path())
 
 
 def mlp_max_has_fast_path() -> bool:

@@ -1,0 +1,477 @@
+// mlp_int8.cpp — the fused per-neighbour MLP + max pool on quantised rows (det6d/mlp.h, "int8
+// mode", for the arithmetic). Same walk as the fp32 op (mlp_blocks.h): a worker gathers a block of
+// rows, quantises them to u7 on the way, runs every layer on the block and max-pools the last one
+// into the output rows. Rows are u8 with a stride that is a multiple of 8 (zero padded), weights s8
+// packed in panels of <= 16 columns, k in octets: for every octet and group of 8 columns, 32 bytes
+// of k 0..3 and 32 bytes of k 4..7, each column's 4 weights adjacent — the vpmaddubsw layout.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <vector>
+
+#include "aligned.h"
+#include "det6d/common.h"
+#include "det6d/cpu.h"
+#include "det6d/mlp.h"
+#include "mlp_blocks.h"
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define DET6D_MLP8_X86 1
+#include <immintrin.h>
+#endif
+
+namespace det6d {
+
+namespace {
+
+constexpr int kGroup = 8;       // columns per int32 vector group
+constexpr int kPanelGroups = 2; // groups per panel (16 columns)
+constexpr int kTileRows = 4;    // rows per register tile (4 x 2 groups: 8 accumulators)
+constexpr std::int64_t kTargetRows = 96;
+constexpr float kActMax = static_cast<float>(kInt8ActMax);
+
+using detail::AlignedBuffer;
+using detail::round_up;
+
+struct PackedLayer8 {
+  std::int64_t cin = 0, cout = 0, cin8 = 0, ld = 0;  // ld = round_up(cout, 8): output row stride
+  AlignedBuffer<std::int8_t> w;
+  AlignedBuffer<float> mult, bias;  // (ld,), zero padded
+  std::vector<std::int64_t> w_off, col0;
+  std::vector<int> groups;
+  std::vector<std::int8_t> wq;  // (cin, cout) as quantised, for PackedMlpInt8::weights
+  std::vector<float> sw;        // (cout,)
+};
+
+inline float rint_clamped(float t) {
+  // t >= 0 or NaN-free by construction; min first so the int conversion never overflows
+  t = t < kActMax ? t : kActMax;
+  return std::nearbyint(t);
+}
+
+PackedLayer8 pack8(const DenseLayer& l, float s_in) {
+  PackedLayer8 p;
+  p.cin = l.cin;
+  p.cout = l.cout;
+  p.cin8 = round_up(l.cin, kGroup);
+  p.ld = round_up(l.cout, kGroup);
+  p.wq.assign(static_cast<size_t>(l.cin * l.cout), 0);
+  p.sw.assign(static_cast<size_t>(l.cout), 1.f);
+  const float wmax = static_cast<float>(kInt8WeightMax);
+  for (std::int64_t c = 0; c < l.cout; ++c) {
+    float a = 0.f;
+    for (std::int64_t k = 0; k < l.cin; ++k) a = std::max(a, std::fabs(l.wt[k * l.cout + c]));
+    const float s = a > 0.f ? a / wmax : 1.f;
+    p.sw[static_cast<size_t>(c)] = s;
+    for (std::int64_t k = 0; k < l.cin; ++k) {
+      float q = std::nearbyint(l.wt[k * l.cout + c] / s);
+      q = std::min(wmax, std::max(-wmax, q));
+      p.wq[static_cast<size_t>(k * l.cout + c)] = static_cast<std::int8_t>(q);
+    }
+  }
+  p.mult.reset(p.ld, true);
+  p.bias.reset(p.ld, true);
+  for (std::int64_t c = 0; c < l.cout; ++c) {
+    p.mult[c] = s_in * p.sw[static_cast<size_t>(c)];
+    p.bias[c] = l.bias[c];
+  }
+  std::int64_t wn = 0;
+  for (std::int64_t c0 = 0; c0 < p.ld; c0 += kGroup * kPanelGroups) {
+    const int g = static_cast<int>(std::min<std::int64_t>(kPanelGroups, (p.ld - c0) / kGroup));
+    p.w_off.push_back(wn);
+    p.col0.push_back(c0);
+    p.groups.push_back(g);
+    wn += (p.cin8 / 8) * 64 * g;
+  }
+  p.w.reset(wn, true);
+  for (size_t q = 0; q < p.groups.size(); ++q) {
+    const int g = p.groups[q];
+    std::int8_t* w = p.w.data() + p.w_off[q];
+    for (std::int64_t o = 0; o < p.cin8 / 8; ++o) {
+      for (int v = 0; v < g; ++v) {
+        for (int h = 0; h < 2; ++h) {
+          for (int c = 0; c < kGroup; ++c) {
+            for (int kk = 0; kk < 4; ++kk) {
+              const std::int64_t k = 8 * o + 4 * h + kk;
+              const std::int64_t col = p.col0[q] + kGroup * v + c;
+              w[((o * g + v) * 2 + h) * 32 + c * 4 + kk] =
+                  k < l.cin && col < l.cout ? p.wq[static_cast<size_t>(k * l.cout + col)] : 0;
+            }
+          }
+        }
+      }
+    }
+  }
+  return p;
+}
+
+// One register tile: rows [x, x + rows * ldx) (u8) against one packed panel.
+struct Tile8 {
+  const std::uint8_t* x;
+  std::int64_t ldx, octets;
+  const std::int8_t* w;  // panel, octet-major
+  const float* mult;     // at the panel's first column
+  const float* bias;
+  std::uint8_t* y;       // hidden layer: output block at the panel's first column (stride ldy)
+  std::int64_t ldy;
+  float inv;             // hidden layer: 1 / scale of the next layer's input
+  float* const* orow;    // last layer: output row of each tile row, at the panel's first column
+  int ncols;             // last layer: valid columns of this panel
+};
+
+// ---- portable path ------------------------------------------------------------------------------
+
+void tile8_scalar(const Tile8& t, int rows, int groups) {
+  const int pw = groups * kGroup;
+  for (int r = 0; r < rows; ++r) {
+    const std::uint8_t* x = t.x + r * t.ldx;
+    for (int c = 0; c < pw; ++c) {
+      const int v = c / kGroup, cc = c % kGroup;
+      std::int32_t acc = 0;
+      for (std::int64_t o = 0; o < t.octets; ++o) {
+        for (int h = 0; h < 2; ++h) {
+          const std::int8_t* w = t.w + ((o * groups + v) * 2 + h) * 32 + cc * 4;
+          for (int kk = 0; kk < 4; ++kk) acc += std::int32_t{x[8 * o + 4 * h + kk]} * w[kk];
+        }
+      }
+      const float prod = static_cast<float>(acc) * t.mult[c];
+      float y = prod + t.bias[c];
+      y = y > 0.f ? y : 0.f;
+      if (t.orow == nullptr) {
+        t.y[r * t.ldy + c] = static_cast<std::uint8_t>(rint_clamped(y * t.inv));
+      } else if (c < t.ncols) {
+        float& o = t.orow[r][c];
+        o = y > o ? y : o;
+      }
+    }
+  }
+}
+
+void gather8_scalar(const float* pt, const float* ct, std::int64_t c0, std::int64_t ld,
+                    const std::int64_t* idx, std::int64_t cnt, float inv, std::uint8_t* x) {
+  for (std::int64_t r = 0; r < cnt; ++r) {
+    const float* p = pt + idx[r] * c0;
+    std::uint8_t* row = x + r * ld;
+    for (std::int64_t c = 0; c < c0; ++c) {
+      float v = p[c] - ct[c];
+      v = v > 0.f ? v : 0.f;
+      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
+    }
+    for (std::int64_t c = c0; c < ld; ++c) row[c] = 0;
+  }
+}
+
+// ---- AVX2 path ----------------------------------------------------------------------------------
+
+#ifdef DET6D_MLP8_X86
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+
+// 8 int32 in [0, 127] -> 8 bytes at dst.
+inline void store8_u8(std::uint8_t* dst, __m256i q) {
+  const __m256i pick = _mm256_setr_epi8(0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                                        -1, 0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
+                                        -1, -1);
+  const __m256i b = _mm256_shuffle_epi8(q, pick);  // lane 0: q0..q3 in dword 0, lane 1: q4..q7
+  const __m256i d = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1));
+  _mm_storel_epi64(reinterpret_cast<__m128i*>(dst), _mm256_castsi256_si128(d));
+}
+
+inline __m256i bcast4(const std::uint8_t* p) {
+  std::int32_t v;
+  std::memcpy(&v, p, 4);
+  return _mm256_set1_epi32(v);
+}
+
+template <int RT, int NV>
+void tile8_avx2(const Tile8& t) {
+  __m256i acc[RT][NV];
+  for (int r = 0; r < RT; ++r) {
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_setzero_si256();
+  }
+  const __m256i ones = _mm256_set1_epi16(1);
+  const std::int8_t* w = t.w;
+#pragma GCC unroll 2
+  for (std::int64_t o = 0; o < t.octets; ++o, w += 64 * NV) {
+    __m256i w0[NV], w1[NV];
+    for (int v = 0; v < NV; ++v) {
+      w0[v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64));
+      w1[v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64 + 32));
+    }
+    for (int r = 0; r < RT; ++r) {
+      const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
+      const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
+      for (int v = 0; v < NV; ++v) {
+        // two u8 x s8 pair sums per int16 lane, added in int16 (<= 4 * 127 * 64: no saturation)
+        const __m256i s = _mm256_add_epi16(_mm256_maddubs_epi16(b0, w0[v]),
+                                           _mm256_maddubs_epi16(b1, w1[v]));
+        acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(s, ones));
+      }
+    }
+  }
+  const __m256 zero = _mm256_setzero_ps();
+  __m256 y[RT][NV];
+  for (int v = 0; v < NV; ++v) {
+    const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup);
+    const __m256 bi = _mm256_loadu_ps(t.bias + v * kGroup);
+    for (int r = 0; r < RT; ++r) {
+      const __m256 prod = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), mu);
+      y[r][v] = _mm256_max_ps(_mm256_add_ps(prod, bi), zero);  // NaN -> 0 (second operand)
+    }
+  }
+  if (t.orow == nullptr) {
+    const __m256 inv = _mm256_set1_ps(t.inv), top = _mm256_set1_ps(kActMax);
+    for (int r = 0; r < RT; ++r) {
+      for (int v = 0; v < NV; ++v) {
+        const __m256 s = _mm256_min_ps(_mm256_mul_ps(y[r][v], inv), top);
+        store8_u8(t.y + r * t.ldy + v * kGroup, _mm256_cvtps_epi32(s));
+      }
+    }
+    return;
+  }
+  // Rows of one centre are consecutive: pool runs of equal output rows in registers (as the fp32
+  // op does) and touch memory once per run.
+  for (int v = 0; v < NV; ++v) {
+    const int left = t.ncols - v * kGroup;
+    if (left <= 0) break;
+    const __m256i mk =
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+    auto flush = [&](float* o, __m256 run) {
+      o += v * kGroup;
+      _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
+    };
+    float* cur = t.orow[0];
+    __m256 run = y[0][v];
+    for (int r = 1; r < RT; ++r) {
+      if (t.orow[r] == cur) {
+        run = _mm256_max_ps(run, y[r][v]);
+      } else {
+        flush(cur, run);
+        cur = t.orow[r];
+        run = y[r][v];
+      }
+    }
+    flush(cur, run);
+  }
+}
+
+using Tile8Fn = void (*)(const Tile8&);
+
+template <int NV>
+Tile8Fn pick_rows(int rows) {
+  switch (rows) {
+    case 1: return &tile8_avx2<1, NV>;
+    case 2: return &tile8_avx2<2, NV>;
+    case 3: return &tile8_avx2<3, NV>;
+    default: return &tile8_avx2<4, NV>;
+  }
+}
+
+void tile8_run_avx2(const Tile8& t, int rows, int groups) {
+  (groups == 1 ? pick_rows<1>(rows) : pick_rows<2>(rows))(t);
+}
+
+void gather8_avx2(const float* pt, const float* ct, std::int64_t c0, std::int64_t ld,
+                  const std::int64_t* idx, std::int64_t cnt, float inv, std::uint8_t* x) {
+  const __m256 zero = _mm256_setzero_ps(), vinv = _mm256_set1_ps(inv),
+               top = _mm256_set1_ps(kActMax);
+  for (std::int64_t r = 0; r < cnt; ++r) {
+    if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
+    const float* p = pt + idx[r] * c0;
+    std::uint8_t* row = x + r * ld;
+    std::int64_t c = 0;
+    for (; c + kGroup <= c0; c += kGroup) {
+      const __m256 v = _mm256_sub_ps(_mm256_loadu_ps(p + c), _mm256_loadu_ps(ct + c));
+      const __m256 s = _mm256_min_ps(_mm256_mul_ps(_mm256_max_ps(v, zero), vinv), top);
+      store8_u8(row + c, _mm256_cvtps_epi32(s));
+    }
+    for (; c < c0; ++c) {
+      float v = p[c] - ct[c];
+      v = v > 0.f ? v : 0.f;
+      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
+    }
+    for (; c < ld; ++c) row[c] = 0;
+  }
+}
+
+#pragma GCC pop_options
+#endif  // DET6D_MLP8_X86
+
+bool use_avx2() {
+#ifdef DET6D_MLP8_X86
+  return cpu_isa() != Isa::kPortable;
+#else
+  return false;
+#endif
+}
+
+}  // namespace
+
+const char* mlp_int8_path() { return use_avx2() ? "avx2" : "portable"; }
+
+struct PackedMlpInt8::Impl {
+  std::int64_t c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
+  std::vector<float> scales;  // s_l
+  std::vector<PackedLayer8> layers;
+};
+
+PackedMlpInt8::PackedMlpInt8(std::int64_t c0, const DenseLayer* layers, int num_layers,
+                             const float* act_scales)
+    : impl_(new Impl) {
+  DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
+  DET6D_CHECK(num_layers >= 1, "layers: the int8 op expects >= 1 layer after the hoisted one, got ",
+              num_layers);
+  std::int64_t cprev = c0;
+  for (int l = 0; l < num_layers; ++l) {
+    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
+                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
+                layers[l].cout, ")");
+    DET6D_CHECK(layers[l].cin <= 2048, "layers[", l, "]: expected <= 2048 input channels (int32 "
+                "sums exact in float32), got ", layers[l].cin);
+    const float s = act_scales[l];
+    DET6D_CHECK(std::isfinite(s) && s > 0.f, "act_scales[", l,
+                "]: expected a positive finite scale, got ", s);
+    cprev = layers[l].cout;
+  }
+  impl_->c0 = c0;
+  impl_->ld0 = round_up(c0, kGroup);
+  impl_->c_last = cprev;
+  impl_->scales.assign(act_scales, act_scales + num_layers);
+  for (int l = 0; l < num_layers; ++l) {
+    impl_->layers.push_back(pack8(layers[l], act_scales[l]));
+    impl_->max_ld = std::max(impl_->max_ld, impl_->layers.back().ld);
+  }
+}
+
+PackedMlpInt8::~PackedMlpInt8() = default;
+PackedMlpInt8::PackedMlpInt8(PackedMlpInt8&&) noexcept = default;
+PackedMlpInt8& PackedMlpInt8::operator=(PackedMlpInt8&&) noexcept = default;
+std::int64_t PackedMlpInt8::in_width() const { return impl_->c0; }
+std::int64_t PackedMlpInt8::out_width() const { return impl_->c_last; }
+int PackedMlpInt8::num_layers() const { return static_cast<int>(impl_->layers.size()); }
+float PackedMlpInt8::act_scale(int l) const { return impl_->scales.at(static_cast<size_t>(l)); }
+std::int64_t PackedMlpInt8::layer_width(int l) const {
+  return impl_->layers.at(static_cast<size_t>(l)).cout;
+}
+
+void PackedMlpInt8::weights(int l, std::int8_t* wq, float* sw) const {
+  const PackedLayer8& p = impl_->layers.at(static_cast<size_t>(l));
+  std::copy(p.wq.begin(), p.wq.end(), wq);
+  std::copy(p.sw.begin(), p.sw.end(), sw);
+}
+
+namespace {
+
+struct Int8Worker {
+  const float* point_terms;
+  const float* center_terms;
+  const std::int64_t* indices;
+  const std::int64_t* counts;
+  std::int64_t k, c0, ld0, c_last;
+  const std::vector<PackedLayer8>* layers;
+  const std::vector<float>* scales;  // s_l
+  bool avx2;
+  float* out;
+  AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
+  std::vector<float*> orow;
+
+  std::int64_t add(std::int64_t i, std::int64_t rows) {
+    float* o = out + i * c_last;
+    std::fill(o, o + c_last, 0.f);
+    const std::int64_t c = counts[i];
+    const float inv = 1.f / (*scales)[0];
+#ifdef DET6D_MLP8_X86
+    if (avx2) {
+      gather8_avx2(point_terms, center_terms + i * c0, c0, ld0, indices + i * k, c, inv,
+                   xbuf.data() + rows * ld0);
+    } else
+#endif
+    {
+      gather8_scalar(point_terms, center_terms + i * c0, c0, ld0, indices + i * k, c, inv,
+                     xbuf.data() + rows * ld0);
+    }
+    for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
+    return c;
+  }
+
+  void flush(std::int64_t rows) {
+    const std::vector<PackedLayer8>& layers = *this->layers;
+    const std::uint8_t* in = xbuf.data();
+    std::int64_t ldx = ld0;
+    for (size_t l = 0; l < layers.size(); ++l) {
+      const PackedLayer8& p = layers[l];
+      const bool last = l + 1 == layers.size();
+      std::uint8_t* hout = hbuf[l & 1].data();
+      for (size_t q = 0; q < p.groups.size(); ++q) {
+        const int g = p.groups[q];
+        Tile8 t{};
+        t.ldx = ldx;
+        t.octets = p.cin8 / 8;
+        t.w = p.w.data() + p.w_off[q];
+        t.mult = p.mult.data() + p.col0[q];
+        t.bias = p.bias.data() + p.col0[q];
+        t.ldy = p.ld;
+        t.inv = last ? 0.f : 1.f / (*scales)[l + 1];
+        t.ncols = static_cast<int>(std::min<std::int64_t>(g * kGroup, p.cout - p.col0[q]));
+        float* shifted[kTileRows];
+        for (std::int64_t r0 = 0; r0 < rows; r0 += kTileRows) {
+          const int rt = static_cast<int>(std::min<std::int64_t>(kTileRows, rows - r0));
+          t.x = in + r0 * ldx;
+          t.y = hout + r0 * p.ld + p.col0[q];
+          if (last) {
+            for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
+            t.orow = shifted;
+          } else {
+            t.orow = nullptr;
+          }
+#ifdef DET6D_MLP8_X86
+          if (avx2) {
+            tile8_run_avx2(t, rt, g);
+            continue;
+          }
+#endif
+          tile8_scalar(t, rt, g);
+        }
+      }
+      in = hout;
+      ldx = p.ld;
+    }
+  }
+};
+
+}  // namespace
+
+void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
+                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
+                     std::int64_t k, const PackedMlpInt8& mlp, float* out) {
+  detail::check_groups(n, m, indices, counts, k);
+  if (m == 0) return;
+  const PackedMlpInt8::Impl& im = *mlp.impl_;
+  const std::int64_t cap = kTargetRows + k;
+  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+  std::vector<Int8Worker> workers(static_cast<size_t>(plan.workers));
+  for (auto& w : workers) {
+    w.point_terms = point_terms;
+    w.center_terms = center_terms;
+    w.indices = indices;
+    w.counts = counts;
+    w.k = k;
+    w.c0 = im.c0;
+    w.ld0 = im.ld0;
+    w.c_last = im.c_last;
+    w.layers = &im.layers;
+    w.scales = &im.scales;
+    w.avx2 = use_avx2();
+    w.out = out;
+    // written before read: the gather pads the rows, the tiles write every padded column
+    w.xbuf.reset(cap * im.ld0);
+    w.hbuf[0].reset(cap * im.max_ld);
+    w.hbuf[1].reset(cap * im.max_ld);
+    w.orow.resize(static_cast<size_t>(cap));
+  }
+  detail::run_blocks(m, kTargetRows, plan, workers);
+}
+
+}  // namespace det6d

@@ -1,0 +1,181 @@
+"""The int8 mode of the fused MLP op (ops.pack_mlp_int8 + ops.mlp_max_hoisted) against a plain
+numpy emulation of the arithmetic written in det6d/mlp.h ("int8 mode"): bit for bit, on every ISA
+path (.ci/run reruns this file with DET6D_ISA=portable)."""
+
+import numpy as np
+import pytest
+
+from det6d_rt import ops
+
+F = np.float32
+AMAX, WMAX = 127, 64
+
+
+def ref_quantise_weights(wt):
+    """sw[c] = max|wt[:, c]| / 64 (1 for a zero column); wq = clip(rint(wt / sw), -64, 64)."""
+    wq = np.zeros(wt.shape, np.int64)
+    sw = np.ones(wt.shape[1], F)
+    for c in range(wt.shape[1]):
+        a = F(0)
+        for k in range(wt.shape[0]):
+            a = max(a, F(abs(wt[k, c])))
+        s = F(a / F(WMAX)) if a > 0 else F(1)
+        sw[c] = s
+        for k in range(wt.shape[0]):
+            wq[k, c] = min(WMAX, max(-WMAX, int(np.rint(F(wt[k, c] / s)))))
+    return wq, sw
+
+
+def ref_q(v, inv):
+    """u7 code of a non-negative (or NaN) float32 value."""
+    v = F(v) if v > 0 else F(0)  # NaN > 0 is False: NaN becomes 0
+    t = F(v * inv)
+    return int(np.rint(min(t, F(AMAX))))
+
+
+def ref_mlp_int8(pt, ct, idx, cnt, weights, biases, scales):
+    """Loops over centres, rows and columns; int dot products in Python ints (exact)."""
+    quant = [ref_quantise_weights(w) for w in weights]
+    inv = [F(F(1) / F(s)) for s in scales]
+    mult = [(F(scales[l]) * quant[l][1]).astype(F) for l in range(len(weights))]
+    out = np.zeros((len(cnt), weights[-1].shape[1]), F)
+    for m in range(len(cnt)):
+        for r in range(cnt[m]):
+            j = idx[m, r]
+            q = [ref_q(F(pt[j, c] - ct[m, c]), inv[0]) for c in range(pt.shape[1])]
+            for l, (wq, _) in enumerate(quant):
+                last = l + 1 == len(quant)
+                nxt = []
+                for c in range(wq.shape[1]):
+                    acc = sum(q[k] * int(wq[k, c]) for k in range(wq.shape[0]))
+                    y = F(F(F(acc) * mult[l][c]) + biases[l][c])
+                    y = y if y > 0 else F(0)
+                    if last:
+                        out[m, c] = max(out[m, c], y)
+                    else:
+                        nxt.append(ref_q(y, inv[l + 1]))
+                q = nxt
+    return out
+
+
+def make_case(rng, n=40, m=9, k=6, widths=(13, 20, 37), spread=1.0):
+    pt = (rng.normal(size=(n, widths[0])) * spread).astype(F)
+    ct = (rng.normal(size=(m, widths[0])) * 0.5 * spread).astype(F)
+    idx = rng.integers(0, n, size=(m, k))
+    cnt = rng.integers(0, k + 1, size=m)
+    cnt[0] = 0  # an empty group
+    cnt[1] = k
+    ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F) for a, b in zip(widths, widths[1:])]
+    bs = [(rng.normal(size=b) * 0.1).astype(F) for b in widths[1:]]
+    return pt, ct, idx, cnt, ws, bs
+
+
+@pytest.mark.parametrize(
+    "widths,k",
+    [((13, 20, 37), 6), ((16, 16, 32), 8), ((3, 8), 4), ((24, 5, 7, 17), 5), ((40, 33), 3)],
+)
+def test_matches_numpy_emulation_bit_for_bit(widths, k):
+    rng = np.random.default_rng(sum(widths) + k)
+    pt, ct, idx, cnt, ws, bs = make_case(rng, widths=widths, k=k)
+    # scales small enough that some values saturate at 127 (the clamp is exercised too)
+    scales = np.array([0.004 + 0.01 * l for l in range(len(ws))], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
+    want = ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales)
+    assert got.dtype == F and got.shape == want.shape
+    np.testing.assert_array_equal(got, want)
+    assert np.all(got[0] == 0)  # the empty group
+
+
+def test_quantised_weights_and_scales_are_the_documented_ones():
+    rng = np.random.default_rng(3)
+    _, _, _, _, ws, bs = make_case(rng, widths=(11, 19, 6))
+    ws[0][:, 4] = 0  # an all-zero column: scale 1, codes 0
+    packed = ops.pack_mlp_int8(ws, bs, np.array([0.1, 0.2], F))
+    for l, w in enumerate(ws):
+        wq, sw = packed.weights(l)
+        rq, rs = ref_quantise_weights(w)
+        assert wq.dtype == np.int8 and wq.shape == w.shape
+        np.testing.assert_array_equal(wq.astype(np.int64), rq)
+        np.testing.assert_array_equal(sw, rs)
+        assert np.abs(wq).max() == WMAX
+    assert packed.weights(0)[1][4] == 1 and not packed.weights(0)[0][:, 4].any()
+    assert packed.act_scale(1) == F(0.2)
+
+
+def test_many_rows_threads_and_out_buffer_agree():
+    """Groups bigger than a block (flushes mid-centre), 1 vs 2 threads, the out= form."""
+    rng = np.random.default_rng(11)
+    pt, ct, idx, cnt, ws, bs = make_case(rng, n=500, m=300, k=40, widths=(32, 48, 64))
+    scales = np.array([0.02, 0.05], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    before = ops.get_num_threads()
+    try:
+        ops.set_num_threads(1)
+        one = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
+        ops.set_num_threads(2)
+        buf = np.full((300, 64), 7, F)
+        two = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed, out=buf)
+    finally:
+        ops.set_num_threads(before)
+    assert two is buf
+    np.testing.assert_array_equal(one, two)
+    sub = [0, 1, 2, 299]
+    want = ref_mlp_int8(pt, ct[sub], idx[sub], cnt[sub], ws, bs, scales)
+    np.testing.assert_array_equal(one[sub], want)
+
+
+def test_close_to_fp32_with_calibrated_scales():
+    """With scales from the rows' own maxima the int8 result tracks the fp32 op (a few % of the
+    output range): the mode is a fast approximation, not a different network."""
+    rng = np.random.default_rng(5)
+    pt, ct, idx, cnt, ws, bs = make_case(rng, n=300, m=120, k=16, widths=(32, 64, 128))
+    x = np.maximum(pt[idx[cnt > 0]] - ct[cnt > 0][:, None], 0).reshape(-1, 32)
+    h = np.maximum(x @ ws[0] + bs[0], 0)
+    scales = np.array([x.max() / AMAX, h.max() / AMAX], F)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, ops.pack_mlp_int8(ws, bs, scales))
+    want = ops.mlp_max_hoisted(pt, ct, idx, cnt, ws, bs)
+    err = np.abs(got - want).max() / np.abs(want).max()
+    assert err < 0.03, err
+    assert err > 0  # it is quantised
+
+
+def test_non_finite_rows_become_zero_at_the_relu():
+    rng = np.random.default_rng(8)
+    pt, ct, idx, cnt, ws, bs = make_case(rng, widths=(9, 12))
+    pt[idx[1, 0], 2] = np.nan
+    pt[idx[1, 1], 3] = np.inf
+    scales = np.array([0.05], F)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, ops.pack_mlp_int8(ws, bs, scales))
+    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    assert np.all(np.isfinite(got))
+
+
+def test_bad_arguments_name_themselves():
+    rng = np.random.default_rng(1)
+    pt, ct, idx, cnt, ws, bs = make_case(rng, widths=(13, 20, 37))
+    with pytest.raises(ValueError, match="act_scales: expected shape \\(2,\\)"):
+        ops.pack_mlp_int8(ws, bs, np.ones(3, F))
+    with pytest.raises(ValueError, match="act_scales: expected positive finite"):
+        ops.pack_mlp_int8(ws, bs, np.array([0.1, -1], F))
+    with pytest.raises(ValueError, match="act_scales: expected positive finite"):
+        ops.pack_mlp_int8(ws, bs, np.array([np.nan, 1], F))
+    with pytest.raises(ValueError, match="at least one layer"):
+        ops.pack_mlp_int8([], [], np.ones(0, F), c0=13)
+    with pytest.raises(ValueError, match="weights\\[1\\]: expected shape \\(20, C\\)"):
+        ops.pack_mlp_int8([ws[0], ws[0]], bs, np.ones(2, F))
+    packed = ops.pack_mlp_int8(ws, bs, np.ones(2, F))
+    with pytest.raises(ValueError, match="point_terms: expected shape \\(N, 13\\)"):
+        ops.mlp_max_hoisted(pt[:, :5], ct, idx, cnt, packed)
+    with pytest.raises(ValueError, match="biases: expected None with a packed MLP"):
+        ops.mlp_max_hoisted(pt, ct, idx, cnt, packed, bs)
+    bad = idx.copy()
+    bad[1, 0] = 10_000
+    with pytest.raises(ValueError, match="indices: expected values in \\[0, 40\\)"):
+        ops.mlp_max_hoisted(pt, ct, bad, cnt, packed)
+    with pytest.raises(ValueError, match="layer: expected 0..1"):
+        packed.weights(2)
+
+
+def test_path_is_reported():
+    assert ops.mlp_int8_path() in ("avx2", "portable")
