@@ -28,6 +28,7 @@ timed in the same run.
 from __future__ import annotations
 
 import argparse
+import platform
 import sys
 import tempfile
 import time
@@ -172,6 +173,88 @@ def detector_rss_mb(artifact: Path, points: np.ndarray, threads: int) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def _agreement(ref, other, iou_min: float = 0.7) -> dict:
+    """Kept-box agreement of `other` with `ref` (Detections): greedy one-to-one matching by
+    descending reference score at BEV IoU >= iou_min, and the largest box deviations of the
+    matched pairs."""
+    from det6d_rt import ops
+
+    if len(ref) == 0 or len(other) == 0:
+        return {"ref": len(ref), "other": len(other), "matched": 0}
+    iou = ops.iou_bev(ref.boxes, other.boxes)
+    used = np.zeros(len(other), bool)
+    pairs = []
+    for i in range(len(ref)):
+        cand = np.where(~used & (iou[i] >= iou_min))[0]
+        if cand.size:
+            j = int(cand[np.argmax(iou[i, cand])])
+            used[j] = True
+            pairs.append((i, j))
+    out = {"ref": len(ref), "other": len(other), "matched": len(pairs)}
+    if pairs:
+        a = ref.boxes[[i for i, _ in pairs]].astype(np.float64)
+        b = other.boxes[[j for _, j in pairs]].astype(np.float64)
+        d = np.abs(a - b)
+        ang = np.abs((a[:, 6:] - b[:, 6:] + np.pi) % (2 * np.pi) - np.pi)
+        out.update(
+            min_iou=float(min(iou[i, j] for i, j in pairs)),
+            max_center_m=float(np.linalg.norm(a[:, :3] - b[:, :3], axis=1).max()),
+            max_size_m=float(d[:, 3:6].max()),
+            max_angle_rad=float(ang.max()),
+            max_score=float(np.abs(ref.scores[[i for i, _ in pairs]]
+                                   - other.scores[[j for _, j in pairs]]).max()),
+        )
+    return out
+
+
+def compare_precisions(artifact, points, threads: int, repeats: int, modes, flops) -> dict:
+    """p50 of each precision mode against fp32, interleaved run by run on the same input, the
+    per-neighbour MLP stages' ms and G(FL)OP/s per mode, and the kept-box agreement with fp32."""
+    from det6d_rt import Detector, _ext, ops
+
+    dets = {m: Detector(artifact, num_threads=threads, precision=m) for m in modes}
+    ran = {m: d.precision for m, d in dets.items()}
+    cpu = platform.processor() or "?"
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
+    except OSError:
+        pass
+    print(f"\nprecision modes on {cpu}: CPU path {_ext.cpu_isa()}, int8 kernel "
+          f"{ops.mlp_int8_path()}; ran {ran}")
+    walls = {m: [] for m in dets}
+    stages = {m: [] for m in dets}
+    res = {}
+    for m, d in dets.items():
+        res[m] = d.run(points)  # warm-up
+    for _ in range(repeats):
+        for m, d in dets.items():
+            t0 = time.perf_counter()
+            r = d.run(points)
+            walls[m].append((time.perf_counter() - t0) * 1e3)
+            stages[m].append(r.timings)
+    mlp_flops = sum(v for k, v in flops.items() if k.endswith("_mlp"))
+    rows, out = [], {"cpu": cpu, "cpu_isa": _ext.cpu_isa(), "int8_path": ops.mlp_int8_path(),
+                     "ran": ran, "modes": {}}
+    base = float(np.median(walls["fp32"]))
+    for m in dets:
+        p50 = float(np.median(walls[m]))
+        mlp = float(np.median([sum(v for k, v in t.items() if k.endswith(".mlp"))
+                               for t in stages[m]]))
+        agree = _agreement(res["fp32"], res[m])
+        rows.append({"mode": m, "ran": ran[m], "p50 ms": p50, "ratio": p50 / base,
+                     "fused MLP ms": mlp, "G(FL)OP/s": mlp_flops / mlp / 1e6,
+                     "kept": agree["other"], "matched@0.7": agree["matched"]})
+        out["modes"][m] = {"p50_ms": p50, "p90_ms": float(np.percentile(walls[m], 90)),
+                           "ratio_vs_fp32": p50 / base, "mlp_ms": mlp,
+                           "mlp_gops": mlp_flops / mlp / 1e6, "agreement_vs_fp32": agree}
+    print_table(rows, list(rows[0]))
+    for m in dets:
+        if m != "fp32":
+            print(f"{m} vs fp32 kept boxes: {out['modes'][m]['agreement_vs_fp32']}")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -196,6 +279,9 @@ def main() -> int:
                     "against it)")
     ap.add_argument("--scan", type=Path, default=None, help="raw scan (.bin) for --model")
     ap.add_argument("--calib", type=Path, default=None, help="KITTI calibration of --scan")
+    ap.add_argument("--precision", default=None,
+                    help="comma-separated modes to time against fp32 in the same run, interleaved "
+                    "(e.g. int8; the artifact needs its int8 calibration)")
     args = ap.parse_args()
 
     import det6d_rt
@@ -422,6 +508,11 @@ def main() -> int:
             "spin_p50_ms": p50["spin"],
             "per_layer": rows,
         }
+
+    if args.precision:
+        result["precision"] = compare_precisions(
+            artifact, points, args.threads, args.repeats,
+            ["fp32"] + [m for m in args.precision.split(",") if m and m != "fp32"], flops)
 
     if not args.no_torch:
         try:

@@ -392,6 +392,8 @@ def main(argv=None) -> int:
                     "(default: OUT's folder, else DATA, /ap_vs_slope.png)")
     ap.add_argument("--max-frames", type=int, help="first N frames of every set (smoke tests)")
     ap.add_argument("--threads", type=int, default=None, help="Detector threads (default: all)")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "int8", "auto"],
+                    help="Detector(precision=...) (int8: the artifact's calibration)")
     ap.add_argument("--out", type=Path, help="write the markdown table here")
     ap.add_argument("--card", type=Path, help="a model card (README.md) whose section between "
                     f"'{CARD_BEGIN}' and '{CARD_END}' is replaced by the table (appended when "
@@ -422,7 +424,8 @@ def main(argv=None) -> int:
 
     from det6d_rt import Detector
 
-    det = None if a.ceiling_only else Detector(str(a.model), num_threads=a.threads)
+    det = None if a.ceiling_only else Detector(str(a.model), num_threads=a.threads,
+                                               precision=a.precision)
     # Without a model the cars counted on KITTI are bounded by the default Det6D range.
     pcr = None if det is not None else [0.0, -40.0, -3.0, 70.4, 40.0, 1.0]
 
@@ -432,6 +435,7 @@ def main(argv=None) -> int:
 
     res = {"model": str(a.model) if det else "ground truth only",
            "artifact": str(det.path) if det else None, "threads": det.num_threads if det else 0,
+           "precision": det.precision if det else None,
            "machine": f"{platform.machine()} {platform.processor() or ''} "
                       f"{os.cpu_count()} CPUs".replace("  ", " "),
            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "sets": {}}

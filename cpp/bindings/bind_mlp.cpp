@@ -127,15 +127,27 @@ void bind_mlp(py::module_& m) {
           },
           py::arg("layer"), "(quantised weights (cin, cout) int8, column scales (cout,) float32)");
 
-  m.def("mlp_max_hoisted", &run_mlp_max<det6d::PackedMlp>, py::arg("point_terms").noconvert(),
-        py::arg("center_terms").noconvert(), py::arg("indices").noconvert(),
-        py::arg("counts").noconvert(), py::arg("mlp"), py::arg("out") = py::none(),
-        "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
-        " -> (M, C_L) float32.");
-  m.def("mlp_max_hoisted", &run_mlp_max<det6d::PackedMlpInt8>, py::arg("point_terms").noconvert(),
-        py::arg("center_terms").noconvert(), py::arg("indices").noconvert(),
-        py::arg("counts").noconvert(), py::arg("mlp"), py::arg("out") = py::none(),
-        "The same on quantised rows (int8 mode, det6d/mlp.h).");
+  // One entry point for both packed forms (pybind11 overloads would hide the signature).
+  m.def(
+      "mlp_max_hoisted",
+      [](CArray<float> point_terms, CArray<float> center_terms, CArray<std::int64_t> indices,
+         CArray<std::int64_t> counts, const py::object& mlp, const py::object& out) {
+        if (py::isinstance<det6d::PackedMlp>(mlp)) {
+          return run_mlp_max(point_terms, center_terms, indices, counts,
+                             mlp.cast<const det6d::PackedMlp&>(), out);
+        }
+        if (py::isinstance<det6d::PackedMlpInt8>(mlp)) {
+          return run_mlp_max(point_terms, center_terms, indices, counts,
+                             mlp.cast<const det6d::PackedMlpInt8&>(), out);
+        }
+        throw py::type_error("mlp: expected a PackedMlp or PackedMlpInt8, got " +
+                             std::string(py::str(py::type::of(mlp).attr("__name__"))));
+      },
+      py::arg("point_terms").noconvert(), py::arg("center_terms").noconvert(),
+      py::arg("indices").noconvert(), py::arg("counts").noconvert(), py::arg("mlp"),
+      py::arg("out") = py::none(),
+      "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
+      " -> (M, C_L) float32; a PackedMlpInt8 runs the int8 mode (det6d/mlp.h).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {

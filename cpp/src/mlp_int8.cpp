@@ -28,7 +28,7 @@ namespace {
 
 constexpr int kGroup = 8;       // columns per int32 vector group
 constexpr int kPanelGroups = 2; // groups per panel (16 columns)
-constexpr int kTileRows = 4;    // rows per register tile (4 x 2 groups: 8 accumulators)
+constexpr int kTileRows = 3;    // rows per register tile (3 x 2 groups: 6 accumulators)
 constexpr std::int64_t kTargetRows = 96;
 constexpr float kActMax = static_cast<float>(kInt8ActMax);
 
@@ -195,18 +195,17 @@ void tile8_avx2(const Tile8& t) {
   const std::int8_t* w = t.w;
 #pragma GCC unroll 2
   for (std::int64_t o = 0; o < t.octets; ++o, w += 64 * NV) {
-    __m256i w0[NV], w1[NV];
-    for (int v = 0; v < NV; ++v) {
-      w0[v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64));
-      w1[v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64 + 32));
-    }
     for (int r = 0; r < RT; ++r) {
       const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
       const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
       for (int v = 0; v < NV; ++v) {
-        // two u8 x s8 pair sums per int16 lane, added in int16 (<= 4 * 127 * 64: no saturation)
-        const __m256i s = _mm256_add_epi16(_mm256_maddubs_epi16(b0, w0[v]),
-                                           _mm256_maddubs_epi16(b1, w1[v]));
+        // two u8 x s8 pair sums per int16 lane, added in int16 (<= 4 * 127 * 64: no saturation);
+        // the weights are memory operands: held in registers they pushed the 4 x 2 accumulators
+        // out to the stack
+        const __m256i s = _mm256_add_epi16(
+            _mm256_maddubs_epi16(b0, _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64))),
+            _mm256_maddubs_epi16(b1, _mm256_load_si256(
+                                         reinterpret_cast<const __m256i*>(w + v * 64 + 32))));
         acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(s, ones));
       }
     }
@@ -264,8 +263,7 @@ Tile8Fn pick_rows(int rows) {
   switch (rows) {
     case 1: return &tile8_avx2<1, NV>;
     case 2: return &tile8_avx2<2, NV>;
-    case 3: return &tile8_avx2<3, NV>;
-    default: return &tile8_avx2<4, NV>;
+    default: return &tile8_avx2<3, NV>;
   }
 }
 

@@ -1,4 +1,4 @@
-"""``det6d-rt`` command line: ``demo`` (the main job on built-in data) and ``info``.
+"""``det6d-rt`` command line: ``demo`` (the main job on built-in data), ``calibrate`` and ``info``.
 
 ``det6d-rt demo [SCAN]`` runs the shipped model (the zoo's ``det6d_car_sim``) on the built-in simulated
 sloped scene, or on SCAN (a KITTI ``.bin`` or an (N, 4) ``.npy``; ``--calib`` / ``--label`` add the
@@ -7,6 +7,8 @@ the ground truth, the latency of each stage in milliseconds, and the path of a p
 (:mod:`det6d_rt.demo`). Without a shipped model it falls back to a RANDOM-weight artifact exported
 once into a cache folder (the ``export`` extra) and says so.
 ``det6d-rt demo --ops`` times the SA1 point ops alone (no torch, no model).
+``det6d-rt calibrate ARTIFACT DATA`` writes the artifact's int8 calibration (activation scales from
+the scans of DATA) for ``Detector(..., precision="int8")``.
 ``det6d-rt info`` prints the versions, the CPU, the SIMD paths the C++ kernels take and the threads.
 """
 
@@ -124,6 +126,32 @@ def info() -> None:
         print(f"{k:<12} {v}")
 
 
+def calibrate_cli(args, parser) -> int:
+    """``det6d-rt calibrate``: scans → ``ARTIFACT/int8_calibration.json``."""
+    from . import zoo
+    from .runtime import ArtifactError
+    from .runtime.quantize import calibrate, read_scans, write_calibration
+
+    if args.frames < 1:
+        parser.error(f"--frames: expected >= 1, got {args.frames}")
+    if not 50 <= args.percentile <= 100:
+        parser.error(f"--percentile: expected a number in [50, 100], got {args.percentile}")
+    try:
+        folder = Path(zoo.resolve(args.artifact))
+        if folder.is_file():
+            folder = folder.parent
+        scans = read_scans(args.data, args.frames)
+        rec = calibrate(folder, scans, percentile=args.percentile, threads=args.threads)
+    except (ArtifactError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    path = write_calibration(folder, rec)
+    n = sum(len(v) for per in rec["scales"].values() for v in per)
+    print(f"wrote {path}: {n} activation scales of {len(rec['scales'])} graphs from "
+          f"{rec['scans']} scans of {args.data} (percentile {rec['percentile']:g})")
+    return 0
+
+
 def _main(argv: Optional[List[str]] = None) -> int:
     parser = argparse.ArgumentParser(
         prog="det6d-rt", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -148,9 +176,22 @@ def _main(argv: Optional[List[str]] = None) -> int:
     p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (medians are printed)")
     p_demo.add_argument("--top", type=int, default=15, help="detections to print")
     p_demo.add_argument("--ops", action="store_true", help="time the SA1 point ops only (no model)")
+    p_cal = sub.add_parser(
+        "calibrate", help="write an artifact's int8 calibration (Detector(precision='int8')) "
+                          "from the scans of a KITTI-layout folder")
+    p_cal.add_argument("artifact", help="artifact folder or zoo name (the file is written there)")
+    p_cal.add_argument("data", type=Path,
+                       help="KITTI-layout folder: velodyne/*.bin (calib/*.txt for FOV models); "
+                            "training data, not a test set")
+    p_cal.add_argument("--frames", type=int, default=8, help="scans to use (default 8)")
+    p_cal.add_argument("--percentile", type=float, default=99.99,
+                       help="of each layer input's positive values (default 99.99; 100 = max)")
+    p_cal.add_argument("--threads", type=int, default=None, help="thread budget")
     sub.add_parser(
         "info", help="print versions (numpy, onnxruntime), CPU model, SIMD paths and threads")
     args = parser.parse_args(argv)
+    if args.command == "calibrate":
+        return calibrate_cli(args, parser)
     if args.command == "demo":
         if args.ops:
             return demo_ops(args.threads or 2)

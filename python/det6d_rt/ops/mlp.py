@@ -22,8 +22,6 @@ from ._validate import as_array, check_int, shape_str
 from .neighbors import _ints
 
 __all__ = [
-    "INT8_ACT_MAX",
-    "INT8_WEIGHT_MAX",
     "center_terms",
     "mlp_int8_path",
     "mlp_max_hoisted",

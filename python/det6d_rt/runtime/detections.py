@@ -30,6 +30,8 @@ class Detections:
     num_clamped : input rows whose intensity was clamped to [0, 1]
     num_dropped_boxes : decoded boxes not below the score threshold that were dropped before NMS
         because a value of the box or its score was NaN / Inf (0 for any sane model and input)
+    precision : the arithmetic of the per-neighbour MLPs that ran: ``"fp32"`` or ``"int8"``
+        (``Detector(precision=...)``)
     """
 
     boxes: np.ndarray
@@ -42,6 +44,7 @@ class Detections:
     num_in_range: int = 0
     num_clamped: int = 0
     num_dropped_boxes: int = 0
+    precision: str = "fp32"
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])
@@ -64,6 +67,7 @@ class Detections:
             "num_in_range": self.num_in_range,
             "num_clamped": self.num_clamped,
             "num_dropped_boxes": self.num_dropped_boxes,
+            "precision": self.precision,
         }
 
     def to_kitti(self, calib, image_shape=None) -> List[str]:

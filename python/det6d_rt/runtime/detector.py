@@ -193,6 +193,13 @@ class Detector:
         instead of grouping → onnxruntime → segment max: ``"auto"`` (the graphs where it measured
         faster, see ``AUTO_FUSED``), ``"all"``, ``"none"``, or a collection of graph names. Needs
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
+    precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
+        weights per output column, u7 activations with the artifact's calibrated scales, exact
+        int32 sums; ``det6d/mlp.h``), ``"auto"`` (int8 where the artifact has a calibration and the
+        CPU the AVX2 int8 kernel, else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
+        ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
+        falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
+        ``Detections.precision`` say what ran.
 
     Raises
     ------
@@ -220,6 +227,7 @@ class Detector:
         shared_arena: bool = True,
         verify_checksums: bool = True,
         fused_mlp="auto",
+        precision: str = "fp32",
     ):
         import onnxruntime as ort
 
@@ -304,6 +312,8 @@ class Detector:
         self._fused = self._load_fused(fused_mlp)
         for g in self._fused:
             self.backends[g] = "c++ fused"
+        self._observer = None  # calibration hook (runtime.quantize): sees each fused op's inputs
+        self.precision = self._load_precision(precision, fused_mlp)
 
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 
@@ -402,6 +412,58 @@ class Detector:
                 scales.append(ops.pack_mlp(ws, bs, c0=None if ws else w_in.get(s)))
             out[g] = scales
         return out
+
+    PRECISIONS = ("fp32", "int8", "bf16", "auto")
+
+    def _load_precision(self, precision, fused_mlp) -> str:
+        """Swap the fused graphs' packed layers for int8 ones when `precision` asks for it; returns
+        the precision that runs."""
+        from .quantize import CALIBRATION_FILE, load_calibration
+
+        if precision not in self.PRECISIONS:
+            raise ValueError(f"precision: expected one of {list(self.PRECISIONS)}, got {precision!r}")
+        if precision == "fp32":
+            return "fp32"
+        if precision == "bf16":
+            raise ValueError(
+                "precision: 'bf16' needs AVX512-BF16 / AMX-BF16 kernels, which det6d_rt does not "
+                f"have yet (this CPU runs the {ops.mlp_int8_path()} int8 kernel); use 'int8' or "
+                "'fp32'")
+        fast = ops.mlp_int8_path() == "avx2"
+        cal = load_calibration(self.manifest)
+        if precision == "auto":
+            if cal is None or not fast or not self._fused:
+                return "fp32"
+        else:
+            if cal is None:
+                raise ArtifactError(
+                    f"{self.path / CALIBRATION_FILE}: precision 'int8' needs the artifact's int8 "
+                    f"calibration; make it with: det6d-rt calibrate {self.path} DATA_DIR")
+            if not self._fused:
+                raise ValueError(
+                    f"precision: 'int8' runs in the fused C++ MLP op, but fused_mlp={fused_mlp!r} "
+                    "runs no graph there")
+            if not fast:
+                warnings.warn(
+                    "precision: 'int8' needs AVX2 for its fast kernel and this CPU (or DET6D_ISA) "
+                    "offers none; running fp32", RuntimeWarning, stacklevel=3)
+                return "fp32"
+        mw = self.manifest["mlp_weights"]
+        for g, packed in self._fused.items():
+            sc = cal.get(g)
+            if sc is None:
+                raise ArtifactError(f"{self.path / CALIBRATION_FILE}: field 'scales.{g}' is "
+                                    "missing (the graph runs in the fused op)")
+            for s, n_layers in enumerate(mw["mlps"][g]):
+                if n_layers == 0:
+                    continue  # nothing to quantise: the op pools the hoisted rows
+                ws = [np.ascontiguousarray(self._arrays[f"{g}.s{s}.l{l}.wt"], _F32)
+                      for l in range(n_layers)]
+                bs = [np.ascontiguousarray(self._arrays[f"{g}.s{s}.l{l}.b"], _F32)
+                      for l in range(n_layers)]
+                packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
+            self.backends[g] = "c++ fused int8"
+        return "int8"
 
     # ---- construction helpers -------------------------------------------------------------------
 
@@ -507,6 +569,7 @@ class Detector:
             n_drop,
             n_range,
             num_clamped=n_clamped,
+            precision=self.precision,
         )
 
     def _ort(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
@@ -521,6 +584,9 @@ class Detector:
         balls = K.ball_query_multi(src_xyz, centers, scales)
         fused = self._fused.get(mlp)
         if fused is not None:
+            if self._observer is not None:
+                for s, (idx, cnt) in enumerate(balls):
+                    self._observer(mlp, s, point_terms[s], center_terms[s], idx, cnt)
             clock.lap(f"{tag}.group")
             pooled = [
                 K.mlp_max(point_terms[s], center_terms[s], idx, cnt, fused[s])
@@ -579,6 +645,7 @@ class Detector:
             pre.n_cropped,
             num_clamped=n_clamped,
             num_dropped_boxes=n_bad_boxes,
+            precision=self.precision,
         )
         tap.put(
             head_shared_fc_features=head["shared_features"],

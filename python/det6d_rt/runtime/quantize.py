@@ -1,0 +1,180 @@
+"""int8 calibration of an artifact: the activation scales of ``Detector(path, precision="int8")``.
+
+The int8 mode (``det6d/mlp.h``, "int8 mode") runs every per-neighbour MLP that the fused C++ op
+runs on quantised rows: weights s7 with one scale per output column (computed from the weights when
+the Detector loads), activations u7 (0..127) with one *static* scale per layer input. Those scales
+come from scans: :func:`calibrate` runs the fp32 Detector on a few scans, rebuilds each fused
+scale's rows and layer outputs in numpy and keeps a high percentile of the positive values of
+every layer input (``scale = percentile / 127``; values above saturate at 127). Static scales were
+chosen over per-row ones by measurement: on the shipped model, 20 sim-slopes frames, RODS moved by
+< 0.5 for the percentiles 99.9 / 99.99 / 100 alike (benchmarks/README.md, "Design measurements"),
+and a per-row scale would cost a max-reduction pass over every row block.
+
+The result is the artifact's ``int8_calibration.json`` (written by :func:`write_calibration` or
+``det6d-rt calibrate ARTIFACT DATA``), tied to the MLP weights by their sha256: a re-exported
+artifact needs a new calibration.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Tuple
+
+import numpy as np
+
+from .artifact import ArtifactError
+
+CALIBRATION_FILE = "int8_calibration.json"
+CALIBRATION_SCHEMA = 1
+ACT_MAX = 127  # ops.mlp.INT8_ACT_MAX
+# per layer input and scan: at most this many positive values are kept for the percentile
+_SAMPLES = 1 << 20
+
+
+def _scale_layers(arrays: Dict[str, np.ndarray], graph: str, s: int, n_layers: int):
+    return [(arrays[f"{graph}.s{s}.l{l}.wt"].astype(np.float32),
+             arrays[f"{graph}.s{s}.l{l}.b"].astype(np.float32)) for l in range(n_layers)]
+
+
+def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: float = 99.99,
+              threads: Optional[int] = None, seed: int = 0) -> Dict[str, Any]:
+    """The calibration record of `artifact` from `scans`.
+
+    Parameters
+    ----------
+    artifact : artifact folder, manifest or zoo name
+    scans : iterable of ``(points (N, 4), calib or None)``; calib as in :meth:`Detector.run`
+        (the camera crop of FOV models; the KITTI image size is assumed)
+    percentile : of the positive values of each layer input, pooled over the scans (100 = max)
+
+    Returns
+    -------
+    dict : the JSON record (``scales[graph][scale][layer]``, the weights' sha256, how it was made)
+    """
+    from .detector import Detector
+
+    if not (isinstance(percentile, (int, float)) and 50 <= percentile <= 100):
+        raise ValueError(f"percentile: expected a number in [50, 100], got {percentile!r}")
+    det = Detector(artifact, num_threads=threads, fused_mlp="all")
+    mw = det.manifest["mlp_weights"]
+    arrays = det._arrays
+    rng = np.random.default_rng(seed)
+    pools: Dict[Tuple[str, int], List[List[np.ndarray]]] = {}
+
+    def observe(graph, s, point_terms, center_terms, idx, cnt):
+        n_layers = mw["mlps"][graph][s]
+        if n_layers == 0:
+            return
+        mask = np.arange(idx.shape[1])[None, :] < cnt[:, None]
+        x = np.maximum(point_terms[idx[mask]] - np.repeat(center_terms, cnt, axis=0), 0)
+        pool = pools.setdefault((graph, s), [[] for _ in range(n_layers)])
+        for l, (wt, b) in enumerate(_scale_layers(arrays, graph, s, n_layers)):
+            v = x[x > 0]
+            if v.size > _SAMPLES:
+                v = rng.choice(v, _SAMPLES, replace=False)
+            pool[l].append(v.astype(np.float32))
+            x = np.maximum(x @ wt + b, 0)
+
+    fov = bool(det.manifest["config"].get("DATA_CONFIG", {}).get("FOV_POINTS_ONLY", False))
+    det._observer = observe
+    n = 0
+    for points, calib in scans:
+        use = calib if fov else None
+        det.run(points, calib=use, image_shape=(375, 1242) if use is not None else None)
+        n += 1
+    det._observer = None
+    if n == 0:
+        raise ValueError("scans: expected at least one scan")
+    scales: Dict[str, List[List[float]]] = {}
+    for g, per_scale in mw["mlps"].items():
+        if g not in det._fused:
+            continue
+        rows = []
+        for s, n_layers in enumerate(per_scale):
+            pool = pools.get((g, s), [[] for _ in range(n_layers)])
+            out = []
+            for l in range(n_layers):
+                v = np.concatenate(pool[l]) if pool[l] else np.zeros(0, np.float32)
+                top = float(np.percentile(v, percentile)) if v.size else 0.0
+                # a layer input that never fired gets the unit scale (its codes stay 0 anyway)
+                out.append(top / ACT_MAX if top > 0 else 1.0)
+            rows.append(out)
+        scales[g] = rows
+    return {
+        "schema": CALIBRATION_SCHEMA,
+        "weights_sha256": mw["sha256"],
+        "act_max": ACT_MAX,
+        "percentile": float(percentile),
+        "scans": n,
+        "scales": scales,
+    }
+
+
+def write_calibration(artifact_dir, record: Dict[str, Any]) -> Path:
+    """Write `record` as ``ARTIFACT/int8_calibration.json``; returns the path."""
+    path = Path(artifact_dir) / CALIBRATION_FILE
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def load_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, List[np.ndarray]]]:
+    """``{graph: [per scale (L,) float32 scales]}`` of the artifact's calibration, None when it has
+    none. ArtifactError naming the file and the field when it is malformed or made for other
+    weights."""
+    path = Path(manifest["_dir"]) / CALIBRATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ArtifactError(f"{path}: cannot read the int8 calibration ({e})") from e
+    if not isinstance(rec, dict) or rec.get("schema") != CALIBRATION_SCHEMA:
+        raise ArtifactError(f"{path}: field 'schema': expected {CALIBRATION_SCHEMA}, got "
+                            f"{rec.get('schema') if isinstance(rec, dict) else type(rec).__name__}")
+    mw = manifest.get("mlp_weights") or {}
+    if rec.get("weights_sha256") != mw.get("sha256"):
+        raise ArtifactError(
+            f"{path}: field 'weights_sha256' ({rec.get('weights_sha256')}) is not the sha256 of "
+            f"this artifact's MLP weights ({mw.get('sha256')}): it was calibrated for other "
+            "weights; run det6d-rt calibrate again")
+    if rec.get("act_max") != ACT_MAX:
+        raise ArtifactError(f"{path}: field 'act_max': expected {ACT_MAX}, got {rec.get('act_max')}")
+    scales = rec.get("scales")
+    if not isinstance(scales, dict):
+        raise ArtifactError(f"{path}: field 'scales': expected an object of graphs")
+    out = {}
+    for g, per_scale in scales.items():
+        layers = mw.get("mlps", {}).get(g)
+        if layers is None:
+            raise ArtifactError(f"{path}: field 'scales.{g}': not an MLP graph of the artifact")
+        if not isinstance(per_scale, list) or len(per_scale) != len(layers):
+            raise ArtifactError(f"{path}: field 'scales.{g}': expected {len(layers)} scales")
+        rows = []
+        for s, (vals, n_layers) in enumerate(zip(per_scale, layers)):
+            ok = (isinstance(vals, list) and len(vals) == n_layers
+                  and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in vals))
+            if not ok:
+                raise ArtifactError(f"{path}: field 'scales.{g}[{s}]': expected {n_layers} positive "
+                                    f"finite numbers, got {vals!r:.80}")
+            rows.append(np.asarray(vals, np.float32))
+        out[g] = rows
+    return out
+
+
+def read_scans(folder, frames: int) -> List[Tuple[np.ndarray, Any]]:
+    """The first `frames` scans of a KITTI-layout folder (``velodyne/*.bin``, ``calib/*.txt`` when
+    present) for :func:`calibrate`."""
+    from ..data.calib import Calibration
+    from ..data.kitti import read_velodyne
+
+    folder = Path(folder)
+    bins = sorted((folder / "velodyne").glob("*.bin"))[:frames]
+    if not bins:
+        raise FileNotFoundError(f"{folder}: no velodyne/*.bin scans")
+    out = []
+    for b in bins:
+        c = folder / "calib" / f"{b.stem}.txt"
+        out.append((read_velodyne(b), Calibration.from_file(c) if c.is_file() else None))
+    return out

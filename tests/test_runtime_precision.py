@@ -1,0 +1,157 @@
+"""Detector(precision=...): the int8 mode of the shipped model against its fp32 run, the calibration
+file (det6d_rt.runtime.quantize, det6d-rt calibrate) and every refusal."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+
+from det6d_rt import ops, zoo
+from det6d_rt.runtime import ArtifactError
+
+NAME = "det6d_car_sim"
+pytestmark = pytest.mark.skipif(
+    NAME not in zoo.list() or zoo.path(NAME).parent != zoo.PACKAGE_DIR,
+    reason="the package ships no det6d_car_sim artifact",
+)
+FAST = ops.mlp_int8_path() == "avx2"
+# The calibration runs the fp32 Detector (no ISA-specific code of its own): the DET6D_ISA=portable
+# rerun of the suite, where every run is several times slower, leaves it to the default run.
+needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the int8 kernel runs")
+
+
+def _detector(artifact=NAME, precision="fp32", **kw):
+    from det6d_rt import Detector
+
+    if precision == "int8" and not FAST:
+        with pytest.warns(RuntimeWarning, match="running fp32"):
+            return Detector(artifact, num_threads=2, precision=precision, **kw)
+    return Detector(artifact, num_threads=2, precision=precision, **kw)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from det6d_rt.sim.demo import load_demo_scene
+
+    return load_demo_scene()
+
+
+def _run(det, s):
+    return det.run(s.points, calib=s.calib, image_shape=s.image_shape)
+
+
+def test_int8_finds_the_same_cars_as_fp32(scene):
+    from det6d_rt.demo import match_ground_truth
+
+    ref = _run(_detector(), scene)
+    det = _detector(precision="int8")
+    got = _run(det, scene)
+    assert det.precision == got.precision == ("int8" if FAST else "fp32")
+    assert ref.precision == "fp32"
+    if FAST:
+        assert det.backends["head_mlp"] == "c++ fused int8"
+    exp = json.loads((zoo.path(NAME) / "expected.json").read_text())["demo_scene"]
+    cars = scene.gt_names == "Car"
+    for res in (ref, got):
+        keep = res.scores >= exp["min_score"]
+        m = match_ground_truth(res.boxes[keep], res.scores[keep], scene.gt_boxes[cars],
+                               min_iou=exp["min_iou_bev"])
+        assert set(exp["found"]) <= {int(j) for j in m[m >= 0]}
+    # the confident boxes of both runs pair up at BEV IoU 0.7 and their scores stay close
+    a, b = ref.scores >= 0.3, got.scores >= 0.3
+    iou = ops.iou_bev(ref.boxes[a], got.boxes[b])
+    assert iou.shape[0] > 0 and np.all(iou.max(axis=1) >= 0.7)
+    j = iou.argmax(axis=1)
+    assert np.abs(ref.scores[a] - got.scores[b][j]).max() < 0.05
+
+
+def test_int8_is_deterministic_and_differs_from_fp32(scene):
+    if not FAST:
+        pytest.skip("the int8 kernel needs AVX2 (DET6D_ISA=portable: fp32 runs)")
+    det = _detector(precision="int8")
+    r1, r2 = _run(det, scene), _run(det, scene)
+    np.testing.assert_array_equal(r1.boxes, r2.boxes)
+    np.testing.assert_array_equal(r1.scores, r2.scores)
+    ref = _run(_detector(), scene)
+    assert not np.array_equal(ref.scores[:5], r1.scores[:5])  # it is quantised
+
+
+def test_auto_picks_int8_where_it_can(tmp_path):
+    assert _detector(precision="auto").precision == ("int8" if FAST else "fp32")
+    bare = tmp_path / "bare"
+    shutil.copytree(zoo.path(NAME), bare, ignore=shutil.ignore_patterns("training"))
+    (bare / "int8_calibration.json").unlink()
+    assert _detector(bare, precision="auto").precision == "fp32"
+
+
+def test_refusals_name_the_argument_or_the_file(tmp_path):
+    from det6d_rt import Detector
+
+    with pytest.raises(ValueError, match="precision: 'bf16' needs AVX512-BF16"):
+        Detector(NAME, precision="bf16")
+    with pytest.raises(ValueError, match="precision: expected one of"):
+        Detector(NAME, precision="fp16")
+    bare = tmp_path / "bare"
+    shutil.copytree(zoo.path(NAME), bare, ignore=shutil.ignore_patterns("training"))
+    cal = bare / "int8_calibration.json"
+    rec = json.loads(cal.read_text())
+    cal.unlink()
+    with pytest.raises(ArtifactError, match="det6d-rt calibrate"):
+        Detector(bare, precision="int8")
+    other = dict(rec, weights_sha256="0" * 64)
+    cal.write_text(json.dumps(other))
+    with pytest.raises(ArtifactError, match="weights_sha256.*other weights"):
+        Detector(bare, precision="int8")
+    bad = json.loads(json.dumps(rec))
+    bad["scales"]["sa2_mlp"][1][0] = -1.0
+    cal.write_text(json.dumps(bad))
+    with pytest.raises(ArtifactError, match=r"scales.sa2_mlp\[1\]"):
+        Detector(bare, precision="auto")
+    cal.write_text(json.dumps(rec))
+    if FAST:
+        with pytest.raises(ValueError, match="fused_mlp"):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                Detector(bare, precision="int8", fused_mlp=set())
+
+
+@needs_fast
+def test_calibrate_writes_a_file_the_detector_reads(tmp_path, scene):
+    from det6d_rt.runtime.quantize import CALIBRATION_FILE, calibrate, write_calibration
+
+    art = tmp_path / "art"
+    shutil.copytree(zoo.path(NAME), art, ignore=shutil.ignore_patterns("training"))
+    rec = calibrate(art, [(scene.points, scene.calib)], percentile=100.0, threads=2)
+    assert rec["scans"] == 1 and rec["act_max"] == 127
+    assert set(rec["scales"]) == {"sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp"}
+    flat = [v for per in rec["scales"].values() for s in per for v in s]
+    assert all(v > 0 for v in flat)
+    write_calibration(art, rec)
+    assert json.loads((art / CALIBRATION_FILE).read_text()) == rec
+    det = _detector(art, precision="int8")
+    assert len(_run(det, scene)) > 0
+    with pytest.raises(ValueError, match="percentile"):
+        calibrate(art, [(scene.points, scene.calib)], percentile=20)
+    with pytest.raises(ValueError, match="at least one scan"):
+        calibrate(art, [])
+
+
+@needs_fast
+def test_calibrate_cli(tmp_path, capsys):
+    from det6d_rt.cli import main
+    from det6d_rt.sim.demo import load_demo_scene
+
+    s = load_demo_scene()
+    data = tmp_path / "data"
+    (data / "velodyne").mkdir(parents=True)
+    s.points.astype(np.float32).tofile(data / "velodyne" / "000000.bin")
+    art = tmp_path / "art"
+    shutil.copytree(zoo.path(NAME), art, ignore=shutil.ignore_patterns("training"))
+    assert main(["calibrate", str(art), str(data), "--frames", "1", "--threads", "2"]) == 0
+    assert "22 activation scales of 4 graphs from 1 scans" in capsys.readouterr().out
+    assert main(["calibrate", str(art), str(tmp_path / "none")]) == 1
+    assert "no velodyne/*.bin" in capsys.readouterr().err
