@@ -3,7 +3,7 @@
 Every section checks that our results equal the reference before timing, times the peers in the
 same run on the same input, and returns table rows (median ms, ratios). Run:
 
-    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping] [--quick]
+    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping mlp] [--quick]
 
 (`taskset` pins the single-thread rows to one core; multi-thread rows are skipped when only one
 core is available; `DET6D_ISA=avx2` or `=portable` times the AVX2 / portable kernels (8 / 4 FPS
@@ -416,7 +416,59 @@ def section_grouping(ctx) -> List[Dict]:
     return rows
 
 
-SECTIONS = [section_fps, section_ball_query, section_grouping]
+# Per-neighbour MLP scales of the default config (widths after the hoisted first layer), with group
+# sizes like those of a KITTI frame: (name, centres, points, K, hit fraction, widths).
+_MLP_CASES = [
+    ("SA1 s2 32->32->64", 4096, 16384, 64, 0.3, (32, 32, 64)),
+    ("SA3 s2 128->256->256", 256, 512, 32, 0.7, (128, 256, 256)),
+    ("head s1 256->512->1024", 256, 512, 32, 1.0, (256, 512, 1024)),
+]
+
+
+def section_mlp(ctx) -> List[Dict]:
+    """The fused MLP op, fp32 vs its int8 mode (ops.pack_mlp_int8), same groups and weights.
+
+    Activation scales from the fp32 rows' own maxima; the int8 result is checked close to fp32
+    (< 3 % of the output range) before timing."""
+    rng = np.random.default_rng(0)
+    rows = []
+    reps = 3 if ctx["quick"] else 11
+    for name, m, n, k, fill, w in _MLP_CASES:
+        pt = np.abs(rng.normal(size=(n, w[0]))).astype(F32)
+        ct = (rng.normal(size=(m, w[0])) * 0.3).astype(F32)
+        idx = rng.integers(0, n, size=(m, k))
+        cnt = np.maximum(1, rng.binomial(k, fill, size=m)).astype(np.int64)
+        ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F32) for a, b in zip(w, w[1:])]
+        bs = [(rng.normal(size=b) * 0.1).astype(F32) for b in w[1:]]
+        hit = np.arange(k)[None, :] < cnt[:, None]
+        x = np.maximum(pt[idx[hit]] - np.repeat(ct, cnt, axis=0), 0)
+        scales = []
+        for wt, b in zip(ws, bs):
+            scales.append(x.max() / ops.mlp.INT8_ACT_MAX)
+            x = np.maximum(x @ wt + b, 0)
+        p32, p8 = ops.pack_mlp(ws, bs), ops.pack_mlp_int8(ws, bs, np.asarray(scales, F32))
+        ref = ops.mlp_max_hoisted(pt, ct, idx, cnt, p32)
+        err = float(np.abs(ops.mlp_max_hoisted(pt, ct, idx, cnt, p8) - ref).max()
+                    / max(float(np.abs(ref).max()), 1e-30))
+        if err > 0.03:
+            raise AssertionError(f"{name}: int8 deviates {err:.3f} of the output range")
+        flops = 2.0 * cnt.sum() * sum(a * b for a, b in zip(w, w[1:]))
+        for threads in (1, 2) if _cores() >= 2 else (1,):
+            t = {}
+            for mode, packed in (("fp32", p32), ("int8", p8)):
+                t[mode] = _with_threads(threads, lambda: timeit(
+                    lambda: ops.mlp_max_hoisted(pt, ct, idx, cnt, packed), repeats=reps))
+            for mode in ("fp32", "int8"):
+                ms = t[mode]["median_ms"]
+                rows.append(dict(section="mlp", case=name, impl=f"fused {mode}"
+                                 + (f" ({ops.mlp_int8_path()})" if mode == "int8" else ""),
+                                 threads=threads, ms=ms, **{"G(FL)OP/s": flops / ms / 1e6},
+                                 vs_fp32=ms / t["fp32"]["median_ms"],
+                                 max_dev=err if mode == "int8" else 0.0))
+    return rows
+
+
+SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp]
 
 
 def _columns(rows: List[Dict]) -> List[str]:
@@ -443,7 +495,10 @@ def main(argv=None) -> None:
             print()
             print_table(sec_rows, _columns(sec_rows))  # one table per section: its own columns
             rows += sec_rows
-    out = write_json("bench_ops", {"input": ctx["source"], "fps_vector_width": width, "rows": rows})
+    # a partial run gets its own file (bench_ops_mlp.json, ...) so the full table stays
+    tag = "" if set(args.sections) == set(names) else "_" + "_".join(args.sections)
+    out = write_json("bench_ops" + tag, {"input": ctx["source"], "fps_vector_width": width,
+                                         "rows": rows})
     print(f"\nwrote {out}")
 
 
