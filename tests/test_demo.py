@@ -87,7 +87,7 @@ def test_demo_prints_degrees_truth_latency_and_draws(in_demo_zoo, capsys, tmp_pa
     assert f"model    {demo.SHIPPED_MODEL} (zoo: {in_demo_zoo / demo.SHIPPED_MODEL})" in out
     assert "RANDOM weights" in out  # the test artifact says what it is
     assert "camera field of view" in out
-    lat = re.search(r"latency  ([\d.]+) ms median of 2 runs on \d+ threads: (.*)", out)
+    lat = re.search(r"latency  ([\d.]+) ms median of 2 runs on \d+ threads, fp32: (.*)", out)
     assert lat and float(lat.group(1)) > 0
     stages = dict(re.findall(r"(\S+) ([\d.]+) ms", lat.group(2)))
     assert {"preprocess", "nms", "decode"} <= set(stages) and "total" not in stages

@@ -119,6 +119,8 @@ def info() -> None:
         ("cpu", f"{_cpu_model()} ({platform.machine()}; {' '.join(isa) or 'no AVX2 / AVX-512'})"),
         ("simd", f"{kernels} kernels (FPS {w} lanes, {lanes.get(w, '?')}; ball query, fused "
                  f"MLP, loops)" + (f"; capped by DET6D_ISA={cap}" if cap else "")),
+        ("int8", f"fused MLP int8 kernel: {_ext.mlp_int8_path()} (Detector(precision='int8'); "
+                 "no bf16 kernels)"),
         ("threads", f"{_ext.hardware_threads()} hardware, {affinity} usable by this process, "
                     f"C++ ops now {_ext.get_num_threads()} (Detector(num_threads=...) sets it)"),
     ]
@@ -176,6 +178,8 @@ def _main(argv: Optional[List[str]] = None) -> int:
     p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (medians are printed)")
     p_demo.add_argument("--top", type=int, default=15, help="detections to print")
     p_demo.add_argument("--ops", action="store_true", help="time the SA1 point ops only (no model)")
+    p_demo.add_argument("--precision", default="fp32", choices=["fp32", "int8", "auto"],
+                        help="MLP arithmetic (int8: the model's calibration; default fp32)")
     p_cal = sub.add_parser(
         "calibrate", help="write an artifact's int8 calibration (Detector(precision='int8')) "
                           "from the scans of a KITTI-layout folder")
@@ -203,7 +207,7 @@ def _main(argv: Optional[List[str]] = None) -> int:
 
         return run_demo(args.scan, artifact=args.artifact, calib=args.calib, label=args.label,
                         picture=args.picture, threads=args.threads, repeats=args.repeats,
-                        top=args.top, no_picture=args.no_picture)
+                        top=args.top, no_picture=args.no_picture, precision=args.precision)
     if args.command == "info":
         info()
         return 0

@@ -181,7 +181,7 @@ def _print_detections(res, gt_boxes: np.ndarray, gt_names: np.ndarray, top: int)
 def run_demo(scan: Optional[Path] = None, *, artifact=None, calib: Optional[Path] = None,
              label: Optional[Path] = None, picture: Optional[Path] = None,
              threads: Optional[int] = None, repeats: int = 10, top: int = 15,
-             no_picture: bool = False) -> int:
+             no_picture: bool = False, precision: str = "fp32") -> int:
     """The ``det6d-rt demo`` command; returns the exit status (0 ok, 1 bad input, 2 missing
     package)."""
     from .runtime import ArtifactError, Detector
@@ -193,7 +193,7 @@ def run_demo(scan: Optional[Path] = None, *, artifact=None, calib: Optional[Path
               f"fallback cannot be exported ({e}); pip install \".[export]\"", file=sys.stderr)
         return 2
     try:
-        det = Detector(model, num_threads=threads)
+        det = Detector(model, num_threads=threads, precision=precision)
     except (ArtifactError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
@@ -244,7 +244,8 @@ def run_demo(scan: Optional[Path] = None, *, artifact=None, calib: Optional[Path
           + (" and the camera field of view" if kw else "")
           + (f"; {res.num_dropped} dropped (non-finite or beyond 10 km)" if res.num_dropped else ""))
     total = stages.pop("total", float("nan"))
-    print(f"latency  {total:.1f} ms median of {len(runs)} runs on {det.num_threads} threads: "
+    print(f"latency  {total:.1f} ms median of {len(runs)} runs on {det.num_threads} threads, "
+          f"{res.precision}: "
           + ", ".join(f"{k} {v:.1f} ms" for k, v in stages.items()))
     print(f"{len(res)} detections (angles in degrees; yaw about z, pitch about y, roll about x):")
     _print_detections(res, gt_boxes, gt_names, top)
