@@ -279,24 +279,7 @@ void group_avx2(const Tile& t, int pw, int v, const float* x, std::int64_t r_off
   for (int j = 0; j < 2; ++j) {
     const int left = t.ncols - v * kLanes - 8 * j;
     if (left <= 0) break;
-    const __m256i mk =
-        _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-    auto flush = [&](float* o, __m256 run) {
-      o += v * kLanes + 8 * j;
-      _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
-    };
-    float* cur = t.orow[r_off];
-    __m256 run = acc[0][j];
-    for (int r = 1; r < RT; ++r) {
-      if (t.orow[r_off + r] == cur) {
-        run = _mm256_max_ps(run, acc[r][j]);
-      } else {
-        flush(cur, run);
-        cur = t.orow[r_off + r];
-        run = acc[r][j];
-      }
-    }
-    flush(cur, run);
+    detail::pool_runs8(t.orow + r_off, &acc[0][j], 2, RT, v * kLanes + 8 * j, left);
   }
 }
 
@@ -433,23 +416,19 @@ namespace {
 // One worker of mlp_max_hoisted: its row block, two hidden-layer blocks and the output row of every
 // block row (the last layer max-pools into it).
 struct Fp32Worker {
-  const float* point_terms;
-  const float* center_terms;
-  const std::int64_t* indices;
-  const std::int64_t* counts;
-  std::int64_t k, c0, c_last;
+  detail::GroupInputs in;
+  std::int64_t c0, c_last;
   const std::vector<PackedLayer>* packed;
   int fast;
-  float* out;
   std::unique_ptr<float[]> xbuf;
   AlignedBuffer<float> hbuf[2];
   std::vector<float*> orow;
 
   std::int64_t add(std::int64_t i, std::int64_t rows) {
-    float* o = out + i * c_last;
+    float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
-    const std::int64_t c = counts[i];
-    gather_rows(point_terms, center_terms + i * c0, c0, indices + i * k, c,
+    const std::int64_t c = in.counts[i];
+    gather_rows(in.point_terms, in.center_terms + i * c0, c0, in.indices + i * in.k, c,
                 xbuf.get() + rows * c0);
     if (packed->empty()) {
       max_rows(xbuf.get() + rows * c0, c, c0, o);
@@ -461,7 +440,7 @@ struct Fp32Worker {
 
   void flush(std::int64_t rows) {
     const int num_layers = static_cast<int>(packed->size());
-    const float* in = xbuf.get();
+    const float* x = xbuf.get();
     std::int64_t ldx = c0;
     for (int l = 0; l < num_layers; ++l) {
       const PackedLayer& p = (*packed)[static_cast<size_t>(l)];
@@ -487,7 +466,7 @@ struct Fp32Worker {
           t.final = k0 + t.cin == p.cin;
           for (std::int64_t r0 = 0; r0 < rows; r0 += tr) {
             const int rt = static_cast<int>(std::min<std::int64_t>(tr, rows - r0));
-            t.x = in + r0 * ldx + k0;
+            t.x = x + r0 * ldx + k0;
             t.y = hout + r0 * p.ld + p.col0[q];
             if (last && t.final) {
               for (int r = 0; r < rt; ++r) {
@@ -501,7 +480,7 @@ struct Fp32Worker {
           }
         }
       }
-      in = hout;
+      x = hout;
       ldx = p.ld;
     }
   }
@@ -524,16 +503,11 @@ void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* cent
   // way: 112-113 MB for a 5-frame KITTI run).
   std::vector<Fp32Worker> workers(static_cast<size_t>(plan.workers));
   for (auto& w : workers) {
-    w.point_terms = point_terms;
-    w.center_terms = center_terms;
-    w.indices = indices;
-    w.counts = counts;
-    w.k = k;
+    w.in = {point_terms, center_terms, indices, counts, k, out};
     w.c0 = c0;
     w.c_last = mlp.out_width();
     w.packed = &packed;
     w.fast = kernel_isa();
-    w.out = out;
     w.xbuf.reset(new float[static_cast<size_t>(cap * c0)]);
     if (!packed.empty()) {
       w.hbuf[0].reset(cap * max_ld);

@@ -15,6 +15,11 @@
 #include "det6d/common.h"
 #include "det6d/parallel.h"
 
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define DET6D_MLP_POOL_AVX2 1
+#include <immintrin.h>
+#endif
+
 namespace det6d {
 namespace detail {
 
@@ -33,6 +38,48 @@ inline void check_groups(std::int64_t n, std::int64_t m, const std::int64_t* ind
     }
   }
 }
+
+// What both ops read and write: the hoisted terms, the groups, the output rows.
+struct GroupInputs {
+  const float* point_terms;
+  const float* center_terms;
+  const std::int64_t* indices;
+  const std::int64_t* counts;
+  std::int64_t k;
+  float* out;
+};
+
+#ifdef DET6D_MLP_POOL_AVX2
+__attribute__((target("avx2"), always_inline)) inline void max_into8(float* o, __m256i mk,
+                                                                    __m256 run) {
+  _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
+}
+
+// Max-pools the last layer's 8-column vectors of `rows` tile rows (vals[r * stride]) into their
+// output rows at column `col`, `left` of the 8 columns valid. Rows of one centre are consecutive:
+// runs of equal output rows are pooled in registers and memory is touched once per run (a
+// load-max-store per row made every row wait for the previous row's store to forward: a third of
+// the narrow SA1 layers' time). out starts at 0 for every centre, so the max is also the ReLU.
+__attribute__((target("avx2"), always_inline)) inline void pool_runs8(float* const* orow,
+                                                                     const __m256* vals,
+                                                                     int stride, int rows,
+                                                                     std::int64_t col, int left) {
+  const __m256i mk =
+      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  float* cur = orow[0];
+  __m256 run = vals[0];
+  for (int r = 1; r < rows; ++r) {
+    if (orow[r] == cur) {
+      run = _mm256_max_ps(run, vals[r * stride]);
+    } else {
+      max_into8(cur + col, mk, run);
+      cur = orow[r];
+      run = vals[r * stride];
+    }
+  }
+  max_into8(cur + col, mk, run);
+}
+#endif
 
 struct CentreBlocks {
   std::int64_t workers = 1;  // threads that run (<= m)

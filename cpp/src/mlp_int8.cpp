@@ -230,29 +230,10 @@ void tile8_avx2(const Tile8& t) {
     }
     return;
   }
-  // Rows of one centre are consecutive: pool runs of equal output rows in registers (as the fp32
-  // op does) and touch memory once per run.
   for (int v = 0; v < NV; ++v) {
     const int left = t.ncols - v * kGroup;
     if (left <= 0) break;
-    const __m256i mk =
-        _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
-    auto flush = [&](float* o, __m256 run) {
-      o += v * kGroup;
-      _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
-    };
-    float* cur = t.orow[0];
-    __m256 run = y[0][v];
-    for (int r = 1; r < RT; ++r) {
-      if (t.orow[r] == cur) {
-        run = _mm256_max_ps(run, y[r][v]);
-      } else {
-        flush(cur, run);
-        cur = t.orow[r];
-        run = y[r][v];
-      }
-    }
-    flush(cur, run);
+    detail::pool_runs8(t.orow, &y[0][v], NV, RT, v * kGroup, left);
   }
 }
 
@@ -363,31 +344,27 @@ void PackedMlpInt8::weights(int l, std::int8_t* wq, float* sw) const {
 namespace {
 
 struct Int8Worker {
-  const float* point_terms;
-  const float* center_terms;
-  const std::int64_t* indices;
-  const std::int64_t* counts;
-  std::int64_t k, c0, ld0, c_last;
+  detail::GroupInputs in;
+  std::int64_t c0, ld0, c_last;
   const std::vector<PackedLayer8>* layers;
   const std::vector<float>* scales;  // s_l
   bool avx2;
-  float* out;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
 
   std::int64_t add(std::int64_t i, std::int64_t rows) {
-    float* o = out + i * c_last;
+    float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
-    const std::int64_t c = counts[i];
+    const std::int64_t c = in.counts[i];
     const float inv = 1.f / (*scales)[0];
 #ifdef DET6D_MLP8_X86
     if (avx2) {
-      gather8_avx2(point_terms, center_terms + i * c0, c0, ld0, indices + i * k, c, inv,
+      gather8_avx2(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
                    xbuf.data() + rows * ld0);
     } else
 #endif
     {
-      gather8_scalar(point_terms, center_terms + i * c0, c0, ld0, indices + i * k, c, inv,
+      gather8_scalar(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
                      xbuf.data() + rows * ld0);
     }
     for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
@@ -396,7 +373,7 @@ struct Int8Worker {
 
   void flush(std::int64_t rows) {
     const std::vector<PackedLayer8>& layers = *this->layers;
-    const std::uint8_t* in = xbuf.data();
+    const std::uint8_t* x = xbuf.data();
     std::int64_t ldx = ld0;
     for (size_t l = 0; l < layers.size(); ++l) {
       const PackedLayer8& p = layers[l];
@@ -416,7 +393,7 @@ struct Int8Worker {
         float* shifted[kTileRows];
         for (std::int64_t r0 = 0; r0 < rows; r0 += kTileRows) {
           const int rt = static_cast<int>(std::min<std::int64_t>(kTileRows, rows - r0));
-          t.x = in + r0 * ldx;
+          t.x = x + r0 * ldx;
           t.y = hout + r0 * p.ld + p.col0[q];
           if (last) {
             for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
@@ -433,7 +410,7 @@ struct Int8Worker {
           tile8_scalar(t, rt, g);
         }
       }
-      in = hout;
+      x = hout;
       ldx = p.ld;
     }
   }
@@ -451,18 +428,13 @@ void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* cent
   const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
   std::vector<Int8Worker> workers(static_cast<size_t>(plan.workers));
   for (auto& w : workers) {
-    w.point_terms = point_terms;
-    w.center_terms = center_terms;
-    w.indices = indices;
-    w.counts = counts;
-    w.k = k;
+    w.in = {point_terms, center_terms, indices, counts, k, out};
     w.c0 = im.c0;
     w.ld0 = im.ld0;
     w.c_last = im.c_last;
     w.layers = &im.layers;
     w.scales = &im.scales;
     w.avx2 = use_avx2();
-    w.out = out;
     // written before read: the gather pads the rows, the tiles write every padded column
     w.xbuf.reset(cap * im.ld0);
     w.hbuf[0].reset(cap * im.max_ld);
