@@ -38,7 +38,7 @@ constexpr int kMaxRanges = 32;  // 4 x 4 rows, each split in two when a hashed r
 struct Grid {
   double origin[3] = {0, 0, 0};
   double inv_cell = 1.0;
-  std::int64_t dims[3] = {1, 1, 1};
+  Index dims[3] = {1, 1, 1};
   bool dense = true;
   std::uint64_t table = 1;  // number of buckets (a power of two in hash mode)
   std::vector<std::int32_t> start;  // bucket b holds sorted points [start[b], start[b + 1])
@@ -46,14 +46,14 @@ struct Grid {
   std::vector<std::int32_t> pid;    // their original indices
 };
 
-inline std::uint64_t row_hash(std::int64_t cy, std::int64_t cz) {
+inline std::uint64_t row_hash(Index cy, Index cz) {
   std::uint64_t h = static_cast<std::uint64_t>(cy) * 0x9E3779B97F4A7C15ull ^
                     static_cast<std::uint64_t>(cz) * 0xC2B2AE3D27D4EB4Full;
   return h ^ (h >> 29);
 }
 
 // First bucket of row (cy, cz); consecutive x cells of a row are consecutive buckets (mod table).
-inline std::uint64_t row_base(const Grid& g, std::int64_t cy, std::int64_t cz) {
+inline std::uint64_t row_base(const Grid& g, Index cy, Index cz) {
   if (g.dense) return static_cast<std::uint64_t>((cz * g.dims[1] + cy) * g.dims[0]);
   return row_hash(cy, cz);
 }
@@ -67,11 +67,11 @@ inline bool finite3(float x, float y, float z) {
 }
 
 // Bounds of the finite points; lo > hi (+Inf / -Inf) when there is none.
-DET6D_MULTIVERSIONED(void, bounds, (const float* xyz, std::int64_t n, float* lo, float* hi),
+DET6D_MULTIVERSIONED(void, bounds, (const float* xyz, Index n, float* lo, float* hi),
                       (xyz, n, lo, hi)) {
   const float inf = std::numeric_limits<float>::infinity();
   float lx = inf, ly = inf, lz = inf, hx = -inf, hy = -inf, hz = -inf;
-  for (std::int64_t i = 0; i < n; ++i) {
+  for (Index i = 0; i < n; ++i) {
     const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
     const bool f = finite3(x, y, z);
     lx = f && x < lx ? x : lx;
@@ -93,7 +93,7 @@ inline std::int32_t axis_cell(float v, double o, double inv, double top) {
   return static_cast<std::int32_t>(u);
 }
 
-DET6D_MULTIVERSIONED(void, point_buckets, (const float* xyz, std::int64_t n, const Grid& g, std::uint32_t* out),
+DET6D_MULTIVERSIONED(void, point_buckets, (const float* xyz, Index n, const Grid& g, std::uint32_t* out),
                       (xyz, n, g, out)) {
   const double ox = g.origin[0], oy = g.origin[1], oz = g.origin[2], inv = g.inv_cell;
   const double tx = static_cast<double>(g.dims[0] - 1), ty = static_cast<double>(g.dims[1] - 1),
@@ -101,7 +101,7 @@ DET6D_MULTIVERSIONED(void, point_buckets, (const float* xyz, std::int64_t n, con
   if (g.dense) {
     // total cells <= 2^31, so the flat index is exact in double and fits 32 bits.
     const double nx = static_cast<double>(g.dims[0]), ny = static_cast<double>(g.dims[1]);
-    for (std::int64_t i = 0; i < n; ++i) {
+    for (Index i = 0; i < n; ++i) {
       const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
       const double cx = axis_cell(x, ox, inv, tx);
       const double cy = axis_cell(y, oy, inv, ty);
@@ -112,18 +112,18 @@ DET6D_MULTIVERSIONED(void, point_buckets, (const float* xyz, std::int64_t n, con
     return;
   }
   const std::uint64_t mask = g.table - 1;
-  for (std::int64_t i = 0; i < n; ++i) {
+  for (Index i = 0; i < n; ++i) {
     const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
-    const std::int64_t cx = axis_cell(x, ox, inv, tx);
-    const std::int64_t cy = axis_cell(y, oy, inv, ty);
-    const std::int64_t cz = axis_cell(z, oz, inv, tz);
+    const Index cx = axis_cell(x, ox, inv, tx);
+    const Index cy = axis_cell(y, oy, inv, ty);
+    const Index cz = axis_cell(z, oz, inv, tz);
     const std::uint32_t cell =
         static_cast<std::uint32_t>((row_hash(cy, cz) + static_cast<std::uint64_t>(cx)) & mask);
     out[i] = finite3(x, y, z) ? cell : static_cast<std::uint32_t>(g.table);
   }
 }
 
-void build_grid(const float* xyz, std::int64_t n, double cell_hint, Grid& g) {
+void build_grid(const float* xyz, Index n, double cell_hint, Grid& g) {
   float flo[3] = {0, 0, 0}, fhi[3] = {0, 0, 0};
   if (n > 0) bounds(xyz, n, flo, fhi);
   if (!(flo[0] <= fhi[0])) {  // no finite point: any finite grid (every point is in the extra bucket)
@@ -140,7 +140,7 @@ void build_grid(const float* xyz, std::int64_t n, double cell_hint, Grid& g) {
   double total = 1.0;
   for (int a = 0; a < 3; ++a) {
     g.origin[a] = lo[a];
-    g.dims[a] = static_cast<std::int64_t>((hi[a] - lo[a]) * g.inv_cell) + 1;
+    g.dims[a] = static_cast<Index>((hi[a] - lo[a]) * g.inv_cell) + 1;
     total *= static_cast<double>(g.dims[a]);
   }
   const double dense_cap = std::min(std::max(4.0 * static_cast<double>(n), 4096.0), 2147483647.0);
@@ -160,14 +160,14 @@ void build_grid(const float* xyz, std::int64_t n, double cell_hint, Grid& g) {
   // queries read start[0..table] only, so they never see it.
   g.start.assign(g.table + 2, 0);
   std::int32_t* st = g.start.data();
-  for (std::int64_t i = 0; i < n; ++i) ++st[bucket[i]];
+  for (Index i = 0; i < n; ++i) ++st[bucket[i]];
   for (std::uint64_t b = 1; b <= g.table; ++b) st[b] += st[b - 1];
   st[g.table + 1] = static_cast<std::int32_t>(n);
   g.px.resize(static_cast<size_t>(n));
   g.py.resize(static_cast<size_t>(n));
   g.pz.resize(static_cast<size_t>(n));
   g.pid.resize(static_cast<size_t>(n));
-  for (std::int64_t i = n - 1; i >= 0; --i) {
+  for (Index i = n - 1; i >= 0; --i) {
     const std::int32_t p = --st[bucket[i]];
     g.px[p] = xyz[3 * i];
     g.py[p] = xyz[3 * i + 1];
@@ -190,12 +190,12 @@ struct Query {
 // hit), how many there are, and their min / max id (meaningful when h > 0).
 struct Hits {
   std::int32_t* out[kMaxBalls];
-  std::int64_t h[kMaxBalls];
+  Index h[kMaxBalls];
   std::int32_t lo[kMaxBalls], hi[kMaxBalls];
 };
 
 struct Range {
-  std::int64_t begin, end;
+  Index begin, end;
 };
 
 // Collects the hits of every ball among the sorted points of ranges[0, nr). kNb > 0 fixes the
@@ -205,7 +205,7 @@ void scan_scalar(const Grid& g, const Range* ranges, int nr, const Query& q, Hit
   const int nb = kNb > 0 ? kNb : q.nb;
   for (int b = 0; b < nb; ++b) hits.h[b] = 0;
   for (int r = 0; r < nr; ++r) {
-    for (std::int64_t i = ranges[r].begin; i < ranges[r].end; ++i) {
+    for (Index i = ranges[r].begin; i < ranges[r].end; ++i) {
       const float dx = g.px[i] - q.cx;
       const float dy = g.py[i] - q.cy;
       const float dz = g.pz[i] - q.cz;
@@ -246,9 +246,9 @@ __attribute__((target("avx512f,popcnt"))) void scan_avx512(const Grid& g, const 
     hits.h[b] = 0;
   }
   for (int r = 0; r < nr; ++r) {
-    const std::int64_t e = ranges[r].end;
-    for (std::int64_t i = ranges[r].begin; i < e; i += 16) {
-      const std::int64_t left = e - i;
+    const Index e = ranges[r].end;
+    for (Index i = ranges[r].begin; i < e; i += 16) {
+      const Index left = e - i;
       const __mmask16 lm = left >= 16 ? static_cast<__mmask16>(0xFFFF)
                                       : static_cast<__mmask16>((1u << left) - 1u);
       const __m512 dx = _mm512_sub_ps(_mm512_maskz_loadu_ps(lm, x + i), vcx);
@@ -324,8 +324,8 @@ __attribute__((target("avx2,popcnt"))) void scan_avx2(const Grid& g, const Range
     hits.h[b] = 0;
   }
   for (int r = 0; r < nr; ++r) {
-    const std::int64_t e = ranges[r].end;
-    for (std::int64_t i = ranges[r].begin; i < e; i += 8) {
+    const Index e = ranges[r].end;
+    for (Index i = ranges[r].begin; i < e; i += 8) {
       const int left = e - i >= 8 ? 8 : static_cast<int>(e - i);
       const __m256i lm = _mm256_cmpgt_epi32(_mm256_set1_epi32(left), lane);
       const __m256 dx = _mm256_sub_ps(_mm256_maskload_ps(g.px.data() + i, lm), vcx);
@@ -363,14 +363,14 @@ __attribute__((target("avx2,popcnt"))) void scan_avx2(const Grid& g, const Range
 // Point ranges of the grid that can hold hits of centre c; disjoint, at most kMaxRanges.
 int candidate_ranges(const Grid& g, const float* c, double reach, Range* out) {
   if (!finite3(c[0], c[1], c[2])) return 0;  // no point is within a finite radius of it
-  std::int64_t lo[3], hi[3];
+  Index lo[3], hi[3];
   for (int a = 0; a < 3; ++a) {
     const double u0 = (static_cast<double>(c[a]) - reach - g.origin[a]) * g.inv_cell - kCoordSlack;
     const double u1 = (static_cast<double>(c[a]) + reach - g.origin[a]) * g.inv_cell + kCoordSlack;
     const double top = static_cast<double>(g.dims[a] - 1);
     if (u1 < 0.0 || u0 >= top + 1.0) return 0;
-    lo[a] = u0 <= 0.0 ? 0 : static_cast<std::int64_t>(u0);  // u0, u1 > 0: truncation == floor
-    hi[a] = u1 >= top ? g.dims[a] - 1 : static_cast<std::int64_t>(u1);
+    lo[a] = u0 <= 0.0 ? 0 : static_cast<Index>(u0);  // u0, u1 > 0: truncation == floor
+    hi[a] = u1 >= top ? g.dims[a] - 1 : static_cast<Index>(u1);
   }
   // Cells are wider than the reach, so a centre spans <= 3 cells per axis: <= 9 rows, <= 18 ranges.
   DET6D_CHECK((hi[1] - lo[1] + 1) * (hi[2] - lo[2] + 1) * 2 <= kMaxRanges,
@@ -379,8 +379,8 @@ int candidate_ranges(const Grid& g, const float* c, double reach, Range* out) {
   const std::uint64_t mask = g.table - 1;
   const std::uint64_t len = static_cast<std::uint64_t>(hi[0] - lo[0] + 1);
   int r = 0;
-  for (std::int64_t cz = lo[2]; cz <= hi[2]; ++cz) {
-    for (std::int64_t cy = lo[1]; cy <= hi[1]; ++cy) {
+  for (Index cz = lo[2]; cz <= hi[2]; ++cz) {
+    for (Index cy = lo[1]; cy <= hi[1]; ++cy) {
       std::uint64_t b0 = row_base(g, cy, cz) + static_cast<std::uint64_t>(lo[0]);
       if (g.dense) {
         if (st[b0 + len] > st[b0]) out[r++] = {st[b0], st[b0 + len]};
@@ -418,10 +418,10 @@ int candidate_ranges(const Grid& g, const float* c, double reach, Range* out) {
   return w + 1;
 }
 
-void insertion_sort(std::int32_t* a, std::int64_t n) {
-  for (std::int64_t i = 1; i < n; ++i) {
+void insertion_sort(std::int32_t* a, Index n) {
+  for (Index i = 1; i < n; ++i) {
     const std::int32_t v = a[i];
-    std::int64_t j = i;
+    Index j = i;
     while (j > 0 && a[j - 1] > v) {
       a[j] = a[j - 1];
       --j;
@@ -434,35 +434,35 @@ void insertion_sort(std::int32_t* a, std::int64_t n) {
 // (the usual case: about one hit per 64-index word on KITTI), set one bit per hit in a bitmap over
 // [min, max] and read the bits back in index order, stopping after K; sparse or very wide hit sets
 // (> 1M indices: 128 KiB of bitmap per thread at most) use nth_element + sort instead.
-constexpr std::int64_t kBitmapSpan = std::int64_t{1} << 20;
-constexpr std::int64_t kSortBelow = 8;
-constexpr std::int64_t kWordsPerHit = 16;
+constexpr Index kBitmapSpan = Index{1} << 20;
+constexpr Index kSortBelow = 8;
+constexpr Index kWordsPerHit = 16;
 
 // Per-thread scratch: a hit list per ball, and one bitmap that is all-zero between uses (every use
 // clears what it set), shared by the balls in turn.
 struct Scratch {
   std::vector<std::int32_t> hits[kMaxBalls];  // grown to >= candidates + 16 before a scan
   std::vector<std::uint64_t> bits;
-  explicit Scratch(std::int64_t n)
+  explicit Scratch(Index n)
       : bits(static_cast<size_t>(std::min(n, kBitmapSpan) / 64 + 1), 0) {}
 };
 
 // Position of the lowest set bit of b != 0 (the x86 kernels below are GCC / Clang only).
-inline std::int64_t lowest_bit(std::uint64_t b) {
+inline Index lowest_bit(std::uint64_t b) {
 #if defined(_MSC_VER) && !defined(__clang__)
   unsigned long i;
   _BitScanForward64(&i, b);
-  return static_cast<std::int64_t>(i);
+  return static_cast<Index>(i);
 #else
   return __builtin_ctzll(b);
 #endif
 }
 
 // Reads up to `want` set bits of bits[0, words) in order as lo + position, then clears the words.
-std::int64_t read_bits_scalar(std::uint64_t* bits, std::int64_t words, std::int32_t lo,
-                              std::int32_t* out, std::int64_t want) {
-  std::int64_t got = 0;
-  for (std::int64_t w = 0; w < words && got < want; ++w) {
+Index read_bits_scalar(std::uint64_t* bits, Index words, std::int32_t lo,
+                              std::int32_t* out, Index want) {
+  Index got = 0;
+  for (Index w = 0; w < words && got < want; ++w) {
     std::uint64_t b = bits[w];
     while (b != 0 && got < want) {
       out[got++] = static_cast<std::int32_t>(lo + (w << 6) + lowest_bit(b));
@@ -475,17 +475,17 @@ std::int64_t read_bits_scalar(std::uint64_t* bits, std::int64_t words, std::int3
 
 #ifdef DET6D_BQ_X86
 // Branch-free read: each 16-bit slice of a word selects lanes of an index vector (vpcompressd).
-__attribute__((target("avx512f,popcnt"))) std::int64_t read_bits_avx512(std::uint64_t* bits,
-                                                                 std::int64_t words,
+__attribute__((target("avx512f,popcnt"))) Index read_bits_avx512(std::uint64_t* bits,
+                                                                 Index words,
                                                                  std::int32_t lo,
                                                                  std::int32_t* out,
-                                                                 std::int64_t want) {
+                                                                 Index want) {
   __m512i idx = _mm512_add_epi32(_mm512_set1_epi32(lo), _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7,
                                                                           8, 9, 10, 11, 12, 13,
                                                                           14, 15));
   const __m512i step = _mm512_set1_epi32(16);
-  std::int64_t got = 0;
-  for (std::int64_t w = 0; w < words && got < want; ++w) {
+  Index got = 0;
+  for (Index w = 0; w < words && got < want; ++w) {
     const std::uint64_t b = bits[w];
     for (int q = 0; q < 4; ++q) {
       const __mmask16 m = static_cast<__mmask16>(b >> (16 * q));
@@ -499,15 +499,15 @@ __attribute__((target("avx512f,popcnt"))) std::int64_t read_bits_avx512(std::uin
 }
 
 // The same with 8-bit slices and the left-packing table.
-__attribute__((target("avx2,popcnt"))) std::int64_t read_bits_avx2(std::uint64_t* bits,
-                                                                   std::int64_t words,
+__attribute__((target("avx2,popcnt"))) Index read_bits_avx2(std::uint64_t* bits,
+                                                                   Index words,
                                                                    std::int32_t lo,
                                                                    std::int32_t* out,
-                                                                   std::int64_t want) {
+                                                                   Index want) {
   __m256i idx = _mm256_add_epi32(_mm256_set1_epi32(lo), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
   const __m256i step = _mm256_set1_epi32(8);
-  std::int64_t got = 0;
-  for (std::int64_t w = 0; w < words && got < want; ++w) {
+  Index got = 0;
+  for (Index w = 0; w < words && got < want; ++w) {
     const std::uint64_t b = bits[w];
     for (int q = 0; q < 8; ++q) {
       const unsigned m = static_cast<unsigned>(b >> (8 * q)) & 0xFFu;
@@ -525,14 +525,14 @@ __attribute__((target("avx2,popcnt"))) std::int64_t read_bits_avx2(std::uint64_t
 
 // Replaces hits[0, h) by its min(h, k) smallest values in increasing order; returns that count.
 // lo / hi: the min / max of the hits. Hit indices are distinct (the candidate ranges are disjoint).
-std::int64_t first_k_sorted(std::int32_t* hp, std::uint64_t* bits, std::int64_t h, std::int64_t k,
+Index first_k_sorted(std::int32_t* hp, std::uint64_t* bits, Index h, Index k,
                             std::int32_t lo, std::int32_t hi, Isa isa) {
   if (h <= kSortBelow) {
     insertion_sort(hp, h);
     return std::min(h, k);
   }
-  const std::int64_t span = static_cast<std::int64_t>(hi) - lo + 1;
-  const std::int64_t words = (span + 63) / 64;
+  const Index span = static_cast<Index>(hi) - lo + 1;
+  const Index words = (span + 63) / 64;
   if (span > kBitmapSpan || words > kWordsPerHit * h) {
     if (h > k) {
       std::nth_element(hp, hp + (k - 1), hp + h);
@@ -541,11 +541,11 @@ std::int64_t first_k_sorted(std::int32_t* hp, std::uint64_t* bits, std::int64_t 
     std::sort(hp, hp + h);
     return h;
   }
-  for (std::int64_t i = 0; i < h; ++i) {
+  for (Index i = 0; i < h; ++i) {
     const std::uint32_t v = static_cast<std::uint32_t>(hp[i] - lo);
     bits[v >> 6] |= std::uint64_t{1} << (v & 63);
   }
-  const std::int64_t want = std::min(h, k);
+  const Index want = std::min(h, k);
 #ifdef DET6D_BQ_X86
   if (isa == Isa::kAvx512) return read_bits_avx512(bits, words, lo, hp, want);
   if (isa == Isa::kAvx2) return read_bits_avx2(bits, words, lo, hp, want);
@@ -554,11 +554,11 @@ std::int64_t first_k_sorted(std::int32_t* hp, std::uint64_t* bits, std::int64_t 
   return read_bits_scalar(bits, words, lo, hp, want);
 }
 
-constexpr std::int64_t kBlock = 16;  // centres per unit of work
+constexpr Index kBlock = 16;  // centres per unit of work
 
-std::int64_t gcd(std::int64_t a, std::int64_t b) {
+Index gcd(Index a, Index b) {
   while (b != 0) {
-    const std::int64_t t = a % b;
+    const Index t = a % b;
     a = b;
     b = t;
   }
@@ -567,15 +567,15 @@ std::int64_t gcd(std::int64_t a, std::int64_t b) {
 
 // A stride near nb / golden ratio and coprime to nb: t -> t * stride mod nb is a permutation of
 // [0, nb) that sends every contiguous run of t to blocks spread evenly over [0, nb).
-std::int64_t coprime_stride(std::int64_t nb) {
-  if (nb <= 2 || nb > (std::int64_t{1} << 31)) return 1;  // t * stride must fit 64 bits
-  std::int64_t s = static_cast<std::int64_t>(static_cast<double>(nb) * 0.6180339887) | 1;
+Index coprime_stride(Index nb) {
+  if (nb <= 2 || nb > (Index{1} << 31)) return 1;  // t * stride must fit 64 bits
+  Index s = static_cast<Index>(static_cast<double>(nb) * 0.6180339887) | 1;
   while (gcd(s, nb) != 1) ++s;
   return s;
 }
 
-void query_cloud(const Grid& g, const float* centers, std::int64_t m, std::int64_t n,
-                 const BallSpec* specs, int nb, std::int64_t batch_index) {
+void query_cloud(const Grid& g, const float* centers, Index m, Index n,
+                 const BallSpec* specs, int nb, Index batch_index) {
   Query base{0.0f, 0.0f, 0.0f, nb, {}, {}};
   double reach = 0.0;
   for (int b = 0; b < nb; ++b) {
@@ -588,19 +588,19 @@ void query_cloud(const Grid& g, const float* centers, std::int64_t m, std::int64
   // dense later: contiguous halves differ by ~1.5x. Blocks of centres are therefore dealt to the
   // threads' contiguous chunks in a coprime-stride order, which spreads every chunk over the whole
   // centre range. Each centre's row is computed independently, so results never depend on it.
-  const std::int64_t blocks = (m + kBlock - 1) / kBlock;
-  const std::int64_t stride = coprime_stride(blocks);
-  auto one = [&](std::int64_t i, Scratch& scratch, Range* ranges) {
+  const Index blocks = (m + kBlock - 1) / kBlock;
+  const Index stride = coprime_stride(blocks);
+  auto one = [&](Index i, Scratch& scratch, Range* ranges) {
     const float* c = centers + 3 * i;
     Query q = base;
     q.cx = c[0], q.cy = c[1], q.cz = c[2];
     const int nr = n > 0 ? candidate_ranges(g, c, reach, ranges) : 0;
-    std::int64_t candidates = 0;
+    Index candidates = 0;
     for (int r = 0; r < nr; ++r) candidates += ranges[r].end - ranges[r].begin;
     Hits hits;
     for (int b = 0; b < nb; ++b) {
       std::vector<std::int32_t>& buf = scratch.hits[b];
-      if (static_cast<std::int64_t>(buf.size()) < candidates + 16) {
+      if (static_cast<Index>(buf.size()) < candidates + 16) {
         buf.resize(static_cast<size_t>(candidates) + 16);
       }
       hits.out[b] = buf.data();
@@ -617,38 +617,38 @@ void query_cloud(const Grid& g, const float* centers, std::int64_t m, std::int64
     nb == 1 ? scan_scalar<1>(g, ranges, nr, q, hits) : scan_scalar<0>(g, ranges, nr, q, hits);
 #endif
     for (int b = 0; b < nb; ++b) {
-      const std::int64_t k = specs[b].k;
+      const Index k = specs[b].k;
       const std::int32_t* hp = hits.out[b];
-      const std::int64_t h = first_k_sorted(hits.out[b], scratch.bits.data(), hits.h[b], k,
+      const Index h = first_k_sorted(hits.out[b], scratch.bits.data(), hits.h[b], k,
                                             hits.lo[b], hits.hi[b], isa);
-      std::int64_t* row = specs[b].indices + (batch_index * m + i) * k;
+      Index* row = specs[b].indices + (batch_index * m + i) * k;
       specs[b].counts[batch_index * m + i] = h;
       if (h == 0) {
-        std::fill(row, row + k, std::int64_t{0});
+        std::fill(row, row + k, Index{0});
         continue;
       }
       // Cyclic padding without a wrap-around branch: slot j repeats slot j - h.
-      for (std::int64_t j = 0; j < h; ++j) row[j] = hp[j];
-      for (std::int64_t j = h; j < k; ++j) row[j] = row[j - h];
+      for (Index j = 0; j < h; ++j) row[j] = hp[j];
+      for (Index j = h; j < k; ++j) row[j] = row[j - h];
     }
   };
-  parallel_for(blocks, 4, [&](std::int64_t tb, std::int64_t te) {
+  parallel_for(blocks, 4, [&](Index tb, Index te) {
     Scratch scratch(n);
     Range ranges[kMaxRanges];
-    for (std::int64_t t = tb; t < te; ++t) {
-      const std::int64_t blk = static_cast<std::int64_t>(static_cast<std::uint64_t>(t) *
+    for (Index t = tb; t < te; ++t) {
+      const Index blk = static_cast<Index>(static_cast<std::uint64_t>(t) *
                                                          static_cast<std::uint64_t>(stride) %
                                                          static_cast<std::uint64_t>(blocks));
-      const std::int64_t i_end = std::min(m, (blk + 1) * kBlock);
-      for (std::int64_t i = blk * kBlock; i < i_end; ++i) one(i, scratch, ranges);
+      const Index i_end = std::min(m, (blk + 1) * kBlock);
+      for (Index i = blk * kBlock; i < i_end; ++i) one(i, scratch, ranges);
     }
   });
 }
 
 }  // namespace
 
-void ball_query_multi(const float* xyz, std::int64_t batch, std::int64_t n, const float* centers,
-                      std::int64_t m, const BallSpec* specs, int num_balls) {
+void ball_query_multi(const float* xyz, Index batch, Index n, const float* centers,
+                      Index m, const BallSpec* specs, int num_balls) {
   DET6D_CHECK(batch >= 0 && n >= 0 && m >= 0, "ball_query: expected non-negative sizes, got B=",
               batch, " N=", n, " M=", m);
   DET6D_CHECK(n < std::numeric_limits<std::int32_t>::max(),
@@ -668,7 +668,7 @@ void ball_query_multi(const float* xyz, std::int64_t batch, std::int64_t n, cons
     r_max = std::max(r_max, s.radius);
   }
   const double cell = static_cast<double>(r_max) * (1.0 + 2.0 * kCellMargin);
-  for (std::int64_t b = 0; b < batch; ++b) {
+  for (Index b = 0; b < batch; ++b) {
     if (m == 0) continue;
     Grid g;
     build_grid(xyz + b * n * 3, n, cell, g);
@@ -676,9 +676,9 @@ void ball_query_multi(const float* xyz, std::int64_t batch, std::int64_t n, cons
   }
 }
 
-void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const float* centers,
-                std::int64_t m, float radius, float min_radius, std::int64_t k,
-                std::int64_t* indices, std::int64_t* counts) {
+void ball_query(const float* xyz, Index batch, Index n, const float* centers,
+                Index m, float radius, float min_radius, Index k,
+                Index* indices, Index* counts) {
   const BallSpec spec{radius, min_radius, k, indices, counts};
   ball_query_multi(xyz, batch, n, centers, m, &spec, 1);
 }

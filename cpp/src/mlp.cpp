@@ -42,8 +42,8 @@ inline int tile_rows(int groups) { return groups <= 2 ? 12 : 6; }
 // kept in L1 across the row tiles) measured slower than whole-k runs once the k loop was unrolled,
 // so kKc only splits inputs wider than any of the default config's (figures: benchmarks/README.md,
 // "Design measurements").
-constexpr std::int64_t kTargetRows = 96;
-constexpr std::int64_t kKc = 2048;
+constexpr Index kTargetRows = 96;
+constexpr Index kKc = 2048;
 
 using detail::round_up;
 // AlignedBuffer is not zero-filled unless asked: the per-call worker blocks (up to 1.3 MB each
@@ -53,9 +53,9 @@ using detail::AlignedBuffer;
 // One layer, weights packed panel by panel: panel p covers columns [64 p, 64 p + width_p), holds
 // (cin, 16 * groups_p) floats (zero padded) and a bias of 16 * groups_p floats (zero padded).
 struct PackedLayer {
-  std::int64_t cin = 0, cout = 0, ld = 0;  // ld: row stride of this layer's output block
+  Index cin = 0, cout = 0, ld = 0;  // ld: row stride of this layer's output block
   AlignedBuffer<float> w, b;
-  std::vector<std::int64_t> w_off, b_off, col0;
+  std::vector<Index> w_off, b_off, col0;
   std::vector<int> groups;
 };
 
@@ -64,9 +64,9 @@ PackedLayer pack(const DenseLayer& l) {
   p.cin = l.cin;
   p.cout = l.cout;
   p.ld = round_up(l.cout, kLanes);
-  std::int64_t wn = 0, bn = 0;
-  for (std::int64_t c0 = 0; c0 < l.cout; c0 += kLanes * kPanelGroups) {
-    const std::int64_t width = std::min<std::int64_t>(kLanes * kPanelGroups, l.cout - c0);
+  Index wn = 0, bn = 0;
+  for (Index c0 = 0; c0 < l.cout; c0 += kLanes * kPanelGroups) {
+    const Index width = std::min<Index>(kLanes * kPanelGroups, l.cout - c0);
     const int g = static_cast<int>((width + kLanes - 1) / kLanes);
     p.w_off.push_back(wn);
     p.b_off.push_back(bn);
@@ -78,10 +78,10 @@ PackedLayer pack(const DenseLayer& l) {
   p.w.reset(wn, true);  // zero padding columns
   p.b.reset(bn, true);
   for (size_t q = 0; q < p.groups.size(); ++q) {
-    const std::int64_t c0 = p.col0[q], pw = p.groups[q] * kLanes;
-    const std::int64_t width = std::min<std::int64_t>(pw, l.cout - c0);
+    const Index c0 = p.col0[q], pw = p.groups[q] * kLanes;
+    const Index width = std::min<Index>(pw, l.cout - c0);
     float* w = p.w.data() + p.w_off[q];
-    for (std::int64_t k = 0; k < l.cin; ++k) {
+    for (Index k = 0; k < l.cin; ++k) {
       std::memcpy(w + k * pw, l.wt + k * l.cout + c0, static_cast<size_t>(width) * sizeof(float));
     }
     std::memcpy(p.b.data() + p.b_off[q], l.bias + c0, static_cast<size_t>(width) * sizeof(float));
@@ -94,11 +94,11 @@ PackedLayer pack(const DenseLayer& l) {
 // narrow layers.)
 struct Tile {
   const float* x;
-  std::int64_t ldx, cin;
+  Index ldx, cin;
   const float* w;  // (cin, 16 * groups)
   const float* b;  // (16 * groups,)
   float* y;        // hidden layer: output block at the panel's first column (row stride ldy)
-  std::int64_t ldy;
+  Index ldy;
   float* const* orow;  // last layer: output row of each tile row, at the panel's first column
   int ncols;           // valid columns of this panel (last layer)
   bool first, final;   // first k block: start from the bias; final k block: ReLU / max pool
@@ -112,7 +112,7 @@ void tile_scalar(const Tile& t, int rows, int groups) {
     const float* x = t.x + r * t.ldx;
     for (int c = 0; c < pw; ++c) {
       float acc = t.first ? t.b[c] : t.y[r * t.ldy + c];
-      for (std::int64_t k = 0; k < t.cin; ++k) acc = std::fma(x[k], t.w[k * pw + c], acc);
+      for (Index k = 0; k < t.cin; ++k) acc = std::fma(x[k], t.w[k * pw + c], acc);
       if (!t.final) {
         t.y[r * t.ldy + c] = acc;
         continue;
@@ -155,7 +155,7 @@ void tile_avx512(const Tile& t) {
   const float* w = t.w;
   // unrolled: faster on long k runs of the 6 x 4 tile (benchmarks/README.md, "Design measurements")
 #pragma GCC unroll 4
-  for (std::int64_t k = 0; k < t.cin; ++k, w += pw) {
+  for (Index k = 0; k < t.cin; ++k, w += pw) {
     __m512 wv[NV];
     for (int v = 0; v < NV; ++v) wv[v] = _mm512_loadu_ps(w + v * kLanes);
     for (int r = 0; r < RT; ++r) {
@@ -247,7 +247,7 @@ TileFn pick_tile(int rows, int nv) {
 #pragma GCC target("avx2,fma")
 
 template <int RT>
-void group_avx2(const Tile& t, int pw, int v, const float* x, std::int64_t r_off) {
+void group_avx2(const Tile& t, int pw, int v, const float* x, Index r_off) {
   __m256 acc[RT][2];
   const float* b = t.b + v * kLanes;
   for (int r = 0; r < RT; ++r) {
@@ -258,7 +258,7 @@ void group_avx2(const Tile& t, int pw, int v, const float* x, std::int64_t r_off
   }
   const float* w = t.w + v * kLanes;
 #pragma GCC unroll 4
-  for (std::int64_t k = 0; k < t.cin; ++k, w += pw) {
+  for (Index k = 0; k < t.cin; ++k, w += pw) {
     const __m256 w0 = _mm256_loadu_ps(w), w1 = _mm256_loadu_ps(w + 8);
     for (int r = 0; r < RT; ++r) {
       const __m256 xb = _mm256_set1_ps(x[r * t.ldx + k]);
@@ -329,23 +329,23 @@ void run_tile(const Tile& t, int rows, int groups, int isa) {
   tile_scalar(t, rows, groups);
 }
 
-DET6D_MULTIVERSIONED(void, gather_rows, (const float* pt, const float* ct, std::int64_t c0, const std::int64_t* idx, std::int64_t cnt, float* x),
+DET6D_MULTIVERSIONED(void, gather_rows, (const float* pt, const float* ct, Index c0, const Index* idx, Index cnt, float* x),
                       (pt, ct, c0, idx, cnt, x)) {
-  for (std::int64_t r = 0; r < cnt; ++r) {
+  for (Index r = 0; r < cnt; ++r) {
     if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
     const float* p = pt + idx[r] * c0;
     float* row = x + r * c0;
-    for (std::int64_t c = 0; c < c0; ++c) {
+    for (Index c = 0; c < c0; ++c) {
       const float v = p[c] - ct[c];
       row[c] = v > 0.f ? v : 0.f;
     }
   }
 }
 
-DET6D_MULTIVERSIONED(void, max_rows, (const float* x, std::int64_t rows, std::int64_t c, float* out),
+DET6D_MULTIVERSIONED(void, max_rows, (const float* x, Index rows, Index c, float* out),
                       (x, rows, c, out)) {
-  for (std::int64_t r = 0; r < rows; ++r) {
-    for (std::int64_t j = 0; j < c; ++j) out[j] = x[r * c + j] > out[j] ? x[r * c + j] : out[j];
+  for (Index r = 0; r < rows; ++r) {
+    for (Index j = 0; j < c; ++j) out[j] = x[r * c + j] > out[j] ? x[r * c + j] : out[j];
   }
 }
 
@@ -353,15 +353,15 @@ DET6D_MULTIVERSIONED(void, max_rows, (const float* x, std::int64_t rows, std::in
 
 bool mlp_max_has_fast_path() { return kernel_isa() > 0; }
 
-DET6D_MULTIVERSIONED(void, center_terms, (const float* xyz, std::int64_t m, const float* wx, std::int64_t c, float* out),
+DET6D_MULTIVERSIONED(void, center_terms, (const float* xyz, Index m, const float* wx, Index c, float* out),
                       (xyz, m, wx, c, out)) {
   const float* w0 = wx;
   const float* w1 = wx + c;
   const float* w2 = wx + 2 * c;
-  for (std::int64_t i = 0; i < m; ++i) {
+  for (Index i = 0; i < m; ++i) {
     const float x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
     float* o = out + i * c;
-    for (std::int64_t j = 0; j < c; ++j) {
+    for (Index j = 0; j < c; ++j) {
       const float a = x * w0[j];
       const float b = y * w1[j];
       const float ab = a + b;
@@ -372,15 +372,15 @@ DET6D_MULTIVERSIONED(void, center_terms, (const float* xyz, std::int64_t m, cons
 }
 
 struct PackedMlp::Impl {
-  std::int64_t c0 = 0, c_last = 0, max_ld = kLanes;
+  Index c0 = 0, c_last = 0, max_ld = kLanes;
   std::vector<PackedLayer> layers;
 };
 
-PackedMlp::PackedMlp(std::int64_t c0, const DenseLayer* layers, int num_layers)
+PackedMlp::PackedMlp(Index c0, const DenseLayer* layers, int num_layers)
     : impl_(new Impl) {
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 0, "layers: expected >= 0 layers, got ", num_layers);
-  std::int64_t cprev = c0;
+  Index cprev = c0;
   for (int l = 0; l < num_layers; ++l) {
     DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
                 "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
@@ -399,13 +399,13 @@ PackedMlp::PackedMlp(std::int64_t c0, const DenseLayer* layers, int num_layers)
 PackedMlp::~PackedMlp() = default;
 PackedMlp::PackedMlp(PackedMlp&&) noexcept = default;
 PackedMlp& PackedMlp::operator=(PackedMlp&&) noexcept = default;
-std::int64_t PackedMlp::in_width() const { return impl_->c0; }
-std::int64_t PackedMlp::out_width() const { return impl_->c_last; }
+Index PackedMlp::in_width() const { return impl_->c0; }
+Index PackedMlp::out_width() const { return impl_->c_last; }
 int PackedMlp::num_layers() const { return static_cast<int>(impl_->layers.size()); }
 
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, std::int64_t c0, const std::int64_t* indices,
-                     const std::int64_t* counts, std::int64_t k, const DenseLayer* layers,
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, Index c0, const Index* indices,
+                     const Index* counts, Index k, const DenseLayer* layers,
                      int num_layers, float* out) {
   const PackedMlp mlp(c0, layers, num_layers);
   mlp_max_hoisted(point_terms, n, center_terms, m, indices, counts, k, mlp, out);
@@ -417,31 +417,31 @@ namespace {
 // block row (the last layer max-pools into it).
 struct Fp32Worker {
   detail::GroupInputs in;
-  std::int64_t c0, c_last;
+  Index c0, c_last;
   const std::vector<PackedLayer>* packed;
   int fast;
   std::unique_ptr<float[]> xbuf;
   AlignedBuffer<float> hbuf[2];
   std::vector<float*> orow;
 
-  std::int64_t add(std::int64_t i, std::int64_t rows) {
+  Index add(Index i, Index rows) {
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
-    const std::int64_t c = in.counts[i];
+    const Index c = in.counts[i];
     gather_rows(in.point_terms, in.center_terms + i * c0, c0, in.indices + i * in.k, c,
                 xbuf.get() + rows * c0);
     if (packed->empty()) {
       max_rows(xbuf.get() + rows * c0, c, c0, o);
       return 0;
     }
-    for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
+    for (Index r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
     return c;
   }
 
-  void flush(std::int64_t rows) {
+  void flush(Index rows) {
     const int num_layers = static_cast<int>(packed->size());
     const float* x = xbuf.get();
-    std::int64_t ldx = c0;
+    Index ldx = c0;
     for (int l = 0; l < num_layers; ++l) {
       const PackedLayer& p = (*packed)[static_cast<size_t>(l)];
       const bool last = l + 1 == num_layers;
@@ -449,23 +449,23 @@ struct Fp32Worker {
       float* hout = hbuf[l & 1].data();
       for (size_t q = 0; q < p.groups.size(); ++q) {
         const int g = p.groups[q];
-        const std::int64_t pw = g * kLanes;
+        const Index pw = g * kLanes;
         Tile t{};
         t.ldx = ldx;
         t.b = p.b.data() + p.b_off[q];
         t.ldy = p.ld;
-        t.ncols = static_cast<int>(std::min<std::int64_t>(pw, p.cout - p.col0[q]));
+        t.ncols = static_cast<int>(std::min<Index>(pw, p.cout - p.col0[q]));
         float* shifted[kMaxTileRows];
         const int tr = tile_rows(g);
         // k blocks of <= kKc rows of the panel (kKc x 64 floats = 32 KB stay in L1 while every
         // row tile of the block streams past); summation stays in k order.
-        for (std::int64_t k0 = 0; k0 < p.cin; k0 += kKc) {
-          t.cin = std::min<std::int64_t>(kKc, p.cin - k0);
+        for (Index k0 = 0; k0 < p.cin; k0 += kKc) {
+          t.cin = std::min<Index>(kKc, p.cin - k0);
           t.w = p.w.data() + p.w_off[q] + k0 * pw;
           t.first = k0 == 0;
           t.final = k0 + t.cin == p.cin;
-          for (std::int64_t r0 = 0; r0 < rows; r0 += tr) {
-            const int rt = static_cast<int>(std::min<std::int64_t>(tr, rows - r0));
+          for (Index r0 = 0; r0 < rows; r0 += tr) {
+            const int rt = static_cast<int>(std::min<Index>(tr, rows - r0));
             t.x = x + r0 * ldx + k0;
             t.y = hout + r0 * p.ld + p.col0[q];
             if (last && t.final) {
@@ -488,15 +488,15 @@ struct Fp32Worker {
 
 }  // namespace
 
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
-                     std::int64_t k, const PackedMlp& mlp, float* out) {
-  const std::int64_t c0 = mlp.in_width();
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlp& mlp, float* out) {
+  const Index c0 = mlp.in_width();
   detail::check_groups(n, m, indices, counts, k);
   if (m == 0) return;
   const std::vector<PackedLayer>& packed = mlp.impl_->layers;
-  const std::int64_t max_ld = mlp.impl_->max_ld;
-  const std::int64_t cap = kTargetRows + k;
+  const Index max_ld = mlp.impl_->max_ld;
+  const Index cap = kTargetRows + k;
   const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
   // Work blocks are allocated here, in the calling thread, so they come from one malloc arena
   // rather than from arenas of the short-lived worker threads (peak RSS measured the same either

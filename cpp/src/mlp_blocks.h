@@ -24,15 +24,15 @@ namespace det6d {
 namespace detail {
 
 // Preconditions shared by the fused ops (std::invalid_argument naming the argument otherwise).
-inline void check_groups(std::int64_t n, std::int64_t m, const std::int64_t* indices,
-                         const std::int64_t* counts, std::int64_t k) {
+inline void check_groups(Index n, Index m, const Index* indices,
+                         const Index* counts, Index k) {
   DET6D_CHECK(n >= 0 && m >= 0 && k >= 1, "mlp_max_hoisted: bad sizes N=", n, " M=", m, " K=", k);
-  for (std::int64_t i = 0; i < m; ++i) {
-    const std::int64_t c = counts[i];
+  for (Index i = 0; i < m; ++i) {
+    const Index c = counts[i];
     DET6D_CHECK(c >= 0 && c <= k, "counts: expected values in [0, ", k, "], got ", c,
                 " at centre ", i);
-    for (std::int64_t r = 0; r < c; ++r) {
-      const std::int64_t j = indices[i * k + r];
+    for (Index r = 0; r < c; ++r) {
+      const Index j = indices[i * k + r];
       DET6D_CHECK(j >= 0 && j < n, "indices: expected values in [0, ", n, "), got ", j,
                   " at centre ", i, " slot ", r);
     }
@@ -43,9 +43,9 @@ inline void check_groups(std::int64_t n, std::int64_t m, const std::int64_t* ind
 struct GroupInputs {
   const float* point_terms;
   const float* center_terms;
-  const std::int64_t* indices;
-  const std::int64_t* counts;
-  std::int64_t k;
+  const Index* indices;
+  const Index* counts;
+  Index k;
   float* out;
 };
 
@@ -63,7 +63,7 @@ __attribute__((target("avx2"), always_inline)) inline void max_into8(float* o, _
 __attribute__((target("avx2"), always_inline)) inline void pool_runs8(float* const* orow,
                                                                      const __m256* vals,
                                                                      int stride, int rows,
-                                                                     std::int64_t col, int left) {
+                                                                     Index col, int left) {
   const __m256i mk =
       _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
   float* cur = orow[0];
@@ -82,20 +82,20 @@ __attribute__((target("avx2"), always_inline)) inline void pool_runs8(float* con
 #endif
 
 struct CentreBlocks {
-  std::int64_t workers = 1;  // threads that run (<= m)
-  std::int64_t step = 1;     // centres per claim
+  Index workers = 1;  // threads that run (<= m)
+  Index step = 1;     // centres per claim
 };
 
 // Claim size: about `target` rows per claim, but >= 16 claims per worker so that uneven groups
 // balance, and at most 64 centres.
-inline CentreBlocks plan_blocks(std::int64_t m, const std::int64_t* counts, std::int64_t target) {
+inline CentreBlocks plan_blocks(Index m, const Index* counts, Index target) {
   CentreBlocks b;
-  b.workers = std::max<std::int64_t>(1, std::min<std::int64_t>(get_num_threads(), m));
-  std::int64_t total = 0;
-  for (std::int64_t i = 0; i < m; ++i) total += counts[i];
-  const std::int64_t avg = std::max<std::int64_t>(1, total / std::max<std::int64_t>(m, 1));
-  b.step = std::max<std::int64_t>(
-      1, std::min({target / avg, m / (b.workers * 16), std::int64_t{64}}));
+  b.workers = std::max<Index>(1, std::min<Index>(get_num_threads(), m));
+  Index total = 0;
+  for (Index i = 0; i < m; ++i) total += counts[i];
+  const Index avg = std::max<Index>(1, total / std::max<Index>(m, 1));
+  b.step = std::max<Index>(
+      1, std::min({target / avg, m / (b.workers * 16), Index{64}}));
   return b;
 }
 
@@ -104,18 +104,18 @@ inline CentreBlocks plan_blocks(std::int64_t m, const std::int64_t* counts, std:
 // and returns how many it added) and `flush(rows)` when its block holds >= target rows and once
 // at the end. Workers are built in the calling thread (one malloc arena for their blocks).
 template <class Worker>
-void run_blocks(std::int64_t m, std::int64_t target, const CentreBlocks& plan,
+void run_blocks(Index m, Index target, const CentreBlocks& plan,
                 std::vector<Worker>& workers) {
-  std::atomic<std::int64_t> next{0};
-  parallel_for(plan.workers, 1, [&](std::int64_t b, std::int64_t e) {
-    for (std::int64_t w = b; w < e; ++w) {
+  std::atomic<Index> next{0};
+  parallel_for(plan.workers, 1, [&](Index b, Index e) {
+    for (Index w = b; w < e; ++w) {
       Worker& wk = workers[static_cast<size_t>(w)];
-      std::int64_t rows = 0;
+      Index rows = 0;
       for (;;) {
-        const std::int64_t i0 = next.fetch_add(plan.step, std::memory_order_relaxed);
+        const Index i0 = next.fetch_add(plan.step, std::memory_order_relaxed);
         if (i0 >= m) break;
-        const std::int64_t i1 = std::min(m, i0 + plan.step);
-        for (std::int64_t i = i0; i < i1; ++i) {
+        const Index i1 = std::min(m, i0 + plan.step);
+        for (Index i = i0; i < i1; ++i) {
           rows += wk.add(i, rows);
           if (rows >= target) {
             wk.flush(rows);

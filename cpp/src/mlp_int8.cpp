@@ -29,17 +29,17 @@ namespace {
 constexpr int kGroup = 8;       // columns per int32 vector group
 constexpr int kPanelGroups = 2; // groups per panel (16 columns)
 constexpr int kTileRows = 3;    // rows per register tile (3 x 2 groups: 6 accumulators)
-constexpr std::int64_t kTargetRows = 96;
+constexpr Index kTargetRows = 96;
 constexpr float kActMax = static_cast<float>(kInt8ActMax);
 
 using detail::AlignedBuffer;
 using detail::round_up;
 
 struct PackedLayer8 {
-  std::int64_t cin = 0, cout = 0, cin8 = 0, ld = 0;  // ld = round_up(cout, 8): output row stride
+  Index cin = 0, cout = 0, cin8 = 0, ld = 0;  // ld = round_up(cout, 8): output row stride
   AlignedBuffer<std::int8_t> w;
   AlignedBuffer<float> mult, bias;  // (ld,), zero padded
-  std::vector<std::int64_t> w_off, col0;
+  std::vector<Index> w_off, col0;
   std::vector<int> groups;
   std::vector<std::int8_t> wq;  // (cin, cout) as quantised, for PackedMlpInt8::weights
   std::vector<float> sw;        // (cout,)
@@ -60,12 +60,12 @@ PackedLayer8 pack8(const DenseLayer& l, float s_in) {
   p.wq.assign(static_cast<size_t>(l.cin * l.cout), 0);
   p.sw.assign(static_cast<size_t>(l.cout), 1.f);
   const float wmax = static_cast<float>(kInt8WeightMax);
-  for (std::int64_t c = 0; c < l.cout; ++c) {
+  for (Index c = 0; c < l.cout; ++c) {
     float a = 0.f;
-    for (std::int64_t k = 0; k < l.cin; ++k) a = std::max(a, std::fabs(l.wt[k * l.cout + c]));
+    for (Index k = 0; k < l.cin; ++k) a = std::max(a, std::fabs(l.wt[k * l.cout + c]));
     const float s = a > 0.f ? a / wmax : 1.f;
     p.sw[static_cast<size_t>(c)] = s;
-    for (std::int64_t k = 0; k < l.cin; ++k) {
+    for (Index k = 0; k < l.cin; ++k) {
       float q = std::nearbyint(l.wt[k * l.cout + c] / s);
       q = std::min(wmax, std::max(-wmax, q));
       p.wq[static_cast<size_t>(k * l.cout + c)] = static_cast<std::int8_t>(q);
@@ -73,13 +73,13 @@ PackedLayer8 pack8(const DenseLayer& l, float s_in) {
   }
   p.mult.reset(p.ld, true);
   p.bias.reset(p.ld, true);
-  for (std::int64_t c = 0; c < l.cout; ++c) {
+  for (Index c = 0; c < l.cout; ++c) {
     p.mult[c] = s_in * p.sw[static_cast<size_t>(c)];
     p.bias[c] = l.bias[c];
   }
-  std::int64_t wn = 0;
-  for (std::int64_t c0 = 0; c0 < p.ld; c0 += kGroup * kPanelGroups) {
-    const int g = static_cast<int>(std::min<std::int64_t>(kPanelGroups, (p.ld - c0) / kGroup));
+  Index wn = 0;
+  for (Index c0 = 0; c0 < p.ld; c0 += kGroup * kPanelGroups) {
+    const int g = static_cast<int>(std::min<Index>(kPanelGroups, (p.ld - c0) / kGroup));
     p.w_off.push_back(wn);
     p.col0.push_back(c0);
     p.groups.push_back(g);
@@ -89,13 +89,13 @@ PackedLayer8 pack8(const DenseLayer& l, float s_in) {
   for (size_t q = 0; q < p.groups.size(); ++q) {
     const int g = p.groups[q];
     std::int8_t* w = p.w.data() + p.w_off[q];
-    for (std::int64_t o = 0; o < p.cin8 / 8; ++o) {
+    for (Index o = 0; o < p.cin8 / 8; ++o) {
       for (int v = 0; v < g; ++v) {
         for (int h = 0; h < 2; ++h) {
           for (int c = 0; c < kGroup; ++c) {
             for (int kk = 0; kk < 4; ++kk) {
-              const std::int64_t k = 8 * o + 4 * h + kk;
-              const std::int64_t col = p.col0[q] + kGroup * v + c;
+              const Index k = 8 * o + 4 * h + kk;
+              const Index col = p.col0[q] + kGroup * v + c;
               w[((o * g + v) * 2 + h) * 32 + c * 4 + kk] =
                   k < l.cin && col < l.cout ? p.wq[static_cast<size_t>(k * l.cout + col)] : 0;
             }
@@ -110,12 +110,12 @@ PackedLayer8 pack8(const DenseLayer& l, float s_in) {
 // One register tile: rows [x, x + rows * ldx) (u8) against one packed panel.
 struct Tile8 {
   const std::uint8_t* x;
-  std::int64_t ldx, octets;
+  Index ldx, octets;
   const std::int8_t* w;  // panel, octet-major
   const float* mult;     // at the panel's first column
   const float* bias;
   std::uint8_t* y;       // hidden layer: output block at the panel's first column (stride ldy)
-  std::int64_t ldy;
+  Index ldy;
   float inv;             // hidden layer: 1 / scale of the next layer's input
   float* const* orow;    // last layer: output row of each tile row, at the panel's first column
   int ncols;             // last layer: valid columns of this panel
@@ -130,7 +130,7 @@ void tile8_scalar(const Tile8& t, int rows, int groups) {
     for (int c = 0; c < pw; ++c) {
       const int v = c / kGroup, cc = c % kGroup;
       std::int32_t acc = 0;
-      for (std::int64_t o = 0; o < t.octets; ++o) {
+      for (Index o = 0; o < t.octets; ++o) {
         for (int h = 0; h < 2; ++h) {
           const std::int8_t* w = t.w + ((o * groups + v) * 2 + h) * 32 + cc * 4;
           for (int kk = 0; kk < 4; ++kk) acc += std::int32_t{x[8 * o + 4 * h + kk]} * w[kk];
@@ -149,17 +149,17 @@ void tile8_scalar(const Tile8& t, int rows, int groups) {
   }
 }
 
-void gather8_scalar(const float* pt, const float* ct, std::int64_t c0, std::int64_t ld,
-                    const std::int64_t* idx, std::int64_t cnt, float inv, std::uint8_t* x) {
-  for (std::int64_t r = 0; r < cnt; ++r) {
+void gather8_scalar(const float* pt, const float* ct, Index c0, Index ld,
+                    const Index* idx, Index cnt, float inv, std::uint8_t* x) {
+  for (Index r = 0; r < cnt; ++r) {
     const float* p = pt + idx[r] * c0;
     std::uint8_t* row = x + r * ld;
-    for (std::int64_t c = 0; c < c0; ++c) {
+    for (Index c = 0; c < c0; ++c) {
       float v = p[c] - ct[c];
       v = v > 0.f ? v : 0.f;
       row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
     }
-    for (std::int64_t c = c0; c < ld; ++c) row[c] = 0;
+    for (Index c = c0; c < ld; ++c) row[c] = 0;
   }
 }
 
@@ -194,7 +194,7 @@ void tile8_avx2(const Tile8& t) {
   const __m256i ones = _mm256_set1_epi16(1);
   const std::int8_t* w = t.w;
 #pragma GCC unroll 2
-  for (std::int64_t o = 0; o < t.octets; ++o, w += 64 * NV) {
+  for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
     for (int r = 0; r < RT; ++r) {
       const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
       const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
@@ -252,15 +252,15 @@ void tile8_run_avx2(const Tile8& t, int rows, int groups) {
   (groups == 1 ? pick_rows<1>(rows) : pick_rows<2>(rows))(t);
 }
 
-void gather8_avx2(const float* pt, const float* ct, std::int64_t c0, std::int64_t ld,
-                  const std::int64_t* idx, std::int64_t cnt, float inv, std::uint8_t* x) {
+void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
+                  const Index* idx, Index cnt, float inv, std::uint8_t* x) {
   const __m256 zero = _mm256_setzero_ps(), vinv = _mm256_set1_ps(inv),
                top = _mm256_set1_ps(kActMax);
-  for (std::int64_t r = 0; r < cnt; ++r) {
+  for (Index r = 0; r < cnt; ++r) {
     if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
     const float* p = pt + idx[r] * c0;
     std::uint8_t* row = x + r * ld;
-    std::int64_t c = 0;
+    Index c = 0;
     for (; c + kGroup <= c0; c += kGroup) {
       const __m256 v = _mm256_sub_ps(_mm256_loadu_ps(p + c), _mm256_loadu_ps(ct + c));
       const __m256 s = _mm256_min_ps(_mm256_mul_ps(_mm256_max_ps(v, zero), vinv), top);
@@ -291,18 +291,18 @@ bool use_avx2() {
 const char* mlp_int8_path() { return use_avx2() ? "avx2" : "portable"; }
 
 struct PackedMlpInt8::Impl {
-  std::int64_t c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
+  Index c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
   std::vector<float> scales;  // s_l
   std::vector<PackedLayer8> layers;
 };
 
-PackedMlpInt8::PackedMlpInt8(std::int64_t c0, const DenseLayer* layers, int num_layers,
+PackedMlpInt8::PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers,
                              const float* act_scales)
     : impl_(new Impl) {
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 1, "layers: the int8 op expects >= 1 layer after the hoisted one, got ",
               num_layers);
-  std::int64_t cprev = c0;
+  Index cprev = c0;
   for (int l = 0; l < num_layers; ++l) {
     DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
                 "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
@@ -327,11 +327,11 @@ PackedMlpInt8::PackedMlpInt8(std::int64_t c0, const DenseLayer* layers, int num_
 PackedMlpInt8::~PackedMlpInt8() = default;
 PackedMlpInt8::PackedMlpInt8(PackedMlpInt8&&) noexcept = default;
 PackedMlpInt8& PackedMlpInt8::operator=(PackedMlpInt8&&) noexcept = default;
-std::int64_t PackedMlpInt8::in_width() const { return impl_->c0; }
-std::int64_t PackedMlpInt8::out_width() const { return impl_->c_last; }
+Index PackedMlpInt8::in_width() const { return impl_->c0; }
+Index PackedMlpInt8::out_width() const { return impl_->c_last; }
 int PackedMlpInt8::num_layers() const { return static_cast<int>(impl_->layers.size()); }
 float PackedMlpInt8::act_scale(int l) const { return impl_->scales.at(static_cast<size_t>(l)); }
-std::int64_t PackedMlpInt8::layer_width(int l) const {
+Index PackedMlpInt8::layer_width(int l) const {
   return impl_->layers.at(static_cast<size_t>(l)).cout;
 }
 
@@ -345,17 +345,17 @@ namespace {
 
 struct Int8Worker {
   detail::GroupInputs in;
-  std::int64_t c0, ld0, c_last;
+  Index c0, ld0, c_last;
   const std::vector<PackedLayer8>* layers;
   const std::vector<float>* scales;  // s_l
   bool avx2;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
 
-  std::int64_t add(std::int64_t i, std::int64_t rows) {
+  Index add(Index i, Index rows) {
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
-    const std::int64_t c = in.counts[i];
+    const Index c = in.counts[i];
     const float inv = 1.f / (*scales)[0];
 #ifdef DET6D_MLP8_X86
     if (avx2) {
@@ -367,14 +367,14 @@ struct Int8Worker {
       gather8_scalar(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
                      xbuf.data() + rows * ld0);
     }
-    for (std::int64_t r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
+    for (Index r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
     return c;
   }
 
-  void flush(std::int64_t rows) {
+  void flush(Index rows) {
     const std::vector<PackedLayer8>& layers = *this->layers;
     const std::uint8_t* x = xbuf.data();
-    std::int64_t ldx = ld0;
+    Index ldx = ld0;
     for (size_t l = 0; l < layers.size(); ++l) {
       const PackedLayer8& p = layers[l];
       const bool last = l + 1 == layers.size();
@@ -389,10 +389,10 @@ struct Int8Worker {
         t.bias = p.bias.data() + p.col0[q];
         t.ldy = p.ld;
         t.inv = last ? 0.f : 1.f / (*scales)[l + 1];
-        t.ncols = static_cast<int>(std::min<std::int64_t>(g * kGroup, p.cout - p.col0[q]));
+        t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
         float* shifted[kTileRows];
-        for (std::int64_t r0 = 0; r0 < rows; r0 += kTileRows) {
-          const int rt = static_cast<int>(std::min<std::int64_t>(kTileRows, rows - r0));
+        for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
+          const int rt = static_cast<int>(std::min<Index>(kTileRows, rows - r0));
           t.x = x + r0 * ldx;
           t.y = hout + r0 * p.ld + p.col0[q];
           if (last) {
@@ -418,13 +418,13 @@ struct Int8Worker {
 
 }  // namespace
 
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
-                     std::int64_t k, const PackedMlpInt8& mlp, float* out) {
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlpInt8& mlp, float* out) {
   detail::check_groups(n, m, indices, counts, k);
   if (m == 0) return;
   const PackedMlpInt8::Impl& im = *mlp.impl_;
-  const std::int64_t cap = kTargetRows + k;
+  const Index cap = kTargetRows + k;
   const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
   std::vector<Int8Worker> workers(static_cast<size_t>(plan.workers));
   for (auto& w : workers) {

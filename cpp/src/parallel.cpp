@@ -27,13 +27,13 @@ int hardware_threads() {
   return h == 0 ? 1 : static_cast<int>(h);
 }
 
-void parallel_for(std::int64_t n,
-                  std::int64_t grain,
-                  const std::function<void(std::int64_t, std::int64_t)>& fn) {
+void parallel_for(Index n,
+                  Index grain,
+                  const std::function<void(Index, Index)>& fn) {
   if (n <= 0) return;
-  grain = std::max<std::int64_t>(grain, 1);
-  const std::int64_t max_chunks = (n + grain - 1) / grain;
-  const std::int64_t chunks = std::min<std::int64_t>(get_num_threads(), max_chunks);
+  grain = std::max<Index>(grain, 1);
+  const Index max_chunks = (n + grain - 1) / grain;
+  const Index chunks = std::min<Index>(get_num_threads(), max_chunks);
   if (chunks <= 1) {
     fn(0, n);
     return;
@@ -42,7 +42,7 @@ void parallel_for(std::int64_t n,
   // persistent pool would have to be shared safely between concurrent callers. Keep it simple.
   std::exception_ptr error;
   std::mutex error_mutex;
-  auto run = [&](std::int64_t b, std::int64_t e) {
+  auto run = [&](Index b, Index e) {
     try {
       fn(b, e);
     } catch (...) {
@@ -52,11 +52,11 @@ void parallel_for(std::int64_t n,
   };
   std::vector<std::thread> workers;
   workers.reserve(static_cast<size_t>(chunks - 1));
-  const std::int64_t step = n / chunks, rem = n % chunks;
-  std::int64_t begin0 = 0, end0 = step + (rem > 0 ? 1 : 0);
-  std::int64_t b = end0;
-  for (std::int64_t c = 1; c < chunks; ++c) {
-    const std::int64_t e = b + step + (c < rem ? 1 : 0);
+  const Index step = n / chunks, rem = n % chunks;
+  Index begin0 = 0, end0 = step + (rem > 0 ? 1 : 0);
+  Index b = end0;
+  for (Index c = 1; c < chunks; ++c) {
+    const Index e = b + step + (c < rem ? 1 : 0);
     workers.emplace_back(run, b, e);
     b = e;
   }

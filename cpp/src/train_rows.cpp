@@ -18,13 +18,13 @@ namespace {
 
 // The row partition of the reductions: a function of T only (never of the thread count), so the
 // float64 partial sums, combined in part order, are the same bits on any machine load.
-constexpr std::int64_t kRowsPerPart = 2048, kMaxParts = 64;
+constexpr Index kRowsPerPart = 2048, kMaxParts = 64;
 
-std::int64_t row_parts(std::int64_t t) {
-  return std::max<std::int64_t>(1, std::min(kMaxParts, t / kRowsPerPart));
+Index row_parts(Index t) {
+  return std::max<Index>(1, std::min(kMaxParts, t / kRowsPerPart));
 }
 
-std::int64_t part_begin(std::int64_t t, std::int64_t parts, std::int64_t p) {
+Index part_begin(Index t, Index parts, Index p) {
   return t / parts * p + t % parts * p / parts;
 }
 
@@ -32,21 +32,21 @@ std::int64_t part_begin(std::int64_t t, std::int64_t parts, std::int64_t p) {
 // over blocks of 16 rows of centred values, and each block's sums are added into float64 totals.
 // A block sum of 16 terms carries a relative error of ~16 u = 1e-6; the float64 pass it replaced
 // was compute-bound (4 lanes, a conversion per element) and slower than torch's float32 kernel.
-constexpr std::int64_t kBlockRows = 16;
+constexpr Index kBlockRows = 16;
 
 // Σ d and Σ d² per channel over rows [r0, r1), d = y - shift (float32; shift near the data keeps
 // Σ d² - (Σ d)² / n free of cancellation): float32 block sums into float64 s1, s2. f1, f2: C
 // floats of scratch.
-DET6D_MULTIVERSIONED(void, sums_part, (const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict shift, double* __restrict s1, double* __restrict s2, float* __restrict f1, float* __restrict f2),
+DET6D_MULTIVERSIONED(void, sums_part, (const float* __restrict y, Index c, Index r0, Index r1, const float* __restrict shift, double* __restrict s1, double* __restrict s2, float* __restrict f1, float* __restrict f2),
                       (y, c, r0, r1, shift, s1, s2, f1, f2)) {
-  for (std::int64_t q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
-  for (std::int64_t rb = r0; rb < r1; rb += kBlockRows) {
-    const std::int64_t re = std::min(rb + kBlockRows, r1);
-    for (std::int64_t q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
-    std::int64_t r = rb;
+  for (Index q = 0; q < c; ++q) s1[q] = s2[q] = 0.0;
+  for (Index rb = r0; rb < r1; rb += kBlockRows) {
+    const Index re = std::min(rb + kBlockRows, r1);
+    for (Index q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
+    Index r = rb;
     for (; r + 2 <= re; r += 2) {
       const float* a = y + r * c;
-      for (std::int64_t q = 0; q < c; ++q) {
+      for (Index q = 0; q < c; ++q) {
         const float d0 = a[q] - shift[q], d1 = a[c + q] - shift[q];
         f1[q] += d0 + d1;
         f2[q] += d0 * d0 + d1 * d1;
@@ -54,13 +54,13 @@ DET6D_MULTIVERSIONED(void, sums_part, (const float* __restrict y, std::int64_t c
     }
     for (; r < re; ++r) {
       const float* a = y + r * c;
-      for (std::int64_t q = 0; q < c; ++q) {
+      for (Index q = 0; q < c; ++q) {
         const float d0 = a[q] - shift[q];
         f1[q] += d0;
         f2[q] += d0 * d0;
       }
     }
-    for (std::int64_t q = 0; q < c; ++q) {
+    for (Index q = 0; q < c; ++q) {
       s1[q] += f1[q];
       s2[q] += f2[q];
     }
@@ -88,22 +88,22 @@ inline __attribute__((always_inline)) float masked(float g, float y, float a, fl
 }
 
 template <bool kRelu>
-inline __attribute__((always_inline)) void apply_rows(const float* __restrict y, std::int64_t c,
-                                                      std::int64_t r0, std::int64_t r1,
+inline __attribute__((always_inline)) void apply_rows(const float* __restrict y, Index c,
+                                                      Index r0, Index r1,
                                                       const float* __restrict a,
                                                       const float* __restrict b,
                                                       float* __restrict out) {
-  for (std::int64_t r = r0; r < r1; ++r) {
+  for (Index r = r0; r < r1; ++r) {
     const float* yr = y + r * c;
     float* o = out + r * c;
-    for (std::int64_t q = 0; q < c; ++q) {
+    for (Index q = 0; q < c; ++q) {
       const float v = bn_value(yr[q], a[q], b[q]);
       o[q] = kRelu ? (v < 0.0f ? 0.0f : v) : v;  // a NaN stays NaN, as torch.relu
     }
   }
 }
 
-DET6D_MULTIVERSIONED(void, apply_part, (const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, float* __restrict out),
+DET6D_MULTIVERSIONED(void, apply_part, (const float* __restrict y, Index c, Index r0, Index r1, const float* __restrict a, const float* __restrict b, bool relu, float* __restrict out),
                       (y, c, r0, r1, a, b, relu, out)) {
   if (relu)
     apply_rows<true>(y, c, r0, r1, a, b, out);
@@ -115,31 +115,31 @@ DET6D_MULTIVERSIONED(void, apply_part, (const float* __restrict y, std::int64_t 
 // float32 block sums (as sums_part) into float64 sg, sgd; f1, f2: C floats of scratch.
 template <bool kRelu>
 inline __attribute__((always_inline)) void grad_sums_rows(
-    const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0,
-    std::int64_t r1, const float* __restrict a, const float* __restrict b,
+    const float* __restrict go, const float* __restrict y, Index c, Index r0,
+    Index r1, const float* __restrict a, const float* __restrict b,
     const float* __restrict mean, double* __restrict sg, double* __restrict sgd,
     float* __restrict f1, float* __restrict f2) {
-  for (std::int64_t q = 0; q < c; ++q) sg[q] = sgd[q] = 0.0;
-  for (std::int64_t rb = r0; rb < r1; rb += kBlockRows) {
-    const std::int64_t re = std::min(rb + kBlockRows, r1);
-    for (std::int64_t q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
-    for (std::int64_t r = rb; r < re; ++r) {
+  for (Index q = 0; q < c; ++q) sg[q] = sgd[q] = 0.0;
+  for (Index rb = r0; rb < r1; rb += kBlockRows) {
+    const Index re = std::min(rb + kBlockRows, r1);
+    for (Index q = 0; q < c; ++q) f1[q] = f2[q] = 0.0f;
+    for (Index r = rb; r < re; ++r) {
       const float* gr = go + r * c;
       const float* yr = y + r * c;
-      for (std::int64_t q = 0; q < c; ++q) {
+      for (Index q = 0; q < c; ++q) {
         const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
         f1[q] += g;
         f2[q] += g * (yr[q] - mean[q]);
       }
     }
-    for (std::int64_t q = 0; q < c; ++q) {
+    for (Index q = 0; q < c; ++q) {
       sg[q] += f1[q];
       sgd[q] += f2[q];
     }
   }
 }
 
-DET6D_MULTIVERSIONED(void, grad_sums_part, (const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, double* __restrict sg, double* __restrict sgd, float* __restrict f1, float* __restrict f2),
+DET6D_MULTIVERSIONED(void, grad_sums_part, (const float* __restrict go, const float* __restrict y, Index c, Index r0, Index r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, double* __restrict sg, double* __restrict sgd, float* __restrict f1, float* __restrict f2),
                       (go, y, c, r0, r1, a, b, relu, mean, sg, sgd, f1, f2)) {
   if (relu)
     grad_sums_rows<true>(go, y, c, r0, r1, a, b, mean, sg, sgd, f1, f2);
@@ -150,22 +150,22 @@ DET6D_MULTIVERSIONED(void, grad_sums_part, (const float* __restrict go, const fl
 // grad_y = (g - m1 - (y - mean) * m2) * k per channel (float32).
 template <bool kRelu>
 inline __attribute__((always_inline)) void grad_rows(
-    const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0,
-    std::int64_t r1, const float* __restrict a, const float* __restrict b,
+    const float* __restrict go, const float* __restrict y, Index c, Index r0,
+    Index r1, const float* __restrict a, const float* __restrict b,
     const float* __restrict mean, const float* __restrict m1, const float* __restrict m2,
     const float* __restrict k, float* __restrict gy) {
-  for (std::int64_t r = r0; r < r1; ++r) {
+  for (Index r = r0; r < r1; ++r) {
     const float* gr = go + r * c;
     const float* yr = y + r * c;
     float* o = gy + r * c;
-    for (std::int64_t q = 0; q < c; ++q) {
+    for (Index q = 0; q < c; ++q) {
       const float g = masked<kRelu>(gr[q], yr[q], a[q], b[q]);
       o[q] = (g - m1[q] - (yr[q] - mean[q]) * m2[q]) * k[q];
     }
   }
 }
 
-DET6D_MULTIVERSIONED(void, grad_part, (const float* __restrict go, const float* __restrict y, std::int64_t c, std::int64_t r0, std::int64_t r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, const float* __restrict m1, const float* __restrict m2, const float* __restrict k, float* __restrict gy),
+DET6D_MULTIVERSIONED(void, grad_part, (const float* __restrict go, const float* __restrict y, Index c, Index r0, Index r1, const float* __restrict a, const float* __restrict b, bool relu, const float* __restrict mean, const float* __restrict m1, const float* __restrict m2, const float* __restrict k, float* __restrict gy),
                       (go, y, c, r0, r1, a, b, relu, mean, m1, m2, k, gy)) {
   if (relu)
     grad_rows<true>(go, y, c, r0, r1, a, b, mean, m1, m2, k, gy);
@@ -176,12 +176,12 @@ DET6D_MULTIVERSIONED(void, grad_part, (const float* __restrict go, const float* 
 // Per-part float64 sums (two arrays of C per part, and 2 C floats of scratch), computed by
 // part(r0, r1, s1, s2, f1, f2) on the threads; returns them, the parts in row order.
 template <typename PartFn>
-std::vector<double> part_sums(std::int64_t t, std::int64_t c, PartFn&& part) {
-  const std::int64_t parts = row_parts(t);
+std::vector<double> part_sums(Index t, Index c, PartFn&& part) {
+  const Index parts = row_parts(t);
   std::vector<double> acc(static_cast<size_t>(parts * 2 * c));
-  parallel_for(parts, 1, [&](std::int64_t pb, std::int64_t pe) {
+  parallel_for(parts, 1, [&](Index pb, Index pe) {
     std::vector<float> scratch(static_cast<size_t>(2 * c));
-    for (std::int64_t p = pb; p < pe; ++p) {
+    for (Index p = pb; p < pe; ++p) {
       double* a = acc.data() + p * 2 * c;
       part(part_begin(t, parts, p), part_begin(t, parts, p + 1), a, a + c, scratch.data(),
            scratch.data() + c);
@@ -192,9 +192,9 @@ std::vector<double> part_sums(std::int64_t t, std::int64_t c, PartFn&& part) {
 
 // Rows in parts of >= 2048 (enough work per thread start), the same split as the reductions.
 template <typename Fn>
-void for_row_parts(std::int64_t t, Fn&& fn) {
-  const std::int64_t parts = row_parts(t);
-  parallel_for(parts, 1, [&](std::int64_t pb, std::int64_t pe) {
+void for_row_parts(Index t, Fn&& fn) {
+  const Index parts = row_parts(t);
+  parallel_for(parts, 1, [&](Index pb, Index pe) {
     fn(part_begin(t, parts, pb), part_begin(t, parts, pe));
   });
 }
@@ -203,10 +203,10 @@ struct Affine {
   std::vector<float> a, b;
 };
 
-Affine coefficients(std::int64_t c, const double* mean, const double* var, const float* gamma,
+Affine coefficients(Index c, const double* mean, const double* var, const float* gamma,
                     const float* beta, double eps) {
   Affine f{std::vector<float>(static_cast<size_t>(c)), std::vector<float>(static_cast<size_t>(c))};
-  for (std::int64_t q = 0; q < c; ++q) {
+  for (Index q = 0; q < c; ++q) {
     const double scale = static_cast<double>(gamma[q]) / std::sqrt(var[q] + eps);
     f.a[q] = static_cast<float>(scale);
     f.b[q] = static_cast<float>(static_cast<double>(beta[q]) - mean[q] * scale);
@@ -214,32 +214,32 @@ Affine coefficients(std::int64_t c, const double* mean, const double* var, const
   return f;
 }
 
-void check_rows(std::int64_t t, double eps) {
+void check_rows(Index t, double eps) {
   DET6D_CHECK(t >= 1, "y: expected at least 1 row, got ", t);
   DET6D_CHECK(eps >= 0.0, "eps: expected a value >= 0, got ", eps);
 }
 
 }  // namespace
 
-void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, double* mean,
+void batch_norm_rows_stats(const float* y, Index t, Index c, double* mean,
                            double* var) {
   DET6D_CHECK(t >= 1, "y: expected at least 1 row, got ", t);
-  const std::int64_t parts = row_parts(t);
+  const Index parts = row_parts(t);
   // each part's values centred on its first row (close to the data: no cancellation)
   const std::vector<double> acc = part_sums(
-      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2, float* f1, float* f2) {
+      t, c, [&](Index r0, Index r1, double* s1, double* s2, float* f1, float* f2) {
         sums_part(y, c, r0, r1, y + r0 * c, s1, s2, f1, f2);
       });
   // parts merged in order (Chan et al.): mean and M2 = Σ (y - mean)², float64
   std::vector<double> m2(static_cast<size_t>(c));
   double n = 0.0;
-  for (std::int64_t p = 0; p < parts; ++p) {
-    const std::int64_t r0 = part_begin(t, parts, p);
+  for (Index p = 0; p < parts; ++p) {
+    const Index r0 = part_begin(t, parts, p);
     const double np = static_cast<double>(part_begin(t, parts, p + 1) - r0);
     const double* s1 = acc.data() + p * 2 * c;
     const double* s2 = s1 + c;
     const double tot = n + np;
-    for (std::int64_t q = 0; q < c; ++q) {
+    for (Index q = 0; q < c; ++q) {
       const double mp = static_cast<double>(y[r0 * c + q]) + s1[q] / np;
       const double m2p = std::max(0.0, s2[q] - s1[q] * s1[q] / np);
       if (p == 0) {
@@ -253,38 +253,38 @@ void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, doubl
     }
     n = tot;
   }
-  for (std::int64_t q = 0; q < c; ++q) var[q] = m2[q] / n;
+  for (Index q = 0; q < c; ++q) var[q] = m2[q] / n;
 }
 
-void batch_norm_rows_apply(const float* y, std::int64_t t, std::int64_t c, const double* mean,
+void batch_norm_rows_apply(const float* y, Index t, Index c, const double* mean,
                            const double* var, const float* gamma, const float* beta, double eps,
                            bool relu, float* out) {
   check_rows(t, eps);
   const Affine f = coefficients(c, mean, var, gamma, beta, eps);
-  for_row_parts(t, [&](std::int64_t r0, std::int64_t r1) {
+  for_row_parts(t, [&](Index r0, Index r1) {
     apply_part(y, c, r0, r1, f.a.data(), f.b.data(), relu, out);
   });
 }
 
-void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_t t,
-                              std::int64_t c, const double* mean, const double* var,
+void batch_norm_rows_backward(const float* grad_out, const float* y, Index t,
+                              Index c, const double* mean, const double* var,
                               const float* gamma, const float* beta, double eps, bool relu,
                               float* grad_y, float* grad_gamma, float* grad_beta) {
   check_rows(t, eps);
   const Affine f = coefficients(c, mean, var, gamma, beta, eps);
   std::vector<float> meanf(static_cast<size_t>(c)), m1(static_cast<size_t>(c)),
       m2(static_cast<size_t>(c)), k(static_cast<size_t>(c));
-  for (std::int64_t q = 0; q < c; ++q) meanf[q] = static_cast<float>(mean[q]);
+  for (Index q = 0; q < c; ++q) meanf[q] = static_cast<float>(mean[q]);
   const std::vector<double> acc = part_sums(
-      t, c, [&](std::int64_t r0, std::int64_t r1, double* s1, double* s2, float* f1, float* f2) {
+      t, c, [&](Index r0, Index r1, double* s1, double* s2, float* f1, float* f2) {
         grad_sums_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, meanf.data(), s1,
                        s2, f1, f2);
       });
-  const std::int64_t parts = row_parts(t);
+  const Index parts = row_parts(t);
   const double n = static_cast<double>(t);
-  for (std::int64_t q = 0; q < c; ++q) {
+  for (Index q = 0; q < c; ++q) {
     double sg = 0.0, sgd = 0.0;
-    for (std::int64_t p = 0; p < parts; ++p) {
+    for (Index p = 0; p < parts; ++p) {
       sg += acc[p * 2 * c + q];
       sgd += acc[p * 2 * c + c + q];
     }
@@ -297,7 +297,7 @@ void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_
     m2[q] = static_cast<float>(sgx / n * invstd);
     k[q] = static_cast<float>(static_cast<double>(gamma[q]) * invstd);
   }
-  for_row_parts(t, [&](std::int64_t r0, std::int64_t r1) {
+  for_row_parts(t, [&](Index r0, Index r1) {
     grad_part(grad_out, y, c, r0, r1, f.a.data(), f.b.data(), relu, meanf.data(), m1.data(),
               m2.data(), k.data(), grad_y);
   });

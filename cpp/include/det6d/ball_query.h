@@ -38,15 +38,17 @@
 
 #include <cstdint>
 
+#include "det6d/common.h"
+
 namespace det6d {
 
 // Upper bound of K: more slots than any point-based detector uses (the official models use <= 128)
 // and small enough that B * M * K stays far from int64 overflow for any realistic B * M.
-constexpr std::int64_t kMaxNeighbors = std::int64_t{1} << 16;
+constexpr Index kMaxNeighbors = Index{1} << 16;
 
-void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const float* centers,
-                std::int64_t m, float radius, float min_radius, std::int64_t k,
-                std::int64_t* indices, std::int64_t* counts);
+void ball_query(const float* xyz, Index batch, Index n, const float* centers,
+                Index m, float radius, float min_radius, Index k,
+                Index* indices, Index* counts);
 
 // Several balls / shells around the same centres (e.g. the three shells of an SA layer) in one
 // pass: one grid with cells of the largest radius, one scan of the candidates, and per ball exactly
@@ -54,12 +56,12 @@ void ball_query(const float* xyz, std::int64_t batch, std::int64_t n, const floa
 struct BallSpec {
   float radius;
   float min_radius;
-  std::int64_t k;
-  std::int64_t* indices;  // out: (B, M, k)
-  std::int64_t* counts;   // out: (B, M)
+  Index k;
+  Index* indices;  // out: (B, M, k)
+  Index* counts;   // out: (B, M)
 };
 
-void ball_query_multi(const float* xyz, std::int64_t batch, std::int64_t n, const float* centers,
-                      std::int64_t m, const BallSpec* specs, int num_balls);
+void ball_query_multi(const float* xyz, Index batch, Index n, const float* centers,
+                      Index m, const BallSpec* specs, int num_balls);
 
 }  // namespace det6d

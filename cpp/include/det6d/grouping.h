@@ -37,39 +37,41 @@
 
 #include <cstdint>
 
+#include "det6d/common.h"
+
 namespace det6d {
 
-void group_points(const float* xyz, const float* features, std::int64_t c, const float* centers,
-                  const std::int64_t* indices, std::int64_t batch, std::int64_t n, std::int64_t m,
-                  std::int64_t k, float* out);
+void group_points(const float* xyz, const float* features, Index c, const float* centers,
+                  const Index* indices, Index batch, Index n, Index m,
+                  Index k, float* out);
 
-std::int64_t ragged_offsets(const std::int64_t* counts, std::int64_t segments, std::int64_t k,
-                            std::int64_t* offsets);
+Index ragged_offsets(const Index* counts, Index segments, Index k,
+                            Index* offsets);
 
-void group_points_ragged(const float* xyz, const float* features, std::int64_t c,
-                         const float* centers, const std::int64_t* indices,
-                         const std::int64_t* offsets, std::int64_t batch, std::int64_t n,
-                         std::int64_t m, std::int64_t k, float* rows);
+void group_points_ragged(const float* xyz, const float* features, Index c,
+                         const float* centers, const Index* indices,
+                         const Index* offsets, Index batch, Index n,
+                         Index m, Index k, float* rows);
 
-void group_ragged_hoisted(const float* point_terms, const float* center_terms, std::int64_t c,
-                          const std::int64_t* indices, const std::int64_t* offsets,
-                          std::int64_t batch, std::int64_t n, std::int64_t m, std::int64_t k,
+void group_ragged_hoisted(const float* point_terms, const float* center_terms, Index c,
+                          const Index* indices, const Index* offsets,
+                          Index batch, Index n, Index m, Index k,
                           float* rows);
 
-void segment_max(const float* values, std::int64_t t, std::int64_t c, const std::int64_t* offsets,
-                 std::int64_t segments, float* out, std::int64_t* argmax = nullptr);
+void segment_max(const float* values, Index t, Index c, const Index* offsets,
+                 Index segments, float* out, Index* argmax = nullptr);
 
-void segment_max_backward(const float* grad, const std::int64_t* argmax, std::int64_t t,
-                          std::int64_t c, const std::int64_t* offsets, std::int64_t segments,
+void segment_max_backward(const float* grad, const Index* argmax, Index t,
+                          Index c, const Index* offsets, Index segments,
                           float* grad_values);
 
-void gather_rows_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                         std::int64_t c, const std::int64_t* src, const std::int64_t* offsets,
-                         std::int64_t segments, std::int64_t t, float* rows);
+void gather_rows_hoisted(const float* point_terms, Index n, const float* center_terms,
+                         Index c, const Index* src, const Index* offsets,
+                         Index segments, Index t, float* rows);
 
-void gather_rows_hoisted_backward(const float* grad_rows, const std::int64_t* src,
-                                  const std::int64_t* offsets, std::int64_t segments,
-                                  std::int64_t t, std::int64_t c, std::int64_t n,
+void gather_rows_hoisted_backward(const float* grad_rows, const Index* src,
+                                  const Index* offsets, Index segments,
+                                  Index t, Index c, Index n,
                                   float* grad_point, float* grad_center);
 
 }  // namespace det6d

@@ -38,13 +38,15 @@
 #include <cstdint>
 #include <memory>
 
+#include "det6d/common.h"
+
 namespace det6d {
 
 struct DenseLayer {
   const float* wt;    // (cin, cout) row-major
   const float* bias;  // (cout,)
-  std::int64_t cin;
-  std::int64_t cout;
+  Index cin;
+  Index cout;
 };
 
 // The layers packed once for the kernel (64-column panels, 64-byte aligned, zero padded), so a
@@ -52,32 +54,32 @@ struct DenseLayer {
 // (0.6 ms). Immutable after construction: one instance may be used by several threads at once.
 class PackedMlp {
  public:
-  PackedMlp(std::int64_t c0, const DenseLayer* layers, int num_layers);  // copies the weights
+  PackedMlp(Index c0, const DenseLayer* layers, int num_layers);  // copies the weights
   ~PackedMlp();
   PackedMlp(PackedMlp&&) noexcept;
   PackedMlp& operator=(PackedMlp&&) noexcept;
   PackedMlp(const PackedMlp&) = delete;
   PackedMlp& operator=(const PackedMlp&) = delete;
-  std::int64_t in_width() const;   // C0
-  std::int64_t out_width() const;  // C_L
+  Index in_width() const;   // C0
+  Index out_width() const;  // C_L
   int num_layers() const;
 
  private:
   struct Impl;
   std::unique_ptr<Impl> impl_;
-  friend void mlp_max_hoisted(const float*, std::int64_t, const float*, std::int64_t,
-                              const std::int64_t*, const std::int64_t*, std::int64_t,
+  friend void mlp_max_hoisted(const float*, Index, const float*, Index,
+                              const Index*, const Index*, Index,
                               const PackedMlp&, float*);
 };
 
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
-                     std::int64_t k, const PackedMlp& mlp, float* out);
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlp& mlp, float* out);
 
 // Convenience form: packs `layers` for this one call.
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, std::int64_t c0, const std::int64_t* indices,
-                     const std::int64_t* counts, std::int64_t k, const DenseLayer* layers,
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, Index c0, const Index* indices,
+                     const Index* counts, Index k, const DenseLayer* layers,
                      int num_layers, float* out);
 
 // ---- int8 mode (the reduced-precision fast path) ------------------------------------------------
@@ -106,31 +108,31 @@ class PackedMlpInt8 {
  public:
   // act_scales: num_layers positive finite scales, s_l of the input of layer l (row values
   // x ≈ s_l * q). Requires num_layers >= 1.
-  PackedMlpInt8(std::int64_t c0, const DenseLayer* layers, int num_layers, const float* act_scales);
+  PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers, const float* act_scales);
   ~PackedMlpInt8();
   PackedMlpInt8(PackedMlpInt8&&) noexcept;
   PackedMlpInt8& operator=(PackedMlpInt8&&) noexcept;
   PackedMlpInt8(const PackedMlpInt8&) = delete;
   PackedMlpInt8& operator=(const PackedMlpInt8&) = delete;
-  std::int64_t in_width() const;
-  std::int64_t out_width() const;
+  Index in_width() const;
+  Index out_width() const;
   int num_layers() const;
   float act_scale(int l) const;
-  std::int64_t layer_width(int l) const;  // C_l, the output width of layer l
+  Index layer_width(int l) const;  // C_l, the output width of layer l
   // The quantised weights of layer l, (cin, cout) row-major, and their column scales sw (cout,).
   void weights(int l, std::int8_t* wq, float* sw) const;
 
  private:
   struct Impl;
   std::unique_ptr<Impl> impl_;
-  friend void mlp_max_hoisted(const float*, std::int64_t, const float*, std::int64_t,
-                              const std::int64_t*, const std::int64_t*, std::int64_t,
+  friend void mlp_max_hoisted(const float*, Index, const float*, Index,
+                              const Index*, const Index*, Index,
                               const PackedMlpInt8&, float*);
 };
 
-void mlp_max_hoisted(const float* point_terms, std::int64_t n, const float* center_terms,
-                     std::int64_t m, const std::int64_t* indices, const std::int64_t* counts,
-                     std::int64_t k, const PackedMlpInt8& mlp, float* out);
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlpInt8& mlp, float* out);
 
 // "avx2" or "portable": the int8 kernel this process runs (cpu_isa(), capped by DET6D_ISA).
 const char* mlp_int8_path();
@@ -139,7 +141,7 @@ const char* mlp_int8_path();
 // + z_m * wx[2, c], each product and sum rounded to float32 in that order (the build uses
 // -ffp-contract=off), i.e. bit for bit numpy's (x * w0 + y * w1) + z * w2. xyz (M, 3), wx (3, C)
 // = W_xᵀ. Single-threaded (M x C is small; the runtime calls it for the sampled centres only).
-void center_terms(const float* xyz, std::int64_t m, const float* wx, std::int64_t c, float* out);
+void center_terms(const float* xyz, Index m, const float* wx, Index c, float* out);
 
 // True when a vectorised (AVX-512 or AVX2) kernel is used on this CPU.
 bool mlp_max_has_fast_path();

@@ -15,6 +15,8 @@
 #include <cstdint>
 #include <functional>
 
+#include "det6d/common.h"
+
 namespace det6d {
 
 int get_num_threads();
@@ -23,8 +25,8 @@ void set_num_threads(int n);
 // Number of hardware threads the OS reports (>= 1).
 int hardware_threads();
 
-void parallel_for(std::int64_t n,
-                  std::int64_t grain,
-                  const std::function<void(std::int64_t, std::int64_t)>& fn);
+void parallel_for(Index n,
+                  Index grain,
+                  const std::function<void(Index, Index)>& fn);
 
 }  // namespace det6d

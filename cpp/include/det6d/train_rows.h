@@ -30,17 +30,19 @@
 
 #include <cstdint>
 
+#include "det6d/common.h"
+
 namespace det6d {
 
-void batch_norm_rows_stats(const float* y, std::int64_t t, std::int64_t c, double* mean,
+void batch_norm_rows_stats(const float* y, Index t, Index c, double* mean,
                            double* var);
 
-void batch_norm_rows_apply(const float* y, std::int64_t t, std::int64_t c, const double* mean,
+void batch_norm_rows_apply(const float* y, Index t, Index c, const double* mean,
                            const double* var, const float* gamma, const float* beta, double eps,
                            bool relu, float* out);
 
-void batch_norm_rows_backward(const float* grad_out, const float* y, std::int64_t t,
-                              std::int64_t c, const double* mean, const double* var,
+void batch_norm_rows_backward(const float* grad_out, const float* y, Index t,
+                              Index c, const double* mean, const double* var,
                               const float* gamma, const float* beta, double eps, bool relu,
                               float* grad_y, float* grad_gamma, float* grad_beta);
 
