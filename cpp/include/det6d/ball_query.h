@@ -20,7 +20,10 @@
 // bitmap over the hit indices (or sorted, for a few or very sparse hits). The grid only prunes
 // points that provably fail d2 < radius^2 (float32 rounding is monotone), so the result is the
 // reference's, element for element. AVX-512 / AVX2 / portable kernels follow cpu_isa()
-// (det6d/cpu.h: the CPU's widest, capped by DET6D_ISA).
+// (det6d/cpu.h: the CPU's widest, capped by DET6D_ISA). The scalar parts stay plain float code, not
+// Eigen: Eigen's Vector3f::squaredNorm sums x² + (y² + z²), which differs from the defined
+// (x² + y²) + z² in 24 % of random vectors (benchmarks/README.md, "Design measurements"), and the
+// hits must equal the reference's bit for bit.
 //
 // Threading: blocks of centres are dealt to parallel_for chunks (spread over the centre range for
 // balance); every centre's row is computed on its own, so results do not depend on the thread
