@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from det6d_rt import ops, zoo
+from det6d_rt import _ext, ops, zoo
 from det6d_rt.runtime import ArtifactError
 
 NAME = "det6d_car_sim"
@@ -19,6 +19,7 @@ pytestmark = pytest.mark.skipif(
     reason="the package ships no det6d_car_sim artifact",
 )
 FAST = ops.mlp_int8_path() == "avx2"
+AUTO_INT8 = FAST and _ext.cpu_isa() == "avx2"  # auto keeps fp32 on AVX-512 (int8 not measured there)
 # The calibration runs the fp32 Detector (no ISA-specific code of its own): the DET6D_ISA=portable
 # rerun of the suite, where every run is several times slower, leaves it to the default run.
 needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the int8 kernel runs")
@@ -81,7 +82,7 @@ def test_int8_is_deterministic_and_differs_from_fp32(scene):
 
 
 def test_auto_picks_int8_where_it_can(tmp_path):
-    assert _detector(precision="auto").precision == ("int8" if FAST else "fp32")
+    assert _detector(precision="auto").precision == ("int8" if AUTO_INT8 else "fp32")
     bare = tmp_path / "bare"
     shutil.copytree(zoo.path(NAME), bare, ignore=shutil.ignore_patterns("training"))
     (bare / "int8_calibration.json").unlink()

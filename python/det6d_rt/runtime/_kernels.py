@@ -42,6 +42,7 @@ BACKENDS: Dict[str, str] = {}
 
 
 hardware_threads = _ext.hardware_threads
+cpu_isa = _ext.cpu_isa
 
 
 def fps(xyz, n, start, end):

@@ -196,7 +196,7 @@ class Detector:
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
         int32 sums; ``det6d/mlp.h``), ``"auto"`` (int8 where the artifact has a calibration and the
-        CPU the AVX2 int8 kernel, else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
+        CPU runs AVX2 but not AVX-512 kernels — where int8 was measured faster —, else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
         falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
         ``Detections.precision`` say what ran.
@@ -432,7 +432,9 @@ class Detector:
         fast = ops.mlp_int8_path() == "avx2"
         cal = load_calibration(self.manifest)
         if precision == "auto":
-            if cal is None or not fast or not self._fused:
+            # int8 is measured faster where fp32 runs the 8-lane AVX2 kernels; on AVX-512 CPUs fp32
+            # runs 16 lanes while int8 still runs its AVX2 kernel: not measured, so fp32 there
+            if cal is None or not fast or not self._fused or K.cpu_isa() == "avx512":
                 return "fp32"
         else:
             if cal is None:
