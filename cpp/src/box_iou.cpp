@@ -74,8 +74,13 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
   double s[kMaxVerts];
   signed char cls[kMaxVerts];
   bool any_in = false, any_out = false;
+  // Component expressions in the hot loops rather than Eigen's dot / vector assignment: Eigen
+  // splits a 3-vector into a 2-lane packet plus a scalar, which measured 13-17 % slower on the
+  // whole clipping (benchmarks/README.md, "Design measurements"); the rounding order is the same.
+  const double n0 = n[0], n1 = n[1], n2 = n[2];
   for (int i = 0; i < in.nv; ++i) {
-    s[i] = n.dot(in.v[i]) - d;
+    const Vec3& v = in.v[i];
+    s[i] = ((n0 * v[0] + n1 * v[1]) + n2 * v[2]) - d;
     cls[i] = s[i] > eps ? 1 : (s[i] < -eps ? -1 : 0);
     any_in |= cls[i] < 0;
     any_out |= cls[i] > 0;
@@ -91,7 +96,10 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
       continue;
     }
     remap[i] = out.nv;
-    out.v[out.nv++] = in.v[i];
+    Vec3& o = out.v[out.nv++];
+    o[0] = in.v[i][0];
+    o[1] = in.v[i][1];
+    o[2] = in.v[i][2];
   }
   // Cap candidates: the vertices on the plane and the new edge points.
   int cap[kMaxVerts];
@@ -107,7 +115,12 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
       if (key_in[k] == i_in && key_out[k] == j_out) return key_idx[k];
     if (out.nv >= kMaxVerts) capacity_error("vertex");
     const double t = s[i_in] / (s[i_in] - s[j_out]);  // s_in < -eps < eps < s_out: t in (0, 1)
-    out.v[out.nv] = in.v[i_in] + t * (in.v[j_out] - in.v[i_in]);
+    const Vec3& p = in.v[i_in];
+    const Vec3& q = in.v[j_out];
+    Vec3& o = out.v[out.nv];
+    o[0] = p[0] + t * (q[0] - p[0]);
+    o[1] = p[1] + t * (q[1] - p[1]);
+    o[2] = p[2] + t * (q[2] - p[2]);
     key_in[nkeys] = i_in;
     key_out[nkeys] = j_out;
     key_idx[nkeys] = out.nv;
@@ -140,13 +153,22 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
                                    : Vec3(-n[2], 0.0, n[0]);  // n × e_y
     u /= u.norm();  // not normalized(): that multiplies by 1 / norm, another rounding
     const Vec3 w = n.cross(u);
-    Vec3 g = Vec3::Zero();
-    for (int k = 0; k < ncap; ++k) g += out.v[cap[k]];
-    g /= static_cast<double>(ncap);
+    double g0 = 0.0, g1 = 0.0, g2 = 0.0;  // components: see the plane test above
+    for (int k = 0; k < ncap; ++k) {
+      const Vec3& v = out.v[cap[k]];
+      g0 += v[0];
+      g1 += v[1];
+      g2 += v[2];
+    }
+    g0 /= static_cast<double>(ncap);
+    g1 /= static_cast<double>(ncap);
+    g2 /= static_cast<double>(ncap);
     double ang[kMaxVerts];
     for (int k = 0; k < ncap; ++k) {
-      const Vec3 q = out.v[cap[k]] - g;
-      ang[k] = pseudo_angle(q.dot(u), q.dot(w));
+      const Vec3& v = out.v[cap[k]];
+      const double q0 = v[0] - g0, q1 = v[1] - g1, q2 = v[2] - g2;
+      ang[k] = pseudo_angle((q0 * u[0] + q1 * u[1]) + q2 * u[2],
+                            (q0 * w[0] + q1 * w[1]) + q2 * w[2]);
     }
     for (int k = 1; k < ncap; ++k) {  // insertion sort: ncap ≤ 12 in practice
       const double ak = ang[k];
@@ -170,8 +192,12 @@ double polyhedron_volume(const Polyhedron& p) {
   double vol = 0.0;
   for (int f = 0; f < p.nf; ++f) {
     const Vec3& a = p.v[p.face[f][0]];
-    for (int k = 1; k + 1 < p.face_len[f]; ++k)
-      vol += a.dot(p.v[p.face[f][k]].cross(p.v[p.face[f][k + 1]]));
+    for (int k = 1; k + 1 < p.face_len[f]; ++k) {  // a · (b × c), in components (see above)
+      const Vec3& b = p.v[p.face[f][k]];
+      const Vec3& c = p.v[p.face[f][k + 1]];
+      vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])) +
+             a[2] * (b[0] * c[1] - b[1] * c[0]);
+    }
   }
   return vol / 6.0;
 }
@@ -230,7 +256,8 @@ inline int clip_axis(const Vec2* p, int n, int axis, double sign, double h, Vec2
     if (in_k) q[m++] = p[k];
     if (in_k != in_j) {  // sides differ in sign, so the denominator is non-zero
       const double t = side[k] / (side[k] - side[j]);
-      q[m] = p[k] + t * (p[j] - p[k]);
+      const int other = 1 - axis;  // only that coordinate is interpolated
+      q[m][other] = p[k][other] + t * (p[j][other] - p[k][other]);
       q[m++][axis] = sign * h;  // on the clipping line exactly
     }
   }
