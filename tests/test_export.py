@@ -240,31 +240,15 @@ def test_cli_random_weights_and_demo(tmp_path):
     assert r.returncode == 2 and "CHECKPOINT or --random-weights" in r.stderr
 
 
-def test_int8_head_opt_in(random_ckpt, exported, tmp_path):
-    """The opt-in int8 head path: recorded in the manifest, same sampling, head outputs near
-    fp32."""
-    pytest.importorskip("onnxruntime.quantization")
+def test_export_is_fp32_and_points_to_the_runtime_int8_mode(random_ckpt, exported, tmp_path):
+    """The artifact is fp32; a reduced precision asked of the exporter names the runtime's mode."""
     from det6d_export.exporter import export_artifact
-    from det6d_rt.data.synthetic import synthetic_scene
 
-    from det6d_rt import Detector
-
-    q = export_artifact(random_ckpt, out=tmp_path / "q", log=lambda s: None, precision="int8-head")
-    man = json.loads((q / "manifest.json").read_text())
-    assert man["precision"] == "int8-head"
-    model = onnx.load(str(q / "head_mlp.onnx"))
-    assert any("Integer" in n.op_type or "Quant" in n.op_type for n in model.graph.node)
-    pts = synthetic_scene(20000, seed=4)
-    _, a = Detector(exported, num_threads=2).run_with_intermediates(pts)
-    _, b = Detector(q, num_threads=2).run_with_intermediates(pts)
-    np.testing.assert_array_equal(a["sa2_sample_idx"], b["sa2_sample_idx"])
-    rel = (
-        np.abs(a["head_sa_features"] - b["head_sa_features"]).max()
-        / np.abs(a["head_sa_features"]).max()
-    )
-    assert 0 < rel < 0.1
-    with pytest.raises(ValueError, match="precision"):
-        export_artifact(random_ckpt, out=tmp_path / "x", log=lambda s: None, precision="bf16")
+    assert json.loads((exported / "manifest.json").read_text())["precision"] == "fp32"
+    for bad in ("int8-head", "bf16"):
+        with pytest.raises(ValueError, match="precision: .*det6d-rt calibrate"):
+            export_artifact(random_ckpt, out=tmp_path / "x", log=lambda s: None, precision=bad)
+    assert not (tmp_path / "x").exists()
 
 
 def test_checkpoint_without_config_is_resolved_as_load_model_does(tmp_path):

@@ -65,12 +65,6 @@ def _parser() -> argparse.ArgumentParser:
         "them in its fused C++ op on every CPU",
     )
     p.add_argument(
-        "--int8-head",
-        action="store_true",
-        help="opt-in fast path: int8 (dynamic) head SA MLPs; NOT exact (boxes/scores move "
-        "by ~1e-2); verification then only reports",
-    )
-    p.add_argument(
         "--verify-points",
         type=Path,
         default=None,
@@ -130,13 +124,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             from .verify import verify_artifact
 
             def verify(folder: Path) -> bool:
-                ok = verify_artifact(
+                return verify_artifact(
                     folder, args.checkpoint, args.config, points_path=args.verify_points, log=log
                 )
-                if args.int8_head and not ok:
-                    log("(--int8-head: differences above the fp32 tolerances are expected; kept)")
-                    return True
-                return ok
 
         export_artifact(
             args.checkpoint,
@@ -144,7 +134,6 @@ def main(argv: Optional[List[str]] = None) -> int:
             args.out,
             opset,
             log=log,
-            precision="int8-head" if args.int8_head else "fp32",
             verify=verify,
             mlp_graphs=not args.no_mlp_graphs,
         )

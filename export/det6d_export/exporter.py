@@ -76,12 +76,14 @@ def fold_all(ckpt: Checkpoint, cfg: Det6DConfig, plan: Plan) -> Dict[str, Any]:
     return folded
 
 
-PRECISIONS = ("fp32", "int8-head")
+# The artifact is fp32. The reduced-precision mode is the runtime's (Detector(precision="int8"):
+# the fused C++ op on quantised rows, calibrated by det6d-rt calibrate); the former onnxruntime
+# dynamic-int8 head ("int8-head") ran that head in 55 ms where the fused int8 op takes 34 (shipped
+# model, KITTI 000001, 2-core EPYC) and is gone.
+PRECISIONS = ("fp32",)
 
 
-def build_graphs(
-    folded: Dict[str, Any], plan: Plan, opset: int, precision: str = "fp32"
-) -> Dict[str, Any]:
+def build_graphs(folded: Dict[str, Any], plan: Plan, opset: int) -> Dict[str, Any]:
     """name → (role, onnx.ModelProto)."""
     out: Dict[str, Any] = {}
     sa = folded["sa"]
@@ -111,7 +113,7 @@ def build_graphs(
     out[hg.pre] = ("head_pre", G.build_head_pre(head_firsts, opset))
     out[hg.mlp] = (
         "head_mlp",
-        G.build_mlp(hg.mlp, folded["head"], opset, matmul=precision == "int8-head"),
+        G.build_mlp(hg.mlp, folded["head"], opset),
     )
     out[hg.post] = (
         "head_post",
@@ -129,7 +131,7 @@ def build_graphs(
 WEIGHTS_FILE = "mlp_weights.npz"
 
 
-def mlp_weight_arrays(folded: Dict[str, Any], plan: Plan, precision: str):
+def mlp_weight_arrays(folded: Dict[str, Any], plan: Plan):
     """The per-neighbour MLP layers after the hoisted one, for the runtime's fused C++ op.
 
     Returns ``({"<graph>.s<s>.l<l>.wt": (C_in, C_out) float32, ".b": (C_out,) float32,
@@ -141,8 +143,7 @@ def mlp_weight_arrays(folded: Dict[str, Any], plan: Plan, precision: str):
     arrays: Dict[str, np.ndarray] = {}
     index: Dict[str, List[int]] = {}
     groups = [(layer.graphs.mlp, f["scales"]) for layer, f in zip(plan.layers, folded["sa"])]
-    if precision == "fp32":  # the int8 head graph is not what these weights would compute
-        groups.append((plan.head.graphs.mlp, folded["head"]))
+    groups.append((plan.head.graphs.mlp, folded["head"]))
     centre: List[str] = []
     for graph, scales in groups[: len(plan.layers)]:
         # first layer's xyz columns W_x, transposed (3, C1): the runtime's per-centre terms
@@ -262,9 +263,8 @@ def export_artifact(
     ``mlp_weights.fused_only``; the runtime then runs them in the fused op on every CPU (its
     portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. For shipping.
 
-    precision: ``"fp32"`` (default, exact up to float summation order) or ``"int8-head"`` (opt-in:
-    the head SA MLPs — half of the FLOPs — dynamically quantised to int8 with per-channel weights by
-    onnxruntime.quantization; sampling and grouping are unaffected, boxes / scores move by ~1e-2).
+    precision: ``"fp32"``, the only one (exact up to float summation order): the reduced-precision
+    mode is the runtime's (``det6d-rt calibrate`` + ``Detector(precision="int8")``).
 
     Nothing half-made is ever left at `out`: the weights are checked (finite, variances >= 0, no
     float32 overflow after folding) before anything is written; the files go to a temporary folder
@@ -273,7 +273,9 @@ def export_artifact(
     `verify` removes the folder and raises :class:`VerificationFailed`.
     """
     if precision not in PRECISIONS:
-        raise ValueError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
+        raise ValueError(
+            f"precision: expected one of {PRECISIONS}, got {precision!r}: int8 runs in the runtime "
+            "(det6d-rt calibrate ARTIFACT DATA, then Detector(..., precision='int8'))")
     checkpoint = Path(checkpoint)
     out = Path(out) if out is not None else checkpoint.with_name(checkpoint.stem + ".det6d")
     check_out_dir(out)
@@ -294,7 +296,7 @@ def export_artifact(
     )
     folded = fold_all(ckpt, cfg, plan)  # refuses non-finite weights / negative variances
     log(f"[3/4] building ONNX graphs (opset {opset})")
-    models = build_graphs(folded, plan, opset, precision)
+    models = build_graphs(folded, plan, opset)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
@@ -326,7 +328,7 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
     import det6d_rt
 
     graphs: Dict[str, Any] = {}
-    arrays, index, centre = mlp_weight_arrays(folded, plan, precision)
+    arrays, index, centre = mlp_weight_arrays(folded, plan)
     fused_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
                                         if role in ("sa_mlp", "head_mlp") and n in index]
     for name, (role, model) in models.items():
@@ -334,17 +336,6 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
             continue
         file = f"{name}.onnx"
         onnx.save(model, str(out / file))
-        if precision == "int8-head" and name == plan.head.graphs.mlp:
-            from onnxruntime.quantization import QuantType, quantize_dynamic
-
-            log(f"      quantising {name} to int8 (dynamic, per-channel weights)")
-            tmp = out / f"{name}.fp32.onnx"
-            (out / file).replace(tmp)
-            quantize_dynamic(
-                str(tmp), str(out / file), weight_type=QuantType.QInt8, per_channel=True
-            )
-            tmp.unlink()
-            onnx.checker.check_model(str(out / file))
         graphs[name] = {
             "file": file,
             "role": role,

@@ -31,11 +31,8 @@ F32 = TensorProto.FLOAT
 class GraphBuilder:
     """Tiny helper: named float32 inputs with a dynamic first axis, initializers, nodes, outputs."""
 
-    def __init__(self, name: str, matmul: bool = False):
+    def __init__(self, name: str):
         self.name = name
-        self.matmul = (
-            matmul  # MatMul + Add instead of Gemm (what dynamic int8 quantization rewrites)
-        )
         self.nodes: List[onnx.NodeProto] = []
         self.inits: List[onnx.TensorProto] = []
         self.inputs: List[onnx.ValueInfoProto] = []
@@ -73,13 +70,6 @@ class GraphBuilder:
     ) -> str:
         """x (R, in) @ weight.T (+ bias) (+ ReLU); weight (out, in) float64 → float32."""
         w = self.const(weight.T.astype(np.float32), f"{stem}_w")
-        if self.matmul:
-            y = self.op("MatMul", [x, w], stem)
-            if bias is not None:
-                y = self.op(
-                    "Add", [y, self.const(bias.astype(np.float32), f"{stem}_b")], f"{stem}_add"
-                )
-            return self.op("Relu", [y], f"{stem}_relu") if relu else y
         ins = [x, w]
         if bias is not None:
             ins.append(self.const(bias.astype(np.float32), f"{stem}_b"))
@@ -139,12 +129,10 @@ def build_pre(firsts: Sequence[Layer], feat_channels: int, opset: int) -> onnx.M
     return g.build(opset)
 
 
-def build_mlp(
-    name: str, scales: Sequence[Sequence[Layer]], opset: int, matmul: bool = False
-) -> onnx.ModelProto:
+def build_mlp(name: str, scales: Sequence[Sequence[Layer]], opset: int) -> onnx.ModelProto:
     """Per-scale MLPs on ragged rows: rows_s (T_s, C1_s) hoisted pre-activations → values_s (T_s,
     C_s)."""
-    g = GraphBuilder(name, matmul=matmul)
+    g = GraphBuilder(name)
     for s, layers in enumerate(scales):
         x = g.input(scale_tensor("rows", s), f"T{s}", layers[0].weight.shape[0])
         x = g.op("Relu", [x], f"s{s}_relu0")
