@@ -58,6 +58,11 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     if not (isinstance(percentile, (int, float)) and 50 <= percentile <= 100):
         raise ValueError(f"percentile: expected a number in [50, 100], got {percentile!r}")
     det = Detector(artifact, num_threads=threads, fused_mlp="all")
+    if not det._fused:
+        # (an artifact with ONNX MLP graphs on a CPU without AVX2: they run in onnxruntime there)
+        raise ValueError(
+            f"{det.path}: no MLP of this artifact runs in the fused C++ op on this CPU, so there "
+            "is nothing to calibrate; calibrate on an AVX2 machine or export with --no-mlp-graphs")
     mw = det.manifest["mlp_weights"]
     arrays = det._arrays
     rng = np.random.default_rng(seed)
