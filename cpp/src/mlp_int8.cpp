@@ -293,6 +293,7 @@ const char* mlp_int8_path() { return use_avx2() ? "avx2" : "portable"; }
 struct PackedMlpInt8::Impl {
   Index c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
   std::vector<float> scales;  // s_l
+  std::vector<float> inv;     // 1 / s_l, formed once (the hot loops read it per centre and tile)
   std::vector<PackedLayer8> layers;
 };
 
@@ -318,6 +319,7 @@ PackedMlpInt8::PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers,
   impl_->ld0 = round_up(c0, kGroup);
   impl_->c_last = cprev;
   impl_->scales.assign(act_scales, act_scales + num_layers);
+  for (int l = 0; l < num_layers; ++l) impl_->inv.push_back(1.f / act_scales[l]);
   for (int l = 0; l < num_layers; ++l) {
     impl_->layers.push_back(pack8(layers[l], act_scales[l]));
     impl_->max_ld = std::max(impl_->max_ld, impl_->layers.back().ld);
@@ -347,7 +349,7 @@ struct Int8Worker {
   detail::GroupInputs in;
   Index c0, ld0, c_last;
   const std::vector<PackedLayer8>* layers;
-  const std::vector<float>* scales;  // s_l
+  const std::vector<float>* inv;  // 1 / s_l
   bool avx2;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
@@ -356,7 +358,7 @@ struct Int8Worker {
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
     const Index c = in.counts[i];
-    const float inv = 1.f / (*scales)[0];
+    const float inv = (*this->inv)[0];
 #ifdef DET6D_MLP8_X86
     if (avx2) {
       gather8_avx2(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
@@ -388,7 +390,7 @@ struct Int8Worker {
         t.mult = p.mult.data() + p.col0[q];
         t.bias = p.bias.data() + p.col0[q];
         t.ldy = p.ld;
-        t.inv = last ? 0.f : 1.f / (*scales)[l + 1];
+        t.inv = last ? 0.f : (*inv)[l + 1];
         t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
         float* shifted[kTileRows];
         for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
@@ -433,7 +435,7 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
     w.ld0 = im.ld0;
     w.c_last = im.c_last;
     w.layers = &im.layers;
-    w.scales = &im.scales;
+    w.inv = &im.inv;
     w.avx2 = use_avx2();
     // written before read: the gather pads the rows, the tiles write every padded column
     w.xbuf.reset(cap * im.ld0);

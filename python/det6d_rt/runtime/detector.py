@@ -375,6 +375,9 @@ class Detector:
         ]
         file = self.path / mw["file"]
         out = {}
+        # the checked float32 layers of each fused scale, which the int8 packing and the
+        # calibration (runtime.quantize) read too
+        self._fused_layers: Dict[str, List[Any]] = {}
         for g in wanted:
             # the scales' first-layer widths, from the graph's inputs rows_s (T, C1)
             sess = self._sessions.get(g)
@@ -410,6 +413,7 @@ class Detector:
                         f"'{g}' input '{scale_tensor('rows', s)}' has {w_in[s]} columns"
                     )
                 scales.append(ops.pack_mlp(ws, bs, c0=None if ws else w_in.get(s)))
+                self._fused_layers.setdefault(g, []).append((ws, bs))
             out[g] = scales
         return out
 
@@ -450,20 +454,14 @@ class Detector:
                     "precision: 'int8' needs AVX2 for its fast kernel and this CPU (or DET6D_ISA) "
                     "offers none; running fp32", RuntimeWarning, stacklevel=3)
                 return "fp32"
-        mw = self.manifest["mlp_weights"]
         for g, packed in self._fused.items():
             sc = cal.get(g)
             if sc is None:
                 raise ArtifactError(f"{self.path / CALIBRATION_FILE}: field 'scales.{g}' is "
                                     "missing (the graph runs in the fused op)")
-            for s, n_layers in enumerate(mw["mlps"][g]):
-                if n_layers == 0:
-                    continue  # nothing to quantise: the op pools the hoisted rows
-                ws = [np.ascontiguousarray(self._arrays[f"{g}.s{s}.l{l}.wt"], _F32)
-                      for l in range(n_layers)]
-                bs = [np.ascontiguousarray(self._arrays[f"{g}.s{s}.l{l}.b"], _F32)
-                      for l in range(n_layers)]
-                packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
+            for s, (ws, bs) in enumerate(self._fused_layers[g]):
+                if ws:  # no layers: nothing to quantise, the op pools the hoisted rows
+                    packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
             self.backends[g] = "c++ fused int8"
         return "int8"
 

@@ -33,11 +33,6 @@ ACT_MAX = 127  # ops.mlp.INT8_ACT_MAX
 _SAMPLES = 1 << 20
 
 
-def _scale_layers(arrays: Dict[str, np.ndarray], graph: str, s: int, n_layers: int):
-    return [(arrays[f"{graph}.s{s}.l{l}.wt"].astype(np.float32),
-             arrays[f"{graph}.s{s}.l{l}.b"].astype(np.float32)) for l in range(n_layers)]
-
-
 def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: float = 99.99,
               threads: Optional[int] = None, seed: int = 0) -> Dict[str, Any]:
     """The calibration record of `artifact` from `scans`.
@@ -64,7 +59,6 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
             f"{det.path}: no MLP of this artifact runs in the fused C++ op on this CPU, so there "
             "is nothing to calibrate; calibrate on an AVX2 machine or export with --no-mlp-graphs")
     mw = det.manifest["mlp_weights"]
-    arrays = det._arrays
     rng = np.random.default_rng(seed)
     pools: Dict[Tuple[str, int], List[List[np.ndarray]]] = {}
 
@@ -75,7 +69,8 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
         mask = np.arange(idx.shape[1])[None, :] < cnt[:, None]
         x = np.maximum(point_terms[idx[mask]] - np.repeat(center_terms, cnt, axis=0), 0)
         pool = pools.setdefault((graph, s), [[] for _ in range(n_layers)])
-        for l, (wt, b) in enumerate(_scale_layers(arrays, graph, s, n_layers)):
+        ws, bs = det._fused_layers[graph][s]  # the Detector's checked float32 layers
+        for l, (wt, b) in enumerate(zip(ws, bs)):
             v = x[x > 0]
             if v.size > _SAMPLES:
                 v = rng.choice(v, _SAMPLES, replace=False)
