@@ -174,22 +174,15 @@ def detector_rss_mb(artifact: Path, points: np.ndarray, threads: int) -> float:
 
 
 def _agreement(ref, other, iou_min: float = 0.7) -> dict:
-    """Kept-box agreement of `other` with `ref` (Detections): greedy one-to-one matching by
-    descending reference score at BEV IoU >= iou_min, and the largest box deviations of the
-    matched pairs."""
+    """Kept-box agreement of `other` with `ref` (Detections): the demo's greedy one-to-one pairing
+    (det6d_rt.demo.match_ground_truth, `ref` as the truth) at BEV IoU >= iou_min, and the largest
+    box deviations of the matched pairs."""
     from det6d_rt import ops
+    from det6d_rt.demo import match_ground_truth
 
-    if len(ref) == 0 or len(other) == 0:
-        return {"ref": len(ref), "other": len(other), "matched": 0}
-    iou = ops.iou_bev(ref.boxes, other.boxes)
-    used = np.zeros(len(other), bool)
-    pairs = []
-    for i in range(len(ref)):
-        cand = np.where(~used & (iou[i] >= iou_min))[0]
-        if cand.size:
-            j = int(cand[np.argmax(iou[i, cand])])
-            used[j] = True
-            pairs.append((i, j))
+    m = match_ground_truth(other.boxes, other.scores, ref.boxes, min_iou=iou_min)
+    pairs = [(int(i), j) for j, i in enumerate(m) if i >= 0]
+    iou = ops.iou_bev(ref.boxes, other.boxes) if pairs else None
     out = {"ref": len(ref), "other": len(other), "matched": len(pairs)}
     if pairs:
         a = ref.boxes[[i for i, _ in pairs]].astype(np.float64)
