@@ -223,10 +223,7 @@ void bind_neighbors(py::module_& m) {
       [](CArray<float> values, CArray<std::int64_t> offsets, const py::object& out,
          bool return_argmax) -> py::object {
         require_shape(values, "values", {-1, -1}, "(T, C)");
-        require_shape(offsets, "offsets", {-1}, "(S + 1,)");
-        DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
-                    shape_str(offsets));
-        const py::ssize_t s = offsets.shape(0) - 1, c = values.shape(1);
+        const py::ssize_t s = segment_count(offsets), c = values.shape(1);
         auto res = output(out, s, c);
         CArray<std::int64_t> arg;
         if (return_argmax) arg = empty<std::int64_t>({s, c});
@@ -247,13 +244,8 @@ void bind_neighbors(py::module_& m) {
       "segment_max_backward",
       [](CArray<float> grad, CArray<std::int64_t> argmax, CArray<std::int64_t> offsets,
          py::ssize_t rows) {
-        require_shape(offsets, "offsets", {-1}, "(S + 1,)");
-        DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
-                    shape_str(offsets));
-        const py::ssize_t s = offsets.shape(0) - 1;
-        require_shape(grad, "grad", {s, -1}, "(S, C) matching offsets");
-        const py::ssize_t c = grad.shape(1);
-        require_shape(argmax, "argmax", {s, c}, "(S, C) matching grad");
+        const py::ssize_t s = segment_count(offsets);
+        const py::ssize_t c = check_segment_argmax(grad, "grad", argmax, s);
         const std::int64_t last = offsets.data()[s];
         DET6D_CHECK(rows == last, "rows: expected the last offset (", last, "), got ", rows);
         auto res = empty<float>({rows, c});
@@ -300,11 +292,8 @@ void bind_neighbors(py::module_& m) {
         require_shape(grad_rows, "grad_rows", {-1, -1}, "(T, C)");
         const py::ssize_t t = grad_rows.shape(0), c = grad_rows.shape(1);
         require_shape(src, "src", {t}, "(T,) matching grad_rows");
-        require_shape(offsets, "offsets", {-1}, "(S + 1,)");
-        DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
-                    shape_str(offsets));
+        const py::ssize_t s = segment_count(offsets);
         DET6D_CHECK(num_points >= 0, "num_points: expected a value >= 0, got ", num_points);
-        const py::ssize_t s = offsets.shape(0) - 1;
         auto grad_point = empty<float>({num_points, c});
         auto grad_center = empty<float>({s, c});
         {

@@ -41,6 +41,24 @@ inline void require_shape(const py::array& a,
   DET6D_CHECK(ok, name, ": expected shape ", expected, ", got ", shape_str(a));
 }
 
+// offsets (S + 1,) of a ragged segment layout (S >= 0): returns S.
+inline py::ssize_t segment_count(const py::array& offsets) {
+  require_shape(offsets, "offsets", {-1}, "(S + 1,)");
+  DET6D_CHECK(offsets.shape(0) >= 1, "offsets: expected shape (S + 1,) with S >= 0, got ",
+              shape_str(offsets));
+  return offsets.shape(0) - 1;
+}
+
+// A per-segment (S, C) array `values` and its (S, C) arg-max rows (segment_max's): returns C.
+inline py::ssize_t check_segment_argmax(const py::array& values, const char* name,
+                                        const py::array& argmax, py::ssize_t segments) {
+  require_shape(values, name, {segments, -1}, "(S, C) matching offsets");
+  const py::ssize_t c = values.shape(1);
+  const std::string expected = std::string("(S, C) matching ") + name;
+  require_shape(argmax, "argmax", {segments, c}, expected.c_str());
+  return c;
+}
+
 // Allocates a C-contiguous output array of the given shape.
 template <typename T>
 inline CArray<T> empty(const std::vector<py::ssize_t>& shape) {

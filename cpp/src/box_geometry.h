@@ -1,5 +1,7 @@
 // box_geometry.h — private: precomputed per-box geometry and the exact pairwise overlap kernels
-// shared by box_iou.cpp and nms.cpp. Double precision throughout.
+// shared by box_iou.cpp and nms.cpp. Double precision throughout. The boxes are Eigen types (Vec3,
+// Mat3); the polygon and polyhedron clipping inside the overlap kernels runs on plain double
+// arrays, measured faster than on Eigen's 2- and 3-vectors (box_iou.cpp, at Polyhedron).
 #pragma once
 
 #include <array>

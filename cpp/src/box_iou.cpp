@@ -2,10 +2,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <memory>
 #include <stdexcept>
-#include <vector>
-
-#include <Eigen/Geometry>  // cross products
 
 #include "box_geometry.h"
 #include "det6d/boxes.h"
@@ -39,8 +37,14 @@ constexpr int kMaxVerts = 96;
 constexpr int kMaxFaces = 16;
 constexpr int kMaxFaceVerts = 32;
 
+// The clipping kernels (this polyhedron, the BEV polygon below) keep plain double arrays and
+// loops over the three coordinates rather than Eigen::Vector3d / Vector2d: GCC's SLP vectoriser
+// turns those loops into one 2-lane packet plus a scalar per vertex, where the Eigen vectors'
+// element-wise code measured 4 % more instructions on the 3-D clip and 6 % on the BEV clip
+// (callgrind, 300 x 300 clustered boxes) and 5-9 % more time (benchmarks/README.md, "Refactor
+// A/B"). Eigen holds the boxes themselves (SolidBox: Vec3 / Mat3) and their construction.
 struct Polyhedron {
-  Vec3 v[kMaxVerts];
+  double v[kMaxVerts][3];
   int nv = 0;
   int face_len[kMaxFaces];
   int face[kMaxFaces][kMaxFaceVerts];
@@ -69,17 +73,14 @@ inline double pseudo_angle(double x, double y) {
 enum class ClipResult { kUnchanged, kEmpty, kClipped };
 
 // Keeps the part of `in` with n·x ≤ d (outward normal n) in `out`.
-ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double eps,
+ClipResult clip_polyhedron(const Polyhedron& in, const double* n, double d, double eps,
                            Polyhedron& out) {
   double s[kMaxVerts];
   signed char cls[kMaxVerts];
   bool any_in = false, any_out = false;
-  // Component expressions in the hot loops rather than Eigen's dot / vector assignment: Eigen
-  // splits a 3-vector into a 2-lane packet plus a scalar, which measured 13-17 % slower on the
-  // whole clipping (benchmarks/README.md, "Design measurements"); the rounding order is the same.
   const double n0 = n[0], n1 = n[1], n2 = n[2];
   for (int i = 0; i < in.nv; ++i) {
-    const Vec3& v = in.v[i];
+    const double* v = in.v[i];
     s[i] = ((n0 * v[0] + n1 * v[1]) + n2 * v[2]) - d;
     cls[i] = s[i] > eps ? 1 : (s[i] < -eps ? -1 : 0);
     any_in |= cls[i] < 0;
@@ -96,10 +97,8 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
       continue;
     }
     remap[i] = out.nv;
-    Vec3& o = out.v[out.nv++];
-    o[0] = in.v[i][0];
-    o[1] = in.v[i][1];
-    o[2] = in.v[i][2];
+    for (int a = 0; a < 3; ++a) out.v[out.nv][a] = in.v[i][a];
+    ++out.nv;
   }
   // Cap candidates: the vertices on the plane and the new edge points.
   int cap[kMaxVerts];
@@ -115,12 +114,8 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
       if (key_in[k] == i_in && key_out[k] == j_out) return key_idx[k];
     if (out.nv >= kMaxVerts) capacity_error("vertex");
     const double t = s[i_in] / (s[i_in] - s[j_out]);  // s_in < -eps < eps < s_out: t in (0, 1)
-    const Vec3& p = in.v[i_in];
-    const Vec3& q = in.v[j_out];
-    Vec3& o = out.v[out.nv];
-    o[0] = p[0] + t * (q[0] - p[0]);
-    o[1] = p[1] + t * (q[1] - p[1]);
-    o[2] = p[2] + t * (q[2] - p[2]);
+    for (int a = 0; a < 3; ++a)
+      out.v[out.nv][a] = in.v[i_in][a] + t * (in.v[j_out][a] - in.v[i_in][a]);
     key_in[nkeys] = i_in;
     key_out[nkeys] = j_out;
     key_idx[nkeys] = out.nv;
@@ -149,26 +144,25 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
     if (out.nf >= kMaxFaces) capacity_error("face count");
     if (ncap > kMaxFaceVerts) capacity_error("cap");
     // Order the cap counter-clockwise about n (outward): basis (u, w) with u × w = n.
-    Vec3 u = std::fabs(n[0]) < 0.9 ? Vec3(0.0, n[2], -n[1])   // n × e_x
-                                   : Vec3(-n[2], 0.0, n[0]);  // n × e_y
-    u /= u.norm();  // not normalized(): that multiplies by 1 / norm, another rounding
-    const Vec3 w = n.cross(u);
-    double g0 = 0.0, g1 = 0.0, g2 = 0.0;  // components: see the plane test above
-    for (int k = 0; k < ncap; ++k) {
-      const Vec3& v = out.v[cap[k]];
-      g0 += v[0];
-      g1 += v[1];
-      g2 += v[2];
+    double u[3];
+    if (std::fabs(n0) < 0.9) {  // u = normalize(n × e_x)
+      u[0] = 0.0, u[1] = n2, u[2] = -n1;
+    } else {  // u = normalize(n × e_y)
+      u[0] = -n2, u[1] = 0.0, u[2] = n0;
     }
-    g0 /= static_cast<double>(ncap);
-    g1 /= static_cast<double>(ncap);
-    g2 /= static_cast<double>(ncap);
+    const double un = std::sqrt((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]);
+    for (double& c : u) c /= un;  // a division, not a multiplication by 1 / un: the same bits
+    const double w[3] = {n1 * u[2] - n2 * u[1], n2 * u[0] - n0 * u[2], n0 * u[1] - n1 * u[0]};
+    double g[3] = {0.0, 0.0, 0.0};
+    for (int k = 0; k < ncap; ++k)
+      for (int a = 0; a < 3; ++a) g[a] += out.v[cap[k]][a];
+    for (double& c : g) c /= ncap;
     double ang[kMaxVerts];
     for (int k = 0; k < ncap; ++k) {
-      const Vec3& v = out.v[cap[k]];
-      const double q0 = v[0] - g0, q1 = v[1] - g1, q2 = v[2] - g2;
-      ang[k] = pseudo_angle((q0 * u[0] + q1 * u[1]) + q2 * u[2],
-                            (q0 * w[0] + q1 * w[1]) + q2 * w[2]);
+      const double* p = out.v[cap[k]];
+      const double q[3] = {p[0] - g[0], p[1] - g[1], p[2] - g[2]};
+      ang[k] = pseudo_angle(q[0] * u[0] + q[1] * u[1] + q[2] * u[2],
+                            q[0] * w[0] + q[1] * w[1] + q[2] * w[2]);
     }
     for (int k = 1; k < ncap; ++k) {  // insertion sort: ncap ≤ 12 in practice
       const double ak = ang[k];
@@ -191,10 +185,10 @@ ClipResult clip_polyhedron(const Polyhedron& in, const Vec3& n, double d, double
 double polyhedron_volume(const Polyhedron& p) {
   double vol = 0.0;
   for (int f = 0; f < p.nf; ++f) {
-    const Vec3& a = p.v[p.face[f][0]];
+    const double* a = p.v[p.face[f][0]];
     for (int k = 1; k + 1 < p.face_len[f]; ++k) {  // a · (b × c), in components (see above)
-      const Vec3& b = p.v[p.face[f][k]];
-      const Vec3& c = p.v[p.face[f][k + 1]];
+      const double* b = p.v[p.face[f][k]];
+      const double* c = p.v[p.face[f][k + 1]];
       vol += (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])) +
              a[2] * (b[0] * c[1] - b[1] * c[0]);
     }
@@ -243,22 +237,28 @@ inline bool bev_before(const BevBox& a, const BevBox& b) {
   return a.rz < b.rz;
 }
 
-using Vec2 = Eigen::Vector2d;
-
-// One Sutherland–Hodgman pass against the half-plane sign · coord[axis] <= h.
-inline int clip_axis(const Vec2* p, int n, int axis, double sign, double h, Vec2* q) {
+// One Sutherland–Hodgman pass against the half-plane sign · coord[axis] <= h (x and y in separate
+// arrays: see Polyhedron above for why not Eigen::Vector2d).
+inline int clip_axis(const double* px, const double* py, int n, int axis, double sign, double h,
+                     double* qx, double* qy) {
   double side[kMaxPolygon];
-  for (int k = 0; k < n; ++k) side[k] = h - sign * p[k][axis];
+  const double* u = axis == 0 ? px : py;
+  for (int k = 0; k < n; ++k) side[k] = h - sign * u[k];
   int m = 0;
   for (int k = 0; k < n; ++k) {
     const int j = k + 1 == n ? 0 : k + 1;
     const bool in_k = side[k] >= 0.0, in_j = side[j] >= 0.0;
-    if (in_k) q[m++] = p[k];
+    if (in_k) qx[m] = px[k], qy[m] = py[k], ++m;
     if (in_k != in_j) {  // sides differ in sign, so the denominator is non-zero
       const double t = side[k] / (side[k] - side[j]);
-      const int other = 1 - axis;  // only that coordinate is interpolated
-      q[m][other] = p[k][other] + t * (p[j][other] - p[k][other]);
-      q[m++][axis] = sign * h;  // on the clipping line exactly
+      if (axis == 0) {
+        qx[m] = sign * h;  // on the clipping line exactly
+        qy[m] = py[k] + t * (py[j] - py[k]);
+      } else {
+        qx[m] = px[k] + t * (px[j] - px[k]);
+        qy[m] = sign * h;
+      }
+      ++m;
     }
   }
   return m;
@@ -267,25 +267,23 @@ inline int clip_axis(const Vec2* p, int n, int axis, double sign, double h, Vec2
 // Area of rectangle a ∩ rectangle b, clipping a's corners in b's local frame, where b is the
 // axis-aligned [-hx, hx] × [-hy, hy].
 double overlap_in_frame(const BevBox& a, const BevBox& b) {
-  Eigen::Matrix2d to_b;  // LiDAR → b's frame
-  to_b << b.c, b.s, -b.s, b.c;
-  const Vec2 o = to_b * Vec2(a.cx - b.cx, a.cy - b.cy);  // a's centre in b's frame
+  const double dx = a.cx - b.cx, dy = a.cy - b.cy;
+  const double ox = b.c * dx + b.s * dy, oy = -b.s * dx + b.c * dy;  // a's centre in b's frame
   const double c = a.c * b.c + a.s * b.s, s = a.s * b.c - a.c * b.s;  // cos, sin of rz_a - rz_b
-  Eigen::Matrix2d rot;  // a's frame → b's
-  rot << c, -s, s, c;
-  const Vec2 corners[4] = {{a.hx, -a.hy}, {a.hx, a.hy}, {-a.hx, a.hy}, {-a.hx, -a.hy}};  // CCW
-  Vec2 p[kMaxPolygon], q[kMaxPolygon];
-  for (int k = 0; k < 4; ++k) p[k] = o + rot * corners[k];
-  int n = clip_axis(p, 4, 0, 1.0, b.hx, q);
-  if (n > 0) n = clip_axis(q, n, 0, -1.0, b.hx, p);
-  if (n > 0) n = clip_axis(p, n, 1, 1.0, b.hy, q);
-  if (n > 0) n = clip_axis(q, n, 1, -1.0, b.hy, p);
+  const double lx[4] = {a.hx, a.hx, -a.hx, -a.hx}, ly[4] = {-a.hy, a.hy, a.hy, -a.hy};  // CCW
+  double px[kMaxPolygon], py[kMaxPolygon], qx[kMaxPolygon], qy[kMaxPolygon];
+  for (int k = 0; k < 4; ++k) {
+    px[k] = ox + (c * lx[k] - s * ly[k]);
+    py[k] = oy + (s * lx[k] + c * ly[k]);
+  }
+  int n = clip_axis(px, py, 4, 0, 1.0, b.hx, qx, qy);
+  if (n > 0) n = clip_axis(qx, qy, n, 0, -1.0, b.hx, px, py);
+  if (n > 0) n = clip_axis(px, py, n, 1, 1.0, b.hy, qx, qy);
+  if (n > 0) n = clip_axis(qx, qy, n, 1, -1.0, b.hy, px, py);
   if (n < 3) return 0.0;
   double area2 = 0.0;  // shoelace about the first vertex for precision
-  for (int k = 1; k + 1 < n; ++k) {
-    const Vec2 e = p[k] - p[0], f = p[k + 1] - p[0];
-    area2 += cross2(e[0], e[1], f[0], f[1]);
-  }
+  for (int k = 1; k + 1 < n; ++k)
+    area2 += cross2(px[k] - px[0], py[k] - py[0], px[k + 1] - px[0], py[k + 1] - py[0]);
   return std::max(0.0, 0.5 * area2);
 }
 
@@ -329,19 +327,31 @@ namespace {
 
 // True if one of the 6 face normals of a or b separates the boxes (strictly, beyond eps): the
 // cheap half of the separating-axis test, which rejects most near misses before any clipping.
-bool face_axes_separate(const SolidBox& a, const SolidBox& b, const Vec3& dc, double eps) {
-  const Mat3 rel = a.r.transpose() * b.r;  // rel(i, j) = a's axis i · b's axis j
-  const Mat3 abs_rel = rel.cwiseAbs();
-  for (int i = 0; i < 3; ++i)  // a's axes
-    if (std::fabs(a.r.col(i).dot(dc)) > a.h[i] + abs_rel.row(i).dot(b.h) + eps) return true;
-  for (int j = 0; j < 3; ++j)  // b's axes
-    if (std::fabs(b.r.col(j).dot(dc)) > b.h[j] + abs_rel.col(j).dot(a.h) + eps) return true;
+bool face_axes_separate(const SolidBox& a, const SolidBox& b, const double* dc, double eps) {
+  // In components, as the clipping kernels (see Polyhedron): it runs once per candidate pair.
+  double rel[3][3];  // rel[i][j] = a's axis i · b's axis j
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      rel[i][j] = a.r(0, i) * b.r(0, j) + a.r(1, i) * b.r(1, j) + a.r(2, i) * b.r(2, j);
+  for (int i = 0; i < 3; ++i) {  // a's axes
+    const double d = a.r(0, i) * dc[0] + a.r(1, i) * dc[1] + a.r(2, i) * dc[2];
+    const double rb = std::fabs(rel[i][0]) * b.h[0] + std::fabs(rel[i][1]) * b.h[1] +
+                      std::fabs(rel[i][2]) * b.h[2];
+    if (std::fabs(d) > a.h[i] + rb + eps) return true;
+  }
+  for (int j = 0; j < 3; ++j) {  // b's axes
+    const double d = b.r(0, j) * dc[0] + b.r(1, j) * dc[1] + b.r(2, j) * dc[2];
+    const double ra = std::fabs(rel[0][j]) * a.h[0] + std::fabs(rel[1][j]) * a.h[1] +
+                      std::fabs(rel[2][j]) * a.h[2];
+    if (std::fabs(d) > b.h[j] + ra + eps) return true;
+  }
   return false;
 }
 
 double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
-  const Vec3 dc = b.c - a.c;  // coordinates relative to a's centre
-  const double dist = dc.norm();
+  // Coordinates relative to a's centre.
+  const double dc[3] = {b.c[0] - a.c[0], b.c[1] - a.c[1], b.c[2] - a.c[2]};
+  const double dist = std::sqrt((dc[0] * dc[0] + dc[1] * dc[1]) + dc[2] * dc[2]);
   if (dist >= a.radius + b.radius) return 0.0;
   // A separating face plane means an empty (or, within eps, flat) intersection: volume 0.
   const double eps = kPlaneRelEps * (dist + a.radius + b.radius);
@@ -350,7 +360,8 @@ double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
   Polyhedron* cur = &p[0];
   Polyhedron* nxt = &p[1];
   cur->nv = 8;
-  for (int k = 0; k < 8; ++k) cur->v[k] = a.corner[k];
+  for (int k = 0; k < 8; ++k)
+    for (int c = 0; c < 3; ++c) cur->v[k][c] = a.corner[k][c];
   cur->nf = 6;
   for (int f = 0; f < 6; ++f) {
     cur->face_len[f] = 4;
@@ -358,8 +369,8 @@ double clip_box_by_box(const SolidBox& a, const SolidBox& b) {
   }
   for (int axis = 0; axis < 3; ++axis) {
     for (int sign = -1; sign <= 1; sign += 2) {
-      const Vec3 nrm = static_cast<double>(sign) * b.r.col(axis);
-      const double d = nrm.dot(dc) + b.h[axis];
+      const double nrm[3] = {sign * b.r(0, axis), sign * b.r(1, axis), sign * b.r(2, axis)};
+      const double d = ((nrm[0] * dc[0] + nrm[1] * dc[1]) + nrm[2] * dc[2]) + b.h[axis];
       const ClipResult res = clip_polyhedron(*cur, nrm, d, eps, *nxt);
       if (res == ClipResult::kEmpty) return 0.0;
       if (res == ClipResult::kClipped) std::swap(cur, nxt);
@@ -405,7 +416,10 @@ void iou_matrix(const double* a, Index n, int wa, const double* b, Index m, int 
   check_box_width(wb, "boxes_b");
   check_finite_boxes(a, n, wa, "boxes_a");
   check_finite_boxes(b, m, wb, "boxes_b");
-  std::vector<Geom> ga(static_cast<size_t>(n)), gb(static_cast<size_t>(m));
+  // Default-initialised (new T[]), not value-initialised (std::vector(n)): make() writes every
+  // field, and zero-filling the Eigen-holding SolidBox first was 2 % of a 300 x 300 iou_3d.
+  std::unique_ptr<Geom[]> ga(new Geom[static_cast<size_t>(n)]);
+  std::unique_ptr<Geom[]> gb(new Geom[static_cast<size_t>(m)]);
   for (Index i = 0; i < n; ++i) make(a + i * wa, wa, ga[i]);
   for (Index j = 0; j < m; ++j) make(b + j * wb, wb, gb[j]);
   parallel_for(n, std::max<Index>(kRowGrain, 4096 / std::max<Index>(m, 1)),

@@ -49,11 +49,16 @@ void boxes_to_corners(const double* boxes, Index n, int width, double* out) {
   check_box_width(width, "boxes");
   for (Index i = 0; i < n; ++i) {
     const double* b = boxes + i * width;
-    const Mat3 r = box_rotation(b, width);
     const Eigen::Map<const Vec3> centre(b);
+    // Axis j scaled by half size j: corner k = centre + ((±e0 ± e1) ± e2), r · (sign ⊙ half) to
+    // the bit (a sign flip is exact) with 9 products per box instead of 72.
     const Vec3 half = 0.5 * Eigen::Map<const Vec3>(b + kBoxDx);
-    for (int k = 0; k < 8; ++k)
-      Eigen::Map<Vec3>(out + (i * 8 + k) * 3) = centre + r * corner_sign(k).cwiseProduct(half);
+    const Mat3 e = box_rotation(b, width) * half.asDiagonal();
+    for (int k = 0; k < 8; ++k) {
+      const Vec3 s = corner_sign(k);
+      Eigen::Map<Vec3>(out + (i * 8 + k) * 3) =
+          centre + ((s[0] * e.col(0) + s[1] * e.col(1)) + s[2] * e.col(2));
+    }
   }
 }
 

@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "box_geometry.h"
@@ -30,7 +31,7 @@ constexpr double kCellSlack = 1e-6;
 constexpr int kMaxCellsPerAxis = 128;
 
 template <typename Geom, typename Iou>
-std::vector<Index> greedy(const std::vector<Geom>& geom, const std::vector<Bounds>& bd,
+std::vector<Index> greedy(const Geom* geom, const std::vector<Bounds>& bd,
                           const std::vector<char>& valid, const std::vector<Ranked>& order,
                           bool use_z, double thr, Index post_max, Iou iou) {
   const int m = static_cast<int>(order.size());
@@ -130,23 +131,26 @@ std::vector<Index> nms(const double* boxes, Index n, int width, const double* sc
   std::vector<Bounds> bd(m);
   std::vector<char> valid(m);
   if (kind == NmsKind::kBev) {
-    std::vector<detail::BevBox> geom(m);
+    // Default-initialised (new T[]): make_*_box writes every field (see box_iou.cpp's iou_matrix).
+    std::unique_ptr<detail::BevBox[]> geom(new detail::BevBox[m]);
     for (size_t r = 0; r < m; ++r) {
       detail::BevBox& g = geom[r];
       detail::make_bev_box(boxes + order[r].index * width, g);
       bd[r] = {{g.xmin, g.ymin, 0.0}, {g.xmax, g.ymax, 0.0}};
       valid[r] = g.valid;
     }
-    return greedy(geom, bd, valid, order, false, iou_threshold, post_max_size, detail::bev_iou);
+    return greedy(geom.get(), bd, valid, order, false, iou_threshold, post_max_size,
+                  detail::bev_iou);
   }
-  std::vector<detail::SolidBox> geom(m);
+  std::unique_ptr<detail::SolidBox[]> geom(new detail::SolidBox[m]);
   for (size_t r = 0; r < m; ++r) {
     detail::SolidBox& g = geom[r];
     detail::make_solid_box(boxes + order[r].index * width, width, g);
     bd[r] = {{g.lo[0], g.lo[1], g.lo[2]}, {g.hi[0], g.hi[1], g.hi[2]}};
     valid[r] = g.valid;
   }
-  return greedy(geom, bd, valid, order, true, iou_threshold, post_max_size, detail::solid_iou);
+  return greedy(geom.get(), bd, valid, order, true, iou_threshold, post_max_size,
+                detail::solid_iou);
 }
 
 }  // namespace det6d
