@@ -21,10 +21,12 @@ gets a gradient); the printout says which. Weights: a fresh init (seed 0).
 
 ``--kernels fused,torch`` runs the ragged formulation twice per step, with the fused C++ kernels of
 ``det6d_rt.model.ragged`` (BatchNorm + ReLU, segment max, hoisted gather) and with the torch ops
-they replace, interleaved like the groupings (configurations ``ragged/fused``, ``ragged/torch``).
+they replace, interleaved like the groupings (configurations ``ragged/fused``, ``ragged/torch``);
+``fused-dense`` is ``fused`` with the plain dense backward for the pooled last layers (the A/B of
+``ragged.LinearBatchNormMax``).
 ``--profile`` adds one torch.profiler step per configuration after the timed ones: the time of
-the BN + ReLU, segment-max and first-layer-gather phases, forward and backward (profiler
-overhead included; compare the configurations with each other, not with the step times).
+the BN + ReLU, segment-max, first-layer-gather and pooled-last-layer phases, forward and backward
+(profiler overhead included; compare the configurations with each other, not with the step times).
 
 Machines here are shared: compare the two formulations of the same run, and read the load average
 and the CPU time printed with them (2 threads under load lose much of their time to OpenMP
@@ -171,8 +173,14 @@ class Stepper:
 
         grouping, _, kern = config.partition("/")
         self.model.grouping = grouping
-        with ragged.use_kernels(kern or "fused"):
-            return self._step(config)
+        pooled = ragged.linear_bn_max
+        if kern == "fused-dense":  # the plain backward for the pooled last layers
+            ragged.linear_bn_max = lambda *a, **k: None
+        try:
+            with ragged.use_kernels("fused" if kern in ("", "fused-dense") else kern):
+                return self._step(config)
+        finally:
+            ragged.linear_bn_max = pooled
 
     def _step(self, config: str) -> float:
         torch = self.torch
@@ -260,10 +268,11 @@ def main() -> None:
     ap.add_argument("--groupings", default="ragged,padded")
     ap.add_argument("--kernels", default="fused",
                     help="kernels of the ragged formulation, comma-separated: fused (C++, the "
-                         "default) and/or torch (the torch ops); both: compared step by step")
+                         "default), fused-dense (fused, but the pooled last layers' backward "
+                         "dense) and/or torch (the torch ops); several: compared step by step")
     ap.add_argument("--profile", action="store_true",
-                    help="one profiled step per configuration: BN+ReLU / segment max / gather "
-                         "phase times, forward and backward")
+                    help="one profiled step per configuration: BN+ReLU / segment max / gather / "
+                         "pooled last layer phase times, forward and backward")
     ap.add_argument("--config", default="det6d_car")
     ap.add_argument("--device", default="cpu", help="cpu | cuda[:i]")
     ap.add_argument("--amp", default="none", choices=["none", "bf16"])
@@ -295,9 +304,10 @@ def main() -> None:
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit(f"--device {args.device}: torch.cuda.is_available() is False")
     kerns = [k for k in args.kernels.split(",") if k]
-    bad = [k for k in kerns if k not in ("fused", "torch")]
+    bad = [k for k in kerns if k not in ("fused", "fused-dense", "torch")]
     if bad or not kerns:
-        raise SystemExit(f"--kernels: expected fused and/or torch, got {args.kernels!r}")
+        raise SystemExit(f"--kernels: expected fused, fused-dense and/or torch, got "
+                         f"{args.kernels!r}")
     groupings = []
     for g in (g for g in args.groupings.split(",") if g):
         groupings += [f"{g}/{k}" for k in kerns] if g == "ragged" and len(kerns) > 1 else (
@@ -354,7 +364,7 @@ def main() -> None:
                        "loss", "backward", "opt step", "frames/s", "peak RSS MB", "n"])
     for b in batches:
         fused = results.get(f"ragged/fused_b{b}")
-        for other in ("ragged/torch", "padded"):
+        for other in ("ragged/fused-dense", "ragged/torch", "padded"):
             o = results.get(f"{other}_b{b}")
             if fused and o:
                 print(f"batch {b}: {other} / ragged/fused step time = "
@@ -387,6 +397,7 @@ _BACKWARD_NODES = {
                 "BatchNormRowsBackward"),
     "segment max": ("SegmentMaxBackward", "SegmentMaxFusedBackward"),
     "gather": ("IndexSelectBackward0", "HoistedGatherBackward"),
+    "pooled layer": ("LinearBatchNormMaxBackward",),
 }
 
 
@@ -400,7 +411,7 @@ def profile_phases(cfg, batch: int, args, config: str) -> dict:
 
     wrapped = {}
     for name, label in (("batch_norm_rows", "BN+ReLU"), ("segment_max", "segment max"),
-                        ("hoisted_gather", "gather")):
+                        ("hoisted_gather", "gather"), ("linear_bn_max", "pooled layer")):
         fn = getattr(ragged, name)
         wrapped[name] = fn
 

@@ -340,6 +340,130 @@ def test_hoisted_gather_against_numpy_loop_and_torch(counts, c):
         torch.testing.assert_close(res["fused"][k], res["torch"][k], rtol=0, atol=tol)
 
 
+# ------------------------------------------------------------------ pooled last layer
+
+
+def _pooled_ref(coef, arg, x, w):
+    """Loop reference of pooled_rows_backward in float64."""
+    gx = np.zeros((x.shape[0], x.shape[1]))
+    gw = np.zeros((w.shape[0], w.shape[1]))
+    for s in range(arg.shape[0]):
+        for q in range(arg.shape[1]):
+            r = arg[s, q]
+            if r < 0:
+                continue
+            gx[r] += float(coef[s, q]) * w[q].astype(np.float64)
+            gw[q] += float(coef[s, q]) * x[r].astype(np.float64)
+    return gx, gw
+
+
+@pytest.mark.parametrize("counts,c_in,c", [([3, 0, 2], 4, 6), ([1], 1, 2), ([0, 0], 3, 5),
+                                           ([30] * 120, 17, 40)])
+def test_pooled_rows_backward_against_numpy_loop(counts, c_in, c):
+    rng = np.random.default_rng(sum(counts) + c)
+    off = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    t = int(off[-1])
+    x = rng.normal(size=(max(t, 1), c_in)).astype(np.float32)[:t]
+    w = rng.normal(size=(c, c_in)).astype(np.float32)
+    coef = rng.normal(size=(len(counts), c)).astype(np.float32)
+    arg = np.full((len(counts), c), -1, np.int64)
+    for s, n in enumerate(counts):
+        if n:
+            arg[s] = rng.integers(off[s], off[s + 1], size=c)
+    if t == 0:  # x needs a row: the kernel's x is (T, C_in) with T >= 1
+        return
+    gx, gw = _ext.pooled_rows_backward(coef, arg, off, x, w)
+    rx, rw = _pooled_ref(coef, arg, x, w)
+    tol = 4 * U32 * c * float(np.abs(coef).max()) * max(float(np.abs(w).max()),
+                                                        float(np.abs(x).max()))
+    np.testing.assert_allclose(gx, rx, rtol=0, atol=tol * len(counts))
+    np.testing.assert_allclose(gw, rw, rtol=0, atol=tol * len(counts))
+    ops.set_num_threads(1)
+    gx1, gw1 = _ext.pooled_rows_backward(coef, arg, off, x, w)
+    assert gx1.tobytes() == gx.tobytes() and gw1.tobytes() == gw.tobytes()
+
+
+def _pooled_layer_inputs(rng, counts, c_in, c):
+    g = _groups(counts, max(counts) + 3, rng)
+    x = torch.from_numpy(rng.normal(size=(g.rows, c_in)).astype(np.float32))
+    conv = torch.nn.Conv2d(c_in, c, 1, bias=False)
+    with torch.no_grad():
+        conv.weight.copy_(torch.from_numpy(rng.normal(size=(c, c_in, 1, 1)).astype(np.float32)))
+    return g, x, conv, _bn(c, rng)
+
+
+def test_linear_bn_max_gradients_against_float64_autograd():
+    """The structured backward (sparse arg-max part + two dense C_in × C_in products) against
+    torch autograd of the plain composition in float64; the forward is the plain path's bits."""
+    rng = np.random.default_rng(21)
+    counts = list(rng.integers(0, 14, size=60)) + [0]
+    g, x0, conv, bn = _pooled_layer_inputs(rng, counts, 12, 40)
+    bn_plain = __import__("copy").deepcopy(bn)
+    x = x0.clone().requires_grad_(True)
+    out = ragged.linear_bn_max(x, conv, bn, g)
+    assert out is not None
+    up = torch.from_numpy(rng.normal(size=tuple(out.shape)).astype(np.float32))
+    grads = torch.autograd.grad(out, (x, conv.weight, bn.weight, bn.bias), up)
+    # forward: the same bits as the plain kernels (matmul, BN rows, segment max)
+    plain = ragged.segment_max(ragged.batch_norm_rows(bn_plain, x0 @ conv.weight.flatten(1).t()),
+                               g)
+    assert torch.equal(out.detach(), plain)
+    for a, e in ((bn.running_mean, bn_plain.running_mean), (bn.running_var, bn_plain.running_var),
+                 (bn.num_batches_tracked, bn_plain.num_batches_tracked)):
+        assert torch.equal(a, e)
+    # backward against float64 autograd of z = x wᵀ, batch_norm(training), max per segment
+    x64 = x0.double().requires_grad_(True)
+    w64 = conv.weight.detach().double().flatten(1).requires_grad_(True)
+    g64 = bn.weight.detach().double().requires_grad_(True)
+    b64 = bn.bias.detach().double().requires_grad_(True)
+    y = F.batch_norm(x64 @ w64.t(), None, None, g64, b64, True, 0.0, bn.eps)
+    off = g.offsets.numpy()
+    ref = torch.stack([y[off[s]:off[s + 1]].max(0).values if off[s + 1] > off[s]
+                       else torch.zeros(40, dtype=torch.float64) for s in range(len(counts))])
+    want = torch.autograd.grad(ref, (x64, w64, g64, b64), up.double())
+    for got, exp in zip(grads, want):
+        got = got.double().reshape(exp.shape)
+        assert float((got - exp).abs().max()) <= 1e-5 * float(exp.abs().max())
+
+
+def test_linear_bn_max_applies_only_where_it_saves_work():
+    rng = np.random.default_rng(22)
+    g, x, conv, bn = _pooled_layer_inputs(rng, [5, 3, 7], 8, 16)
+    assert ragged.linear_bn_max(x, conv, bn, g) is not None
+    assert ragged.linear_bn_max(x, _pooled_layer_inputs(rng, [5, 3, 7], 16, 8)[2], _bn(8, rng),
+                                g) is None  # C_out <= C_in: the plain backward is less work
+    with torch.no_grad():
+        assert ragged.linear_bn_max(x, conv, bn, g) is None  # no gradient wanted
+    assert ragged.linear_bn_max(x, conv, bn.eval(), g) is None  # eval BN: running statistics
+    with ragged.use_kernels("torch"):
+        assert ragged.linear_bn_max(x, conv, bn.train(), g) is None
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # its matmul would run in bf16
+        assert ragged.linear_bn_max(x, conv, bn, g) is None
+
+
+def test_ragged_mlp_max_with_the_pooled_layer_matches_the_torch_kernels():
+    """A whole shared MLP (hoisted first layer, 8 → 16 → 32, train mode): the fused kernels with
+    the pooled last layer against the torch ops, outputs and every gradient."""
+    rng = np.random.default_rng(23)
+    seq = torch.nn.Sequential(
+        torch.nn.Conv2d(7, 8, 1, bias=False), torch.nn.BatchNorm2d(8), torch.nn.ReLU(),
+        torch.nn.Conv2d(8, 16, 1, bias=False), torch.nn.BatchNorm2d(16), torch.nn.ReLU(),
+        torch.nn.Conv2d(16, 32, 1, bias=False), torch.nn.BatchNorm2d(32), torch.nn.ReLU())
+    g = _groups(list(rng.integers(0, 20, size=50)), 40, rng)
+    src0 = torch.from_numpy(rng.normal(size=(40, 7)).astype(np.float32))
+    ctr = torch.from_numpy(rng.normal(size=(50, 3)).astype(np.float32))
+    res = {}
+    for kind in ("fused", "torch"):
+        m = __import__("copy").deepcopy(seq).train()
+        src = src0.clone().requires_grad_(True)
+        with ragged.use_kernels(kind):
+            out = ragged.ragged_mlp_max(m, src, ctr, g)
+        (out ** 2).sum().backward()
+        res[kind] = [out.detach(), src.grad] + [p.grad for p in m.parameters()]
+    for a, e in zip(res["fused"], res["torch"]):
+        torch.testing.assert_close(a, e, rtol=1e-4, atol=1e-4 * float(e.abs().max()))
+
+
 # ------------------------------------------------------------------ determinism, model
 
 
@@ -432,6 +556,14 @@ def test_kernel_argument_errors_name_the_argument():
     with pytest.raises(ValueError, match=r"offsets: expected shape \(S \+ 1,\) matching "
                                          r"center_terms"):
         _ext.gather_rows_hoisted(p, q, src, off[:2])
+    x, w32 = np.zeros((4, 2), np.float32), np.zeros((3, 2), np.float32)
+    with pytest.raises(ValueError, match=r"argmax: expected rows of the segment \[2, 4\) or -1 at "
+                                         r"\(segment 1, channel 0\), got 1"):
+        _ext.pooled_rows_backward(grad, np.array([[0, 1, -1], [1, 3, 3]]), off, x, w32)
+    with pytest.raises(ValueError, match=r"w: expected shape \(C, C_in\) matching coef and x"):
+        _ext.pooled_rows_backward(grad, bad, off, x, y)
+    with pytest.raises(ValueError, match=r"offsets: expected 0 \.\.\. 4 \(the rows of x\)"):
+        _ext.pooled_rows_backward(grad, bad, np.array([0, 2, 3]), x, w32)
     with pytest.raises(ValueError, match="kind: expected one of"):
         ragged.set_kernels("cuda")
 

@@ -77,6 +77,30 @@ void bind_train(py::module_& m) {
       py::arg("eps"), py::arg("relu"),
       "Backward of batch_norm_rows_train (the ReLU mask recomputed from y) -> (grad_y (T, C), "
       "grad_weight (C,), grad_bias (C,)) float32.");
+
+  m.def(
+      "pooled_rows_backward",
+      [](CArray<float> coef, CArray<std::int64_t> argmax, CArray<std::int64_t> offsets,
+         CArray<float> x, CArray<float> w) {
+        const py::ssize_t s = segment_count(offsets);
+        const py::ssize_t c = check_segment_argmax(coef, "coef", argmax, s);
+        const py::ssize_t c_in = check_rows(x, "x");
+        require_shape(w, "w", {c, c_in}, "(C, C_in) matching coef and x");
+        const py::ssize_t t = x.shape(0);
+        auto grad_x = empty<float>({t, c_in});
+        auto grad_w = empty<float>({c, c_in});
+        {
+          py::gil_scoped_release release;
+          det6d::pooled_rows_backward(coef.data(), argmax.data(), offsets.data(), s, x.data(), t,
+                                      c_in, w.data(), c, grad_x.mutable_data(),
+                                      grad_w.mutable_data());
+        }
+        return py::make_tuple(grad_x, grad_w);
+      },
+      py::arg("coef").noconvert(), py::arg("argmax").noconvert(), py::arg("offsets").noconvert(),
+      py::arg("x").noconvert(), py::arg("w").noconvert(),
+      "Sparse part of the backward of z = x @ w.T pooled by a segment max: (grad_x (T, C_in), "
+      "grad_w (C, C_in)) float32 with coef[s, q] at row argmax[s, q] (-1: skipped).");
 }
 
 }  // namespace det6d_py

@@ -303,4 +303,67 @@ void batch_norm_rows_backward(const float* grad_out, const float* y, Index t,
   });
 }
 
+namespace {
+
+// The two sparse sweeps of pooled_rows_backward, compiled per ISA (DET6D_MULTIVERSIONED); the
+// inner loop is out[k] += a · v[k] (one multiply and one add: -ffp-contract=off), so every ISA
+// gives the same bits. (Sweeping C_in in blocks of 64 columns, to keep the re-read rows in L2,
+// measured slower on the head's 1024 × 512 layer: 94 vs 51 ms, the per-entry overhead repeated.)
+// grad_x rows of segments [s0, s1): Σ_q coef · w[q] at row argmax[s, q].
+DET6D_MULTIVERSIONED(void, scatter_w_rows, (const float* __restrict coef, const Index* __restrict argmax, Index c, const float* __restrict w, Index c_in, Index s0, Index s1, float* __restrict grad_x),
+                     (coef, argmax, c, w, c_in, s0, s1, grad_x)) {
+  for (Index s = s0; s < s1; ++s)
+    for (Index q = 0; q < c; ++q) {
+      const Index r = argmax[s * c + q];
+      if (r < 0) continue;
+      const float a = coef[s * c + q];
+      const float* v = w + q * c_in;
+      float* out = grad_x + r * c_in;
+      for (Index k = 0; k < c_in; ++k) out[k] += a * v[k];
+    }
+}
+
+// grad_w rows [q0, q1): Σ_s coef[s, q] · x[argmax[s, q]], s ascending.
+DET6D_MULTIVERSIONED(void, gather_x_rows, (const float* __restrict coef, const Index* __restrict argmax, Index segments, Index c, const float* __restrict x, Index c_in, Index q0, Index q1, float* __restrict grad_w),
+                     (coef, argmax, segments, c, x, c_in, q0, q1, grad_w)) {
+  for (Index s = 0; s < segments; ++s)
+    for (Index q = q0; q < q1; ++q) {
+      const Index r = argmax[s * c + q];
+      if (r < 0) continue;
+      const float a = coef[s * c + q];
+      const float* v = x + r * c_in;
+      float* out = grad_w + q * c_in;
+      for (Index k = 0; k < c_in; ++k) out[k] += a * v[k];
+    }
+}
+
+}  // namespace
+
+void pooled_rows_backward(const float* coef, const Index* argmax, const Index* offsets,
+                          Index segments, const float* x, Index t, Index c_in, const float* w,
+                          Index c, float* grad_x, float* grad_w) {
+  DET6D_CHECK(offsets[0] == 0 && offsets[segments] == t, "offsets: expected 0 ... ", t,
+              " (the rows of x), got ", offsets[0], " ... ", offsets[segments]);
+  for (Index s = 0; s < segments; ++s) {
+    DET6D_CHECK(offsets[s + 1] >= offsets[s], "offsets: expected non-decreasing values, got ",
+                offsets[s], " then ", offsets[s + 1], " at ", s);
+    for (Index q = 0; q < c; ++q) {
+      const Index r = argmax[s * c + q];
+      DET6D_CHECK(r == -1 || (r >= offsets[s] && r < offsets[s + 1]),
+                  "argmax: expected rows of the segment [", offsets[s], ", ", offsets[s + 1],
+                  ") or -1 at (segment ", s, ", channel ", q, "), got ", r);
+    }
+  }
+  // grad_x: segments own disjoint rows, so threads split the segments.
+  parallel_for(segments, 16, [&](Index s0, Index s1) {
+    std::fill(grad_x + offsets[s0] * c_in, grad_x + offsets[s1] * c_in, 0.0f);
+    scatter_w_rows(coef, argmax, c, w, c_in, s0, s1, grad_x);
+  });
+  // grad_w: threads split the output channels; each row sums over the segments in order.
+  parallel_for(c, 8, [&](Index q0, Index q1) {
+    std::fill(grad_w + q0 * c_in, grad_w + q1 * c_in, 0.0f);
+    gather_x_rows(coef, argmax, segments, c, x, c_in, q0, q1, grad_w);
+  });
+}
+
 }  // namespace det6d

@@ -22,6 +22,18 @@
 //                        blocks added in float64, the same partition),
 //                        grad_y = gamma / sqrt(var + eps) · (g - Σg / T - x̂ · Σ g·x̂ / T).
 //
+// pooled_rows_backward: the sparse part of the backward of a layer whose output rows only reach the
+//                        loss through a segment max, z = x · wᵀ then pooled (S, C)[s, q] =
+//                        max over segment s of f(z)[r, q] (f per channel: BatchNorm): the gradient
+//                        of f(z) is coef[s, q] at row argmax[s, q] of segment s and 0 elsewhere, so
+//                        grad_x (T, C_in) = Σ_q coef[s, q] · w[q, :] at row argmax[s, q] (0 in the
+//                        other rows) and grad_w (C, C_in) = Σ_s coef[s, q] · x[argmax[s, q], :]:
+//                        S · C · C_in multiply-adds each instead of the dense T · C · C_in.
+//                        argmax −1 (an empty segment) is skipped; every other argmax must lie in
+//                        its segment (offsets, S + 1 values). Sums in a fixed order (q ascending per
+//                        row of grad_x, s ascending per row of grad_w): the same bits on any thread
+//                        count.
+//
 // Preconditions (std::invalid_argument naming the argument): t >= 1 and eps >= 0. mean and var are
 // those batch_norm_rows_stats returned (not checked); channel data are not checked for finiteness
 // (a NaN propagates).
@@ -45,5 +57,9 @@ void batch_norm_rows_backward(const float* grad_out, const float* y, Index t,
                               Index c, const double* mean, const double* var,
                               const float* gamma, const float* beta, double eps, bool relu,
                               float* grad_y, float* grad_gamma, float* grad_beta);
+
+void pooled_rows_backward(const float* coef, const Index* argmax, const Index* offsets,
+                          Index segments, const float* x, Index t, Index c_in, const float* w,
+                          Index c, float* grad_x, float* grad_w);
 
 }  // namespace det6d

@@ -31,7 +31,9 @@ on CPU float32 tensors the memory-bound steps run as C++ kernels with a backward
 (:class:`BatchNormRows`: train-mode BatchNorm + ReLU in two passes forward and two backward, the
 ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one call, the gradient rows
 written in one pass; :class:`HoistedGather`: ``P[src] - Q[seg]`` in one pass, its backward an
-index-add and a per-segment sum). The torch ops they replace (batch_norm, relu and their
+index-add and a per-segment sum; :class:`LinearBatchNormMax`: a pooled last layer's matmul,
+BatchNorm and segment max, whose backward never forms the dense (T, C_out) gradient — see there).
+The torch ops they replace (batch_norm, relu and their
 backwards, zero fills, index_select / index_add, scatter_reduce) each make a full (T, C) pass.
 Eval-mode BatchNorm, float64, bfloat16 (autocast), CUDA, Sync / RowSync BatchNorm and anything
 unusual take the torch path unchanged; segment max and the gather are exact, so eval outputs do not
@@ -61,6 +63,7 @@ __all__ = [
     "SegmentMaxFused",
     "HoistedGather",
     "BatchNormRows",
+    "LinearBatchNormMax",
     "segment_max",
     "hoisted_gather",
     "batch_norm_rows",
@@ -338,12 +341,109 @@ class BatchNormRows(torch.autograd.Function):
         return torch.from_numpy(gy), torch.from_numpy(gw), torch.from_numpy(gb), None, None
 
 
+class LinearBatchNormMax(torch.autograd.Function):
+    """``segment_max(BN(x @ wᵀ))`` for the last block of a shared MLP (train-mode BatchNorm
+    without ReLU; the ReLU comes after the max): the forward is the three kernels of the plain path
+    (torch's matmul, ``_ext.batch_norm_rows_train``, ``_ext.segment_max`` with arg-max rows), the
+    same bits. Why a Function of its own: only the S · C arg-max entries of the BN output receive
+    a gradient (g), so with a = γ/σ, x̂ = (z − μ)/σ and the per-channel means m1 = Σg / T,
+    m2 = Σ g·x̂ / T (both over the arg-max entries only), BatchNorm's backward is
+
+        dz = a·dy − a·m1 − a·m2·x̂ = a·dy + 1·vᵀ + z·diag(d2),
+        v = a·(m2·μ/σ − m1),  d2 = −a·m2/σ,  z = x·wᵀ,
+
+    and so dx = (a·dy)·w + 1·(v·w)ᵀ + x·(wᵀ·diag(d2)·w) and dw = (a·dy)ᵀ·x + v·(1ᵀx) +
+    diag(d2)·w·(xᵀx), where the (a·dy) products are sparse (``_ext.pooled_rows_backward``:
+    S · C rows of C_in) and the dense work is two T × C_in × C_in products (xᵀx and x·K) instead
+    of two T × C_in × C (dx and dw of the plain path) — half of it for the head's 512 → 1024
+    layer — and no (T, C) gradient is ever written. Only x, w, the (S, C) arg-max rows and their
+    z values and the statistics are kept for the backward. Rounding differs from the plain path's
+    backward (different association of the same sums): gradients agree to float32 tolerance
+    (tests/test_train_kernels.py)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
+                eps: float, offsets: torch.Tensor):
+        z = x @ w.t()
+        y, mean, var = _cext.batch_norm_rows_train(_np(z), _np(gamma), _np(beta), float(eps),
+                                                   False)
+        out, arg = _cext.segment_max(y, offsets.numpy(), None, True)
+        arg_t = torch.from_numpy(arg)
+        z_arg = z.gather(0, arg_t.clamp(min=0))  # z at the arg-max rows (empty segments: row 0)
+        mean_t, var_t = torch.from_numpy(mean), torch.from_numpy(var)
+        ctx.save_for_backward(x, w, gamma, arg_t, z_arg, offsets, mean_t, var_t)
+        ctx.eps = float(eps)
+        ctx.mark_non_differentiable(mean_t, var_t)
+        return torch.from_numpy(out), mean_t, var_t
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad, _grad_mean, _grad_var):
+        x, w, gamma, arg, z_arg, offsets, mean, var = ctx.saved_tensors
+        t = x.shape[0]
+        g = grad.double().masked_fill(arg < 0, 0.0)        # (S, C); empty segments: no gradient
+        inv = 1.0 / torch.sqrt(var + ctx.eps)              # 1/σ, float64 (C,)
+        xhat = (z_arg.double() - mean) * inv               # x̂ at the arg-max rows
+        sg, sgx = g.sum(0), (g * xhat).sum(0)              # Σ g, Σ g·x̂ = grad beta, grad gamma
+        a = gamma.double() * inv
+        m1, m2 = sg / t, sgx / t
+        v = (a * (m2 * mean * inv - m1)).float()           # (C,)
+        d2 = (-a * m2 * inv).float()                       # (C,)
+        coef = (g * a).float()
+        gx, gw = _cext.pooled_rows_backward(_np(coef), arg.numpy(), offsets.numpy(), _np(x),
+                                            _np(w))
+        gx, gw = torch.from_numpy(gx), torch.from_numpy(gw)
+        gx.addmm_(x, (w.t() * d2) @ w).add_(v @ w)         # + x·(wᵀ diag(d2) w) + 1·(v·w)ᵀ
+        gw.add_(d2[:, None] * (w @ (x.t() @ x))).add_(v[:, None] * x.sum(0))
+        return gx, gw, sgx.float(), sg.float(), None, None
+
+
+def linear_bn_max(x: torch.Tensor, conv: nn.Module, bn: nn.Module,
+                  groups: "RaggedGroups") -> Optional[torch.Tensor]:
+    """``segment_max(BN(x @ wᵀ))`` through :class:`LinearBatchNormMax` where it applies (fused
+    kernels, no autocast, train-mode BN of the fused kind, gradients wanted, C_out > C_in: only
+    then is its backward less work), with BatchNorm's running-statistics bookkeeping; None
+    elsewhere (the caller takes the plain path)."""
+    w = _weight(conv)
+    # autocast would run the Function's matmul in bf16, which the float32 kernels do not take
+    if not (torch.is_grad_enabled() and not torch.is_autocast_enabled("cpu")
+            and conv.bias is None and _fused_groups(groups) and _fused(x, w)
+            and w.shape[0] > w.shape[1] and _fused_bn(bn, x)):
+        return None
+    factor = _count_batch(bn)
+    out, mean, var = LinearBatchNormMax.apply(x, w.contiguous(), bn.weight, bn.bias, bn.eps,
+                                              groups.offsets)
+    _update_running(bn, mean, var, x.shape[0], factor)
+    return out
+
+
 def _fused_bn(bn: nn.Module, x: torch.Tensor) -> bool:
     """The cases BatchNormRows covers: train mode, affine float32 CPU, (R >= 2, C) rows, and a
     BatchNorm of torch's own (not a subclass that overrides the computation)."""
     return (bn.training and bn.affine and x.ndim == 2 and x.shape[0] > 1
             and type(bn) in (nn.BatchNorm1d, nn.BatchNorm2d) and _fused(x, bn.weight, bn.bias)
             and (bn.running_mean is None or _fused(bn.running_mean, bn.running_var)))
+
+
+def _count_batch(bn: nn.Module) -> float:
+    """``_BatchNorm.forward``'s bookkeeping: counts the batch; returns the running-average
+    factor."""
+    factor = 0.0 if bn.momentum is None else bn.momentum
+    if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
+        bn.num_batches_tracked.add_(1)
+        factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+    return factor
+
+
+def _update_running(bn: nn.Module, mean: torch.Tensor, var: torch.Tensor, n: int,
+                    factor: float) -> None:
+    """Running statistics as torch's CPU kernel updates them: ``f · batch + (1 − f) · running``
+    in float64, the unbiased variance into ``running_var`` (mean, var: the kernels' float64)."""
+    if bn.track_running_stats and bn.running_mean is not None:
+        with torch.no_grad():
+            rm, rv = bn.running_mean, bn.running_var
+            rm.copy_(mean * factor + rm.double() * (1.0 - factor))
+            rv.copy_(var * (n / (n - 1)) * factor + rv.double() * (1.0 - factor))
 
 
 def batch_norm_rows(bn: nn.Module, x: torch.Tensor, relu: bool = False) -> torch.Tensor:
@@ -361,18 +461,10 @@ def batch_norm_rows(bn: nn.Module, x: torch.Tensor, relu: bool = False) -> torch
         return F.relu(bn(x), inplace=True) if relu else bn(x)
     if not isinstance(bn, nn.modules.batchnorm._BatchNorm):
         raise TypeError(f"bn: expected a BatchNorm module, got {type(bn).__name__}")
-    factor = 0.0 if bn.momentum is None else bn.momentum
-    if bn.training and bn.track_running_stats and bn.num_batches_tracked is not None:
-        bn.num_batches_tracked.add_(1)
-        factor = 1.0 / float(bn.num_batches_tracked) if bn.momentum is None else bn.momentum
+    factor = _count_batch(bn)
     if _fused_bn(bn, x):
         out, mean, var = BatchNormRows.apply(x, bn.weight, bn.bias, bn.eps, relu)
-        if bn.track_running_stats and bn.running_mean is not None:
-            n = x.shape[0]
-            with torch.no_grad():
-                rm, rv = bn.running_mean, bn.running_var
-                rm.copy_(mean * factor + rm.double() * (1.0 - factor))
-                rv.copy_(var * (n / (n - 1)) * factor + rv.double() * (1.0 - factor))
+        _update_running(bn, mean, var, x.shape[0], factor)
         return out
     use_batch = bn.training or (bn.running_mean is None and bn.running_var is None)
     track = not bn.training or bn.track_running_stats
@@ -436,6 +528,10 @@ def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tenso
     n_blocks = len(mods) // 3
     for i in range(n_blocks):
         conv, bn = mods[3 * i], mods[3 * i + 1]
+        if i + 1 == n_blocks and i:
+            pooled = linear_bn_max(h, conv, bn, groups)
+            if pooled is not None:
+                return F.relu(pooled)
         if i:
             h = h @ _weight(conv).t()
         # the last block's ReLU comes after the max (max relu(y) = relu(max y))
