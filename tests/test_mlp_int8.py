@@ -72,7 +72,10 @@ def make_case(rng, n=40, m=9, k=6, widths=(13, 20, 37), spread=1.0):
 
 @pytest.mark.parametrize(
     "widths,k",
-    [((13, 20, 37), 6), ((16, 16, 32), 8), ((3, 8), 4), ((24, 5, 7, 17), 5), ((40, 33), 3)],
+    # widths cover every panel walk: pairs of 16-column panels (32, 33, 80), a lone 16-column panel
+    # after pairs (48, 80), 8-column tails (20, 37, 33), narrow layers (5, 7, 8)
+    [((13, 20, 37), 6), ((16, 16, 32), 8), ((3, 8), 4), ((24, 5, 7, 17), 5), ((40, 33), 3),
+     ((21, 48, 80), 9)],
 )
 def test_matches_numpy_emulation_bit_for_bit(widths, k):
     rng = np.random.default_rng(sum(widths) + k)
@@ -178,4 +181,4 @@ def test_bad_arguments_name_themselves():
 
 
 def test_path_is_reported():
-    assert ops.mlp_int8_path() in ("avx2", "portable")
+    assert ops.mlp_int8_path() in ("avx512-vnni", "avx2", "portable")

@@ -18,8 +18,9 @@ pytestmark = pytest.mark.skipif(
     NAME not in zoo.list() or zoo.path(NAME).parent != zoo.PACKAGE_DIR,
     reason="the package ships no det6d_car_sim artifact",
 )
-FAST = ops.mlp_int8_path() == "avx2"
-AUTO_INT8 = FAST and _ext.cpu_isa() == "avx2"  # auto keeps fp32 on AVX-512 (int8 not measured there)
+FAST = ops.mlp_int8_path() != "portable"
+# auto: int8 where it was measured faster (VNNI kernel, or AVX2 int8 against AVX2 fp32)
+AUTO_INT8 = ops.mlp_int8_path() == "avx512-vnni" or (FAST and _ext.cpu_isa() == "avx2")
 # The calibration runs the fp32 Detector (no ISA-specific code of its own): the DET6D_ISA=portable
 # rerun of the suite, where every run is several times slower, leaves it to the default run.
 needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the int8 kernel runs")

@@ -2,8 +2,9 @@
 // mode", for the arithmetic). Same walk as the fp32 op (mlp_blocks.h): a worker gathers a block of
 // rows, quantises them to u7 on the way, runs every layer on the block and max-pools the last one
 // into the output rows. Rows are u8 with a stride that is a multiple of 8 (zero padded), weights s8
-// packed in panels of <= 16 columns, k in octets: for every octet and group of 8 columns, 32 bytes
-// of k 0..3 and 32 bytes of k 4..7, each column's 4 weights adjacent — the vpmaddubsw layout.
+// packed in panels of <= 16 columns, k in octets: for every octet, the quads k 0..3 then k 4..7,
+// each quad 32 bytes per group of 8 columns, each column's 4 weights adjacent — the vpmaddubsw
+// layout of one ymm per group, and for a 16-column panel one zmm per quad (vpdpbusd).
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -29,6 +30,7 @@ namespace {
 constexpr int kGroup = 8;       // columns per int32 vector group
 constexpr int kPanelGroups = 2; // groups per panel (16 columns)
 constexpr int kTileRows = 3;    // rows per register tile (3 x 2 groups: 6 accumulators)
+constexpr int kTileRowsVnni = 6;  // AVX512-VNNI: 6 rows x 2 panels of 16 columns: 12 zmm accumulators
 constexpr Index kTargetRows = 96;
 constexpr float kActMax = static_cast<float>(kInt8ActMax);
 
@@ -96,7 +98,7 @@ PackedLayer8 pack8(const DenseLayer& l, float s_in) {
             for (int kk = 0; kk < 4; ++kk) {
               const Index k = 8 * o + 4 * h + kk;
               const Index col = p.col0[q] + kGroup * v + c;
-              w[((o * g + v) * 2 + h) * 32 + c * 4 + kk] =
+              w[((o * 2 + h) * g + v) * 32 + c * 4 + kk] =
                   k < l.cin && col < l.cout ? p.wq[static_cast<size_t>(k * l.cout + col)] : 0;
             }
           }
@@ -132,7 +134,7 @@ void tile8_scalar(const Tile8& t, int rows, int groups) {
       std::int32_t acc = 0;
       for (Index o = 0; o < t.octets; ++o) {
         for (int h = 0; h < 2; ++h) {
-          const std::int8_t* w = t.w + ((o * groups + v) * 2 + h) * 32 + cc * 4;
+          const std::int8_t* w = t.w + ((o * 2 + h) * groups + v) * 32 + cc * 4;
           for (int kk = 0; kk < 4; ++kk) acc += std::int32_t{x[8 * o + 4 * h + kk]} * w[kk];
         }
       }
@@ -203,9 +205,9 @@ void tile8_avx2(const Tile8& t) {
         // the weights are memory operands: held in registers they pushed the 4 x 2 accumulators
         // out to the stack
         const __m256i s = _mm256_add_epi16(
-            _mm256_maddubs_epi16(b0, _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 64))),
+            _mm256_maddubs_epi16(b0, _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32))),
             _mm256_maddubs_epi16(b1, _mm256_load_si256(
-                                         reinterpret_cast<const __m256i*>(w + v * 64 + 32))));
+                                         reinterpret_cast<const __m256i*>(w + (NV + v) * 32))));
         acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(s, ones));
       }
     }
@@ -276,6 +278,100 @@ void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
 }
 
 #pragma GCC pop_options
+
+// ---- AVX512-VNNI path ---------------------------------------------------------------------------
+// vpdpbusd sums 4 u8 x s8 products into each int32 lane in one instruction (the AVX2 path needs
+// vpmaddubsw + vpaddw + vpmaddwd for the same), 16 columns per zmm: one zmm per quad of a 16-column
+// panel in the layout above. The int32 sums are exact on both paths and the float32 epilogue is the
+// same operations in the same order, so the two paths give the same bits.
+
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma")
+
+inline __m512i bcast4_512(const std::uint8_t* p) {
+  std::int32_t v;
+  std::memcpy(&v, p, 4);
+  return _mm512_set1_epi32(v);
+}
+
+// RT rows against NP consecutive 16-column panels (panel p's weights at t.w + p * pstride).
+template <int RT, int NP>
+void tile8_vnni(const Tile8& t, Index pstride) {
+  __m512i acc[RT][NP];
+  for (int r = 0; r < RT; ++r) {
+    for (int p = 0; p < NP; ++p) acc[r][p] = _mm512_setzero_si512();
+  }
+  const std::int8_t* w = t.w;
+  for (Index o = 0; o < t.octets; ++o, w += 128) {
+    __m512i w0[NP], w1[NP];
+    for (int p = 0; p < NP; ++p) {
+      w0[p] = _mm512_loadu_si512(w + p * pstride);
+      w1[p] = _mm512_loadu_si512(w + p * pstride + 64);
+    }
+    for (int r = 0; r < RT; ++r) {
+      const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
+      const __m512i b0 = bcast4_512(x), b1 = bcast4_512(x + 4);
+      for (int p = 0; p < NP; ++p) {
+        acc[r][p] = _mm512_dpbusd_epi32(acc[r][p], b0, w0[p]);
+        acc[r][p] = _mm512_dpbusd_epi32(acc[r][p], b1, w1[p]);
+      }
+    }
+  }
+  const __m512 zero = _mm512_setzero_ps();
+  __m512 y[RT][NP];
+  for (int p = 0; p < NP; ++p) {
+    const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p);
+    const __m512 bi = _mm512_loadu_ps(t.bias + 16 * p);
+    for (int r = 0; r < RT; ++r) {
+      const __m512 prod = _mm512_mul_ps(_mm512_cvtepi32_ps(acc[r][p]), mu);
+      y[r][p] = _mm512_max_ps(_mm512_add_ps(prod, bi), zero);  // NaN -> 0 (second operand)
+    }
+  }
+  if (t.orow == nullptr) {
+    const __m512 inv = _mm512_set1_ps(t.inv), top = _mm512_set1_ps(kActMax);
+    for (int r = 0; r < RT; ++r) {
+      for (int p = 0; p < NP; ++p) {
+        const __m512 s = _mm512_min_ps(_mm512_mul_ps(y[r][p], inv), top);
+        _mm_storeu_si128(reinterpret_cast<__m128i*>(t.y + r * t.ldy + 16 * p),
+                         _mm512_cvtusepi32_epi8(_mm512_cvtps_epi32(s)));
+      }
+    }
+    return;
+  }
+  __m256 y8[RT][2 * NP];  // the pooling helper walks 8-column groups
+  for (int r = 0; r < RT; ++r) {
+    for (int p = 0; p < NP; ++p) {
+      y8[r][2 * p] = _mm512_castps512_ps256(y[r][p]);
+      y8[r][2 * p + 1] =
+          _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(y[r][p]), 1));
+    }
+  }
+  for (int v = 0; v < 2 * NP; ++v) {
+    const int left = t.ncols - v * kGroup;
+    if (left <= 0) break;
+    detail::pool_runs8(t.orow, &y8[0][v], 2 * NP, RT, v * kGroup, left);
+  }
+}
+
+using TileVnniFn = void (*)(const Tile8&, Index);
+
+template <int NP>
+TileVnniFn pick_rows_vnni(int rows) {
+  switch (rows) {
+    case 1: return &tile8_vnni<1, NP>;
+    case 2: return &tile8_vnni<2, NP>;
+    case 3: return &tile8_vnni<3, NP>;
+    case 4: return &tile8_vnni<4, NP>;
+    case 5: return &tile8_vnni<5, NP>;
+    default: return &tile8_vnni<6, NP>;
+  }
+}
+
+void tile8_run_vnni(const Tile8& t, int rows, int panels, Index pstride) {
+  (panels == 1 ? pick_rows_vnni<1>(rows) : pick_rows_vnni<2>(rows))(t, pstride);
+}
+
+#pragma GCC pop_options
 #endif  // DET6D_MLP8_X86
 
 bool use_avx2() {
@@ -286,9 +382,25 @@ bool use_avx2() {
 #endif
 }
 
+// AVX512-VNNI where the dispatch allows AVX-512 (DET6D_ISA=avx2 turns it off with the fp32 ones).
+bool use_vnni() {
+#ifdef DET6D_MLP8_X86
+  static const bool has = [] {
+    __builtin_cpu_init();
+    return __builtin_cpu_supports("avx512vnni") && __builtin_cpu_supports("avx512bw") &&
+           __builtin_cpu_supports("avx512vl");
+  }();
+  return has && cpu_isa() == Isa::kAvx512;
+#else
+  return false;
+#endif
+}
+
 }  // namespace
 
-const char* mlp_int8_path() { return use_avx2() ? "avx2" : "portable"; }
+const char* mlp_int8_path() {
+  return use_vnni() ? "avx512-vnni" : use_avx2() ? "avx2" : "portable";
+}
 
 struct PackedMlpInt8::Impl {
   Index c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
@@ -350,7 +462,7 @@ struct Int8Worker {
   Index c0, ld0, c_last;
   const std::vector<PackedLayer8>* layers;
   const std::vector<float>* inv;  // 1 / s_l
-  bool avx2;
+  bool avx2, vnni;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
 
@@ -392,7 +504,29 @@ struct Int8Worker {
         t.ldy = p.ld;
         t.inv = last ? 0.f : (*inv)[l + 1];
         t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
-        float* shifted[kTileRows];
+        float* shifted[kTileRowsVnni];
+#ifdef DET6D_MLP8_X86
+        if (vnni && g == 2) {
+          // two panels per tile where the next one is full too: the row broadcasts serve 32 columns
+          const int np = q + 1 < p.groups.size() && p.groups[q + 1] == 2 ? 2 : 1;
+          t.ncols = static_cast<int>(std::min<Index>(16 * np, p.cout - p.col0[q]));
+          const Index pstride = t.octets * 128;
+          for (Index r0 = 0; r0 < rows; r0 += kTileRowsVnni) {
+            const int rt = static_cast<int>(std::min<Index>(kTileRowsVnni, rows - r0));
+            t.x = x + r0 * ldx;
+            t.y = hout + r0 * p.ld + p.col0[q];
+            if (last) {
+              for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
+              t.orow = shifted;
+            } else {
+              t.orow = nullptr;
+            }
+            tile8_run_vnni(t, rt, np, pstride);
+          }
+          q += np - 1;
+          continue;
+        }
+#endif
         for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
           const int rt = static_cast<int>(std::min<Index>(kTileRows, rows - r0));
           t.x = x + r0 * ldx;
@@ -437,6 +571,7 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
     w.layers = &im.layers;
     w.inv = &im.inv;
     w.avx2 = use_avx2();
+    w.vnni = use_vnni();
     // written before read: the gather pads the rows, the tiles write every padded column
     w.xbuf.reset(cap * im.ld0);
     w.hbuf[0].reset(cap * im.max_ld);

@@ -100,7 +100,9 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 // 32512 < 32767, so nothing saturates and the int32 sums are the exact dot products whatever the
 // order. That int16 stage is why 7 bits and not 8: it halves the widening instructions against a
 // u8 x s7 scheme (2.0x the FMA rate in a register-only loop on the Zen 3 EPYC, against 1.3x;
-// benchmarks/README.md, "Design measurements"). AVX-512 machines run the AVX2 kernel.
+// benchmarks/README.md, "Design measurements"). Where AVX512-VNNI runs (DET6D_ISA allowing
+// AVX-512), vpdpbusd sums four u8 x s8 products straight into int32 — exact for any 8-bit range —
+// on 16 columns per instruction; same sums, same epilogue, same bits as the AVX2 kernel.
 constexpr int kInt8ActMax = 127;
 constexpr int kInt8WeightMax = 64;
 
@@ -134,7 +136,8 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlpInt8& mlp, float* out);
 
-// "avx2" or "portable": the int8 kernel this process runs (cpu_isa(), capped by DET6D_ISA).
+// "avx512-vnni", "avx2" or "portable": the int8 kernel this process runs (cpu_isa() and the
+// CPU's AVX512-VNNI / BW / VL, capped by DET6D_ISA).
 const char* mlp_int8_path();
 
 // Per-centre hoisted terms of a first layer: out (M, C)[m, c] = (x_m * wx[0, c] + y_m * wx[1, c])

@@ -231,8 +231,8 @@ def center_terms(xyz, wx) -> np.ndarray:
 
 
 def mlp_int8_path() -> str:
-    """``"avx2"`` or ``"portable"``: the int8 kernel on this CPU (``DET6D_ISA`` caps it; both give
-    the same bits)."""
+    """``"avx512-vnni"``, ``"avx2"`` or ``"portable"``: the int8 kernel on this CPU (``DET6D_ISA``
+    caps it; all give the same bits)."""
     return str(_ext.mlp_int8_path())
 
 

@@ -195,8 +195,9 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``), ``"auto"`` (int8 where the artifact has a calibration and the
-        CPU runs AVX2 but not AVX-512 kernels — where int8 was measured faster —, else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
+        int32 sums; ``det6d/mlp.h``), ``"auto"`` (int8 where the artifact has a calibration and int8
+        was measured faster: the AVX512-VNNI kernel, or the AVX2 one on a CPU whose fp32 kernels
+        are AVX2 too; else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
         falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
         ``Detections.precision`` say what ran.
@@ -433,12 +434,15 @@ class Detector:
                 "precision: 'bf16' needs AVX512-BF16 / AMX-BF16 kernels, which det6d_rt does not "
                 f"have yet (this CPU runs the {ops.mlp_int8_path()} int8 kernel); use 'int8' or "
                 "'fp32'")
-        fast = ops.mlp_int8_path() == "avx2"
+        fast = ops.mlp_int8_path() != "portable"
         cal = load_calibration(self.manifest)
         if precision == "auto":
-            # int8 is measured faster where fp32 runs the 8-lane AVX2 kernels; on AVX-512 CPUs fp32
-            # runs 16 lanes while int8 still runs its AVX2 kernel: not measured, so fp32 there
-            if cal is None or not fast or not self._fused or K.cpu_isa() == "avx512":
+            # int8 is measured faster with its AVX2 kernel against 8-lane fp32 (EPYC: 0.58x) and
+            # with its AVX512-VNNI kernel against 16-lane fp32 (Xeon: 0.60x); an AVX-512 CPU
+            # without VNNI would pit the AVX2 int8 kernel against 16-lane fp32: not measured, fp32
+            path = ops.mlp_int8_path()
+            measured = path == "avx512-vnni" or (path == "avx2" and K.cpu_isa() == "avx2")
+            if cal is None or not measured or not self._fused:
                 return "fp32"
         else:
             if cal is None:
