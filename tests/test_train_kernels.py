@@ -588,3 +588,35 @@ def test_eval_outputs_do_not_depend_on_the_kernels():
             outs[kind] = ragged.ragged_mlp_max(seq, x, c, g)
     assert torch.equal(outs["fused"], outs["torch"])
     assert (outs["fused"][1] == 0).all() and (outs["fused"] != 0).any()
+
+
+def test_batch_norm_rows_takes_bf16_autocast_rows_into_the_fused_kernel(monkeypatch):
+    """``--amp bf16``: autocast's matmul hands bf16 rows to BatchNorm; the fused kernel
+    normalises them in float32 (out, running statistics and gradients as the float64 loop
+    reference of the same rows) and the gradient flows back to the bf16 rows."""
+    rng = np.random.default_rng(31)
+    x = torch.from_numpy(rng.normal(1.0, 2.0, size=(200, 6)).astype(np.float32)).bfloat16()
+    x.requires_grad_()
+    bn = _bn(6, rng)
+    rm0, rv0 = bn.running_mean.clone(), bn.running_var.clone()
+    calls = []
+    real = ragged.BatchNormRows.apply
+    monkeypatch.setattr(ragged.BatchNormRows, "apply",
+                        lambda *a: calls.append(a[0].dtype) or real(*a))
+    go = rng.normal(size=(200, 6))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = ragged.batch_norm_rows(bn, x, relu=True)
+    out.backward(torch.from_numpy(go.astype(np.float32)))
+    assert calls == [torch.float32] and out.dtype == torch.float32
+    rows = x.detach().float().numpy()
+    ref, mean, var, dy, dw, db = _bn_ref(rows, bn.weight.detach().numpy(),
+                                         bn.bias.detach().numpy(), bn.eps, True, go)
+    np.testing.assert_allclose(out.detach().numpy(), ref, rtol=1e-5, atol=1e-5)
+    assert x.grad.dtype == torch.bfloat16
+    # the gradient is rounded to bf16 on its way back: 8 bits of mantissa
+    np.testing.assert_allclose(x.grad.float().numpy(), dy, rtol=1e-2, atol=1e-2 * np.abs(dy).max())
+    np.testing.assert_allclose(bn.weight.grad.numpy(), dw, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(bn.bias.grad.numpy(), db, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(bn.running_mean.numpy(), 0.9 * rm0.numpy() + 0.1 * mean, rtol=1e-5)
+    np.testing.assert_allclose(bn.running_var.numpy(),
+                               0.9 * rv0.numpy() + 0.1 * var * 200 / 199, rtol=1e-5)

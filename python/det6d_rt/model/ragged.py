@@ -462,6 +462,12 @@ def batch_norm_rows(bn: nn.Module, x: torch.Tensor, relu: bool = False) -> torch
     if not isinstance(bn, nn.modules.batchnorm._BatchNorm):
         raise TypeError(f"bn: expected a BatchNorm module, got {type(bn).__name__}")
     factor = _count_batch(bn)
+    if (x.dtype == torch.bfloat16 and _kernels[0] == "fused" and x.device.type == "cpu"
+            and torch.is_autocast_enabled("cpu")):
+        # bf16 autocast ran the matmul in bf16 (AMX / AVX512-BF16: most of the step); the
+        # statistics and the normalisation stay float32 in the fused kernel, the next matmul
+        # casts back. On the Xeon this keeps the fused kernels' gain under --amp bf16.
+        x = x.float()
     if _fused_bn(bn, x):
         out, mean, var = BatchNormRows.apply(x, bn.weight, bn.bias, bn.eps, relu)
         _update_running(bn, mean, var, x.shape[0], factor)
