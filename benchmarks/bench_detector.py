@@ -214,7 +214,7 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
     except OSError:
         pass
     print(f"\nprecision modes on {cpu}: CPU path {_ext.cpu_isa()}, int8 kernel "
-          f"{ops.mlp_int8_path()}; ran {ran}")
+          f"{ops.mlp_int8_path()}, bf16 kernel {ops.mlp_bf16_path()}; ran {ran}")
     walls = {m: [] for m in dets}
     stages = {m: [] for m in dets}
     res = {}
@@ -228,6 +228,7 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
             stages[m].append(r.timings)
     mlp_flops = sum(v for k, v in flops.items() if k.endswith("_mlp"))
     rows, out = [], {"cpu": cpu, "cpu_isa": _ext.cpu_isa(), "int8_path": ops.mlp_int8_path(),
+                     "bf16_path": ops.mlp_bf16_path(),
                      "ran": ran, "modes": {}}
     base = float(np.median(walls["fp32"]))
     for m in dets:

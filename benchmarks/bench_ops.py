@@ -426,10 +426,11 @@ _MLP_CASES = [
 
 
 def section_mlp(ctx) -> List[Dict]:
-    """The fused MLP op, fp32 vs its int8 mode (ops.pack_mlp_int8), same groups and weights.
+    """The fused MLP op, fp32 vs its int8 and bf16 modes (ops.pack_mlp_int8 / pack_mlp_bf16), same
+    groups and weights.
 
-    Activation scales from the fp32 rows' own maxima; the int8 result is checked close to fp32
-    (< 3 % of the output range) before timing."""
+    Activation scales from the fp32 rows' own maxima; the int8 and bf16 results are checked close
+    to fp32 (< 3 % of the output range) before timing."""
     rng = np.random.default_rng(0)
     rows = []
     reps = 3 if ctx["quick"] else 11
@@ -446,25 +447,29 @@ def section_mlp(ctx) -> List[Dict]:
         for wt, b in zip(ws, bs):
             scales.append(x.max() / ops.mlp.INT8_ACT_MAX)
             x = np.maximum(x @ wt + b, 0)
-        p32, p8 = ops.pack_mlp(ws, bs), ops.pack_mlp_int8(ws, bs, np.asarray(scales, F32))
-        ref = ops.mlp_max_hoisted(pt, ct, idx, cnt, p32)
-        err = float(np.abs(ops.mlp_max_hoisted(pt, ct, idx, cnt, p8) - ref).max()
-                    / max(float(np.abs(ref).max()), 1e-30))
-        if err > 0.03:
-            raise AssertionError(f"{name}: int8 deviates {err:.3f} of the output range")
+        packed = {"fp32": ops.pack_mlp(ws, bs),
+                  "int8": ops.pack_mlp_int8(ws, bs, np.asarray(scales, F32)),
+                  "bf16": ops.pack_mlp_bf16(ws, bs)}
+        path = {"fp32": "", "int8": f" ({ops.mlp_int8_path()})",
+                "bf16": f" ({ops.mlp_bf16_path()})"}
+        ref = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed["fp32"])
+        dev = {"fp32": 0.0}
+        for mode in ("int8", "bf16"):
+            dev[mode] = float(np.abs(ops.mlp_max_hoisted(pt, ct, idx, cnt, packed[mode]) - ref).max()
+                              / max(float(np.abs(ref).max()), 1e-30))
+            if dev[mode] > 0.03:
+                raise AssertionError(f"{name}: {mode} deviates {dev[mode]:.3f} of the output range")
         flops = 2.0 * cnt.sum() * sum(a * b for a, b in zip(w, w[1:]))
         for threads in (1, 2) if _cores() >= 2 else (1,):
             t = {}
-            for mode, packed in (("fp32", p32), ("int8", p8)):
+            for mode, p in packed.items():
                 t[mode] = _with_threads(threads, lambda: timeit(
-                    lambda: ops.mlp_max_hoisted(pt, ct, idx, cnt, packed), repeats=reps))
-            for mode in ("fp32", "int8"):
+                    lambda: ops.mlp_max_hoisted(pt, ct, idx, cnt, p), repeats=reps))
+            for mode in packed:
                 ms = t[mode]["median_ms"]
-                rows.append(dict(section="mlp", case=name, impl=f"fused {mode}"
-                                 + (f" ({ops.mlp_int8_path()})" if mode == "int8" else ""),
+                rows.append(dict(section="mlp", case=name, impl=f"fused {mode}{path[mode]}",
                                  threads=threads, ms=ms, **{"G(FL)OP/s": flops / ms / 1e6},
-                                 vs_fp32=ms / t["fp32"]["median_ms"],
-                                 max_dev=err if mode == "int8" else 0.0))
+                                 vs_fp32=ms / t["fp32"]["median_ms"], max_dev=dev[mode]))
     return rows
 
 

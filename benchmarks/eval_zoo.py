@@ -392,8 +392,8 @@ def main(argv=None) -> int:
                     "(default: OUT's folder, else DATA, /ap_vs_slope.png)")
     ap.add_argument("--max-frames", type=int, help="first N frames of every set (smoke tests)")
     ap.add_argument("--threads", type=int, default=None, help="Detector threads (default: all)")
-    ap.add_argument("--precision", default="fp32", choices=["fp32", "int8", "auto"],
-                    help="Detector(precision=...) (int8: the artifact's calibration)")
+    ap.add_argument("--precision", default="fp32", choices=["fp32", "int8", "bf16", "auto"],
+                    help="Detector(precision=...) (int8: the artifact's calibration; bf16: AMX)")
     ap.add_argument("--out", type=Path, help="write the markdown table here")
     ap.add_argument("--card", type=Path, help="a model card (README.md) whose section between "
                     f"'{CARD_BEGIN}' and '{CARD_END}' is replaced by the table (appended when "

@@ -627,6 +627,8 @@ def test_info_prints_versions_cpu_simd_threads(capsys):
     assert out["numpy"] == np.__version__
     assert f"FPS {_ext._fps_vector_width()} lanes" in out["simd"] and "fused MLP" in out["simd"]
     assert out["threads"].startswith(f"{_ext.hardware_threads()} hardware")
+    assert (f"int8 kernel: {_ext.mlp_int8_path()}, bf16 kernel: {_ext.mlp_bf16_path()}"
+            in out["precision"])
     assert out["cpu"] and out["det6d_rt"].startswith(__import__("det6d_rt").__version__)
 
 

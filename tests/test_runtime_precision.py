@@ -1,5 +1,5 @@
-"""Detector(precision=...): the int8 mode of the shipped model against its fp32 run, the calibration
-file (det6d_rt.runtime.quantize, det6d-rt calibrate) and every refusal."""
+"""Detector(precision=...): the int8 and bf16 modes of the shipped model against its fp32 run, the
+calibration file (det6d_rt.runtime.quantize, det6d-rt calibrate) and every refusal."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ pytestmark = pytest.mark.skipif(
 FAST = ops.mlp_int8_path() != "portable"
 # auto: int8 where it was measured faster (VNNI kernel, or AVX2 int8 against AVX2 fp32)
 AUTO_INT8 = ops.mlp_int8_path() == "avx512-vnni" or (FAST and _ext.cpu_isa() == "avx2")
+AMX = ops.mlp_bf16_path() == "amx-bf16"  # bf16 runs (and auto picks it) only on the AMX kernel
 # The calibration runs the fp32 Detector (no ISA-specific code of its own): the DET6D_ISA=portable
 # rerun of the suite, where every run is several times slower, leaves it to the default run.
 needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the int8 kernel runs")
@@ -29,7 +30,7 @@ needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the
 def _detector(artifact=NAME, precision="fp32", **kw):
     from det6d_rt import Detector
 
-    if precision == "int8" and not FAST:
+    if (precision == "int8" and not FAST) or (precision == "bf16" and not AMX):
         with pytest.warns(RuntimeWarning, match="running fp32"):
             return Detector(artifact, num_threads=2, precision=precision, **kw)
     return Detector(artifact, num_threads=2, precision=precision, **kw)
@@ -85,19 +86,50 @@ def test_int8_is_deterministic_and_differs_from_fp32(scene):
     assert not np.array_equal(ref.scores[:5], r1.scores[:5])  # it is quantised
 
 
-def test_auto_picks_int8_where_it_can(tmp_path):
-    assert _detector(precision="auto").precision == ("int8" if AUTO_INT8 else "fp32")
+def test_bf16_finds_the_same_cars_as_fp32_with_nearly_the_same_boxes(scene):
+    from det6d_rt.demo import match_ground_truth
+
+    ref = _run(_detector(), scene)
+    det = _detector(precision="bf16")
+    got = _run(det, scene)
+    assert det.precision == got.precision == ("bf16" if AMX else "fp32")
+    if not AMX:
+        return  # the fp32 fallback: the fp32 tests cover it
+    assert det.backends["head_mlp"] == "c++ fused bf16"
+    exp = json.loads((zoo.path(NAME) / "expected.json").read_text())["demo_scene"]
+    cars = scene.gt_names == "Car"
+    keep = got.scores >= exp["min_score"]
+    m = match_ground_truth(got.boxes[keep], got.scores[keep], scene.gt_boxes[cars],
+                           min_iou=exp["min_iou_bev"])
+    assert set(exp["found"]) <= {int(j) for j in m[m >= 0]}  # fp32's own bound, no entry of its own
+    # bf16 keeps float32's range: every confident fp32 box has a close twin (measured on the Xeon:
+    # kept-box IoU >= 0.93 on KITTI 000001, >= 0.99 on a simulated sloped scan)
+    a, b = ref.scores >= 0.3, got.scores >= 0.3
+    iou = ops.iou_bev(ref.boxes[a], got.boxes[b])
+    assert iou.shape[0] > 0 and np.all(iou.max(axis=1) >= 0.8)
+    assert np.median(iou.max(axis=1)) >= 0.97
+    j = iou.argmax(axis=1)
+    assert np.abs(ref.scores[a] - got.scores[b][j]).max() < 0.03
+    assert not np.array_equal(ref.scores[:5], got.scores[:5])  # it is rounded
+    r2 = _run(det, scene)
+    np.testing.assert_array_equal(got.boxes, r2.boxes)
+
+
+def test_auto_picks_the_fastest_mode_present(tmp_path):
+    want = "bf16" if AMX else "int8" if AUTO_INT8 else "fp32"
+    assert _detector(precision="auto").precision == want
     bare = tmp_path / "bare"
     shutil.copytree(zoo.path(NAME), bare, ignore=shutil.ignore_patterns("training"))
     (bare / "int8_calibration.json").unlink()
-    assert _detector(bare, precision="auto").precision == "fp32"
+    # bf16 needs no calibration
+    assert _detector(bare, precision="auto").precision == ("bf16" if AMX else "fp32")
 
 
 def test_refusals_name_the_argument_or_the_file(tmp_path):
     from det6d_rt import Detector
 
-    with pytest.raises(ValueError, match="precision: 'bf16' needs AVX512-BF16"):
-        Detector(NAME, precision="bf16")
+    with pytest.raises(ValueError, match="fused_mlp"):
+        Detector(NAME, precision="bf16", fused_mlp=set())
     with pytest.raises(ValueError, match="precision: expected one of"):
         Detector(NAME, precision="fp16")
     bare = tmp_path / "bare"

@@ -58,7 +58,14 @@ det6d::PackedMlpInt8 make_packed_int8(py::ssize_t c0, const py::list& weights,
                               act_scales.data());
 }
 
-// Shape checks and the call of either packed form (fp32 or int8: the same op).
+det6d::PackedMlpBf16 make_packed_bf16(py::ssize_t c0, const py::list& weights,
+                                      const py::list& biases) {
+  std::vector<CArray<float>> ws, bs;
+  const auto layers = dense_layers(c0, weights, biases, ws, bs);
+  return det6d::PackedMlpBf16(c0, layers.data(), static_cast<int>(layers.size()));
+}
+
+// Shape checks and the call of any packed form (fp32, int8 or bf16: the same op).
 template <class Packed>
 CArray<float> run_mlp_max(CArray<float> point_terms, CArray<float> center_terms,
                           CArray<std::int64_t> indices, CArray<std::int64_t> counts,
@@ -127,6 +134,14 @@ void bind_mlp(py::module_& m) {
           },
           py::arg("layer"), "(quantised weights (cin, cout) int8, column scales (cout,) float32)");
 
+  py::class_<det6d::PackedMlpBf16>(
+      m, "PackedMlpBf16",
+      "Dense ReLU layers rounded to bf16 and packed once for mlp_max_hoisted (immutable).")
+      .def(py::init(&make_packed_bf16), py::arg("c0"), py::arg("weights"), py::arg("biases"))
+      .def_property_readonly("in_width", &det6d::PackedMlpBf16::in_width)
+      .def_property_readonly("out_width", &det6d::PackedMlpBf16::out_width)
+      .def_property_readonly("num_layers", &det6d::PackedMlpBf16::num_layers);
+
   // One entry point for both packed forms (pybind11 overloads would hide the signature).
   m.def(
       "mlp_max_hoisted",
@@ -140,14 +155,19 @@ void bind_mlp(py::module_& m) {
           return run_mlp_max(point_terms, center_terms, indices, counts,
                              mlp.cast<const det6d::PackedMlpInt8&>(), out);
         }
-        throw py::type_error("mlp: expected a PackedMlp or PackedMlpInt8, got " +
+        if (py::isinstance<det6d::PackedMlpBf16>(mlp)) {
+          return run_mlp_max(point_terms, center_terms, indices, counts,
+                             mlp.cast<const det6d::PackedMlpBf16&>(), out);
+        }
+        throw py::type_error("mlp: expected a PackedMlp, PackedMlpInt8 or PackedMlpBf16, got " +
                              std::string(py::str(py::type::of(mlp).attr("__name__"))));
       },
       py::arg("point_terms").noconvert(), py::arg("center_terms").noconvert(),
       py::arg("indices").noconvert(), py::arg("counts").noconvert(), py::arg("mlp"),
       py::arg("out") = py::none(),
       "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
-      " -> (M, C_L) float32; a PackedMlpInt8 runs the int8 mode (det6d/mlp.h).");
+      " -> (M, C_L) float32; a PackedMlpInt8 runs the int8 mode, a PackedMlpBf16 the bf16 mode"
+      " (det6d/mlp.h).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {
@@ -164,7 +184,11 @@ void bind_mlp(py::module_& m) {
       py::arg("xyz").noconvert(), py::arg("wx").noconvert(),
       "Per-centre first-layer terms (x*wx[0] + y*wx[1]) + z*wx[2] -> (M, C) float32.");
   m.def("mlp_int8_path", &det6d::mlp_int8_path,
-        "'avx2' or 'portable': the int8 kernel of mlp_max_hoisted on this CPU (DET6D_ISA caps it).");
+        "'avx512-vnni', 'avx2' or 'portable': the int8 kernel of mlp_max_hoisted on this CPU "
+        "(DET6D_ISA caps it; all give the same bits).");
+  m.def("mlp_bf16_path", &det6d::mlp_bf16_path,
+        "'amx-bf16' or 'portable': the bf16 kernel of mlp_max_hoisted on this CPU (DET6D_ISA caps "
+        "it).");
   m.def("mlp_max_has_fast_path", &det6d::mlp_max_has_fast_path,
         "True when mlp_max_hoisted runs a vectorised (AVX-512 or AVX2) kernel on this CPU.");
 }

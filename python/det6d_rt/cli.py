@@ -119,8 +119,8 @@ def info() -> None:
         ("cpu", f"{_cpu_model()} ({platform.machine()}; {' '.join(isa) or 'no AVX2 / AVX-512'})"),
         ("simd", f"{kernels} kernels (FPS {w} lanes, {lanes.get(w, '?')}; ball query, fused "
                  f"MLP, loops)" + (f"; capped by DET6D_ISA={cap}" if cap else "")),
-        ("int8", f"fused MLP int8 kernel: {_ext.mlp_int8_path()} (Detector(precision='int8'); "
-                 "no bf16 kernels)"),
+        ("precision", f"fused MLP int8 kernel: {_ext.mlp_int8_path()}, bf16 kernel: "
+                      f"{_ext.mlp_bf16_path()} (Detector(precision='int8' | 'bf16' | 'auto'))"),
         ("threads", f"{_ext.hardware_threads()} hardware, {affinity} usable by this process, "
                     f"C++ ops now {_ext.get_num_threads()} (Detector(num_threads=...) sets it)"),
     ]
@@ -178,8 +178,9 @@ def _main(argv: Optional[List[str]] = None) -> int:
     p_demo.add_argument("--repeats", type=int, default=10, help="timed runs (medians are printed)")
     p_demo.add_argument("--top", type=int, default=15, help="detections to print")
     p_demo.add_argument("--ops", action="store_true", help="time the SA1 point ops only (no model)")
-    p_demo.add_argument("--precision", default="fp32", choices=["fp32", "int8", "auto"],
-                        help="MLP arithmetic (int8: the model's calibration; default fp32)")
+    p_demo.add_argument("--precision", default="fp32", choices=["fp32", "int8", "bf16", "auto"],
+                        help="MLP arithmetic (int8: the model's calibration; bf16: AMX; "
+                        "default fp32)")
     p_cal = sub.add_parser(
         "calibrate", help="write an artifact's int8 calibration (Detector(precision='int8')) "
                           "from the scans of a KITTI-layout folder")

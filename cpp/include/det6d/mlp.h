@@ -140,6 +140,46 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 // CPU's AVX512-VNNI / BW / VL, capped by DET6D_ISA).
 const char* mlp_int8_path();
 
+// ---- bf16 mode (AMX) ----------------------------------------------------------------------------
+//
+// The same op with bf16 operands: every row value (the gather's max(point_terms[j] -
+// center_terms[m], 0) and each hidden layer's max(y, 0)) and every weight rounded to bfloat16
+// (round to nearest even), products exact in float32 and summed in float32, then y = sum +
+// bias[c] in float32; the last layer max-pools max(y, 0) in float32 as the fp32 op does. No
+// calibration: bf16 keeps float32's range. On CPUs with AMX-BF16 (and AVX512-BF16 for the
+// epilogue's conversions; DET6D_ISA allowing AVX-512) the products run on the tile unit
+// (TDPBF16PS, 32 rows x 32 columns per step); elsewhere a portable loop sums the same products in
+// k order. The two paths round the float32 sums in different orders (not bit-identical; each is
+// deterministic for a given CPU kind), tests bound them against a float64 emulation.
+class PackedMlpBf16 {
+ public:
+  PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers);
+  ~PackedMlpBf16();
+  PackedMlpBf16(PackedMlpBf16&&) noexcept;
+  PackedMlpBf16& operator=(PackedMlpBf16&&) noexcept;
+  PackedMlpBf16(const PackedMlpBf16&) = delete;
+  PackedMlpBf16& operator=(const PackedMlpBf16&) = delete;
+  Index in_width() const;
+  Index out_width() const;
+  int num_layers() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+  friend void mlp_max_hoisted(const float*, Index, const float*, Index,
+                              const Index*, const Index*, Index,
+                              const PackedMlpBf16&, float*);
+};
+
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlpBf16& mlp, float* out);
+
+// "amx-bf16" or "portable": the bf16 kernel this process runs (AMX-TILE + AMX-BF16 +
+// AVX512-BF16 / BW / VL, the kernel's permission to use the tile registers granted, and
+// cpu_isa() AVX-512, which DET6D_ISA caps).
+const char* mlp_bf16_path();
+
 // Per-centre hoisted terms of a first layer: out (M, C)[m, c] = (x_m * wx[0, c] + y_m * wx[1, c])
 // + z_m * wx[2, c], each product and sum rounded to float32 in that order (the build uses
 // -ffp-contract=off), i.e. bit for bit numpy's (x * w0 + y * w1) + z * w2. xyz (M, 3), wx (3, C)

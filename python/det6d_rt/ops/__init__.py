@@ -27,10 +27,12 @@ from .neighbors import (  # noqa: F401
 )
 from .mlp import (  # noqa: F401
     center_terms,
+    mlp_bf16_path,
     mlp_int8_path,
     mlp_max_has_fast_path,
     mlp_max_hoisted,
     pack_mlp,
+    pack_mlp_bf16,
     pack_mlp_int8,
 )
 from .geometry import (  # noqa: F401  (box ops, issue 3)

@@ -7,7 +7,9 @@ intermediate is written. Outputs equal that chain up to float summation order. `
 the layers once (reusable, immutable); ``center_terms`` forms the per-centre hoisted terms
 ``c · W_xᵀ`` the op subtracts. ``pack_mlp_int8`` packs the same layers for the int8 mode: weights
 quantised per output column, activations per layer with calibrated scales, exact int32 sums (the
-arithmetic: ``det6d/mlp.h``, "int8 mode"); ``mlp_max_hoisted`` runs either packed form.
+arithmetic: ``det6d/mlp.h``, "int8 mode"); ``pack_mlp_bf16`` for the bf16 mode (rows and weights
+rounded to bfloat16, float32 sums; AMX where the CPU has it, "bf16 mode" there);
+``mlp_max_hoisted`` runs any packed form.
 """
 
 from __future__ import annotations
@@ -23,15 +25,18 @@ from .neighbors import _ints
 
 __all__ = [
     "center_terms",
+    "mlp_bf16_path",
     "mlp_int8_path",
     "mlp_max_hoisted",
     "mlp_max_has_fast_path",
     "pack_mlp",
+    "pack_mlp_bf16",
     "pack_mlp_int8",
 ]
 
 PackedMlp = _ext.PackedMlp
 PackedMlpInt8 = _ext.PackedMlpInt8
+PackedMlpBf16 = _ext.PackedMlpBf16
 # The int8 mode's ranges (det6d/mlp.h): activations 0..127, weights -64..64.
 INT8_ACT_MAX = 127
 INT8_WEIGHT_MAX = 64
@@ -131,6 +136,25 @@ def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None):
     return _ext.PackedMlpInt8(c0, ws, bs, sc)
 
 
+def pack_mlp_bf16(weights, biases, c0: Optional[int] = None):
+    """Pack dense ReLU layers for the bf16 mode of :func:`mlp_max_hoisted` (weights rounded to
+    bfloat16, round to nearest even; no calibration).
+
+    Parameters
+    ----------
+    weights, biases, c0 : as :func:`pack_mlp` (at least one layer)
+
+    Returns
+    -------
+    PackedMlpBf16
+        Immutable; ``in_width``, ``out_width``, ``num_layers``.
+    """
+    c0, ws, bs = _checked_layers(weights, biases, c0)
+    if not ws:
+        raise ValueError("weights: the bf16 mode expects at least one layer after the hoisted one")
+    return _ext.PackedMlpBf16(c0, ws, bs)
+
+
 def mlp_max_hoisted(
     point_terms,
     center_terms,
@@ -154,8 +178,8 @@ def mlp_max_hoisted(
         and they must lie in [0, N).
     counts : (M,) integer
         Real hits per group, in [0, K].
-    weights : sequence of (C_{l-1}, C_l) float32, or a :func:`pack_mlp` / :func:`pack_mlp_int8`
-        result (the latter: the int8 mode)
+    weights : sequence of (C_{l-1}, C_l) float32, or a :func:`pack_mlp` / :func:`pack_mlp_int8` /
+        :func:`pack_mlp_bf16` result (the latter two: the int8 / bf16 modes)
         Transposed weights ``W_lᵀ`` of the layers after the hoisted one (may be empty); every
         layer is followed by a ReLU.
     biases : sequence of (C_l,) float32
@@ -172,7 +196,7 @@ def mlp_max_hoisted(
         point_terms, "point_terms", np.float32, ndims=(2,), expected="(N, C0)", finite=False
     )
     c0 = point_terms.shape[1]
-    if isinstance(weights, (PackedMlp, PackedMlpInt8)):
+    if isinstance(weights, (PackedMlp, PackedMlpInt8, PackedMlpBf16)):
         if biases is not None:
             raise ValueError("biases: expected None with a packed MLP (its biases are packed)")
         mlp = weights
@@ -228,6 +252,11 @@ def center_terms(xyz, wx) -> np.ndarray:
     if wx.shape[0] != 3:
         raise ValueError(f"wx: expected shape (3, C), got {shape_str(wx.shape)}")
     return _ext.center_terms(xyz, wx)
+
+
+def mlp_bf16_path() -> str:
+    """``"amx-bf16"`` or ``"portable"``: the bf16 kernel on this CPU (``DET6D_ISA`` caps it)."""
+    return str(_ext.mlp_bf16_path())
 
 
 def mlp_int8_path() -> str:

@@ -195,9 +195,11 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``), ``"auto"`` (int8 where the artifact has a calibration and int8
-        was measured faster: the AVX512-VNNI kernel, or the AVX2 one on a CPU whose fp32 kernels
-        are AVX2 too; else fp32) or ``"bf16"`` (refused: no bf16 kernels yet).
+        int32 sums; ``det6d/mlp.h``), ``"auto"`` (bf16 where the AMX-BF16 kernel runs; else int8 where
+        the artifact has a calibration and int8 was measured faster: the AVX512-VNNI kernel, or the AVX2 one on a CPU whose fp32 kernels
+        are AVX2 too; else fp32) or ``"bf16"`` (the fused MLPs with bf16 rows and weights and
+        float32 sums on the AMX tile unit; no calibration; fp32 with a RuntimeWarning on a CPU
+        without AMX-BF16).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
         falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
         ``Detections.precision`` say what ran.
@@ -421,7 +423,7 @@ class Detector:
     PRECISIONS = ("fp32", "int8", "bf16", "auto")
 
     def _load_precision(self, precision, fused_mlp) -> str:
-        """Swap the fused graphs' packed layers for int8 ones when `precision` asks for it; returns
+        """Swap the fused graphs' packed layers for int8 or bf16 ones when `precision` asks for it; returns
         the precision that runs."""
         from .quantize import CALIBRATION_FILE, load_calibration
 
@@ -430,12 +432,13 @@ class Detector:
         if precision == "fp32":
             return "fp32"
         if precision == "bf16":
-            raise ValueError(
-                "precision: 'bf16' needs AVX512-BF16 / AMX-BF16 kernels, which det6d_rt does not "
-                f"have yet (this CPU runs the {ops.mlp_int8_path()} int8 kernel); use 'int8' or "
-                "'fp32'")
+            return self._load_bf16(fused_mlp)
         fast = ops.mlp_int8_path() != "portable"
         cal = load_calibration(self.manifest)
+        if precision == "auto" and self._fused and ops.mlp_bf16_path() == "amx-bf16":
+            # the fastest mode measured where it runs (2-core Xeon: bf16 0.30-0.47x fp32, int8
+            # 0.48-0.60x), and the closest to fp32; needs no calibration
+            return self._load_bf16(fused_mlp)
         if precision == "auto":
             # int8 is measured faster with its AVX2 kernel against 8-lane fp32 (EPYC: 0.58x) and
             # with its AVX512-VNNI kernel against 16-lane fp32 (Xeon: 0.60x); an AVX-512 CPU
@@ -468,6 +471,25 @@ class Detector:
                     packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
             self.backends[g] = "c++ fused int8"
         return "int8"
+
+    def _load_bf16(self, fused_mlp) -> str:
+        """Swap the fused graphs' packed layers for bf16 ones (no calibration); fp32 with a
+        RuntimeWarning where the CPU has no AMX-BF16 kernel."""
+        if not self._fused:
+            raise ValueError(
+                f"precision: 'bf16' runs in the fused C++ MLP op, but fused_mlp={fused_mlp!r} "
+                "runs no graph there")
+        if ops.mlp_bf16_path() != "amx-bf16":
+            warnings.warn(
+                "precision: 'bf16' needs AMX-BF16 + AVX512-BF16 for its fast kernel and this CPU "
+                "(or DET6D_ISA) offers none; running fp32", RuntimeWarning, stacklevel=4)
+            return "fp32"
+        for g, packed in self._fused.items():
+            for s, (ws, bs) in enumerate(self._fused_layers[g]):
+                if ws:  # no layers: nothing to round, the op pools the hoisted rows
+                    packed[s] = ops.pack_mlp_bf16(ws, bs)
+            self.backends[g] = "c++ fused bf16"
+        return "bf16"
 
     # ---- construction helpers -------------------------------------------------------------------
 

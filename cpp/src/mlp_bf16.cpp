@@ -1,0 +1,422 @@
+// mlp_bf16.cpp — the fused per-neighbour MLP + max pool with bf16 operands (det6d/mlp.h, "bf16
+// mode", for the arithmetic). Same walk as the fp32 and int8 ops (mlp_blocks.h): a worker gathers
+// a block of rows, rounds them to bf16 on the way, runs every layer on the block and max-pools the
+// last one into the output rows.
+//
+// AMX layout: rows are bf16 with a stride of round_up(C, 32) elements (one 64-byte tile row per 32
+// channels, zero padded), blocks of round_up(rows, 32) rows (two 16-row tiles); weights packed per
+// 16-column panel and 32-channel k block as the 16 x 64-byte B tile TDPBF16PS reads: row kp holds,
+// for each of the 16 columns, the weights of channels 2 kp and 2 kp + 1 side by side. Every layer
+// runs 32 x 32 output blocks: 2 A tiles x 2 B tiles into 4 float32 accumulator tiles over the k
+// blocks, stored to a scratch block, then the epilogue (bias, ReLU, bf16 or the max pool) in
+// AVX-512.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <vector>
+
+#include "aligned.h"
+#include "det6d/common.h"
+#include "det6d/cpu.h"
+#include "det6d/mlp.h"
+#include "mlp_blocks.h"
+
+#if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__)
+#define DET6D_MLP16_AMX 1
+#include <cpuid.h>
+#include <immintrin.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+#endif
+
+namespace det6d {
+
+namespace {
+
+constexpr Index kTargetRows = 96;
+constexpr Index kBlock = 32;  // rows / columns / channels per AMX step (two 16-row tiles)
+
+using detail::AlignedBuffer;
+using detail::round_up;
+
+// float -> bf16, round to nearest even (a NaN stays a quiet NaN).
+inline std::uint16_t to_bf16(float f) {
+  std::uint32_t u;
+  std::memcpy(&u, &f, 4);
+  if ((u & 0x7fffffffu) > 0x7f800000u) return static_cast<std::uint16_t>((u >> 16) | 0x40u);
+  u += 0x7fffu + ((u >> 16) & 1u);
+  return static_cast<std::uint16_t>(u >> 16);
+}
+
+inline float from_bf16(std::uint16_t h) {
+  const std::uint32_t u = static_cast<std::uint32_t>(h) << 16;
+  float f;
+  std::memcpy(&f, &u, 4);
+  return f;
+}
+
+struct PackedLayer16 {
+  Index cin = 0, cout = 0, kpad = 0, npad = 0;
+  AlignedBuffer<std::uint16_t> w;  // [npad / 16][kpad / 32][16 kp][16 c][2]
+  AlignedBuffer<float> bias;       // (npad,), zero padded
+  std::vector<std::uint16_t> wq;   // (cin, cout) bf16, for the portable path
+};
+
+PackedLayer16 pack16(const DenseLayer& l) {
+  PackedLayer16 p;
+  p.cin = l.cin;
+  p.cout = l.cout;
+  p.kpad = round_up(l.cin, kBlock);
+  p.npad = round_up(l.cout, kBlock);
+  p.wq.resize(static_cast<size_t>(l.cin * l.cout));
+  for (Index i = 0; i < l.cin * l.cout; ++i) p.wq[static_cast<size_t>(i)] = to_bf16(l.wt[i]);
+  p.w.reset(p.kpad * p.npad, true);
+  const Index kblocks = p.kpad / kBlock;
+  for (Index n = 0; n < l.cout; ++n) {
+    for (Index k = 0; k < l.cin; ++k) {
+      const Index nb = n / 16, c = n % 16, kb = k / kBlock, kp = (k % kBlock) / 2, i = k % 2;
+      p.w[((nb * kblocks + kb) * 16 + kp) * 32 + c * 2 + i] = p.wq[static_cast<size_t>(k * l.cout + n)];
+    }
+  }
+  p.bias.reset(p.npad, true);
+  for (Index c = 0; c < l.cout; ++c) p.bias[c] = l.bias[c];
+  return p;
+}
+
+// ---- AMX path -----------------------------------------------------------------------------------
+
+#ifdef DET6D_MLP16_AMX
+
+// The tile unit needs the kernel's permission (Linux >= 5.16, once per process) before first use.
+bool amx_permitted() {
+  static const bool ok = [] {
+    unsigned a = 0, b = 0, c = 0, d = 0;
+    if (__get_cpuid_max(0, nullptr) < 7) return false;
+    __cpuid_count(7, 0, a, b, c, d);
+    const bool tile = (d >> 24) & 1u, bf16 = (d >> 22) & 1u;
+    const bool avx512bw = (b >> 30) & 1u, avx512vl = (b >> 31) & 1u;
+    __cpuid_count(7, 1, a, b, c, d);
+    const bool avx512bf16 = (a >> 5) & 1u;
+    if (!(tile && bf16 && avx512bw && avx512vl && avx512bf16)) return false;
+    constexpr long kReqXcompPerm = 0x1023, kXtileData = 18;
+    return syscall(SYS_arch_prctl, kReqXcompPerm, kXtileData) == 0;
+  }();
+  return ok;
+}
+
+struct alignas(64) TileConfig {
+  std::uint8_t palette = 1, start_row = 0;
+  std::uint8_t reserved[14] = {};
+  std::uint16_t colsb[16] = {};
+  std::uint8_t rows[16] = {};
+};
+
+// Tiles 0-3: the 2 x 2 float32 accumulators, 4-5: A (16 rows x 32 bf16), 6-7: B (16 x 64 bytes).
+__attribute__((target("amx-tile"))) void load_tile_config() {
+  static const TileConfig cfg = [] {
+    TileConfig c;
+    for (int t = 0; t < 8; ++t) {
+      c.rows[t] = 16;
+      c.colsb[t] = 64;
+    }
+    return c;
+  }();
+  // inline asm, not _tile_loadconfig: GCC 12's intrinsic tells the compiler it reads 8 bytes,
+  // so the stores of the rest of a local config could be dropped (ldtilecfg then faults)
+  __asm__ volatile("ldtilecfg %0" ::"m"(cfg) : "memory");
+}
+
+__attribute__((target("amx-tile"))) void release_tiles() { _tile_release(); }
+
+// One 32 x 32 block: rows [x, x + 32 ldx) against panels nb, nb + 1, into scratch (32 x 32 f32).
+__attribute__((target("amx-tile,amx-bf16"))) void block_amx(const std::uint16_t* x, Index ldx,
+                                                             const std::uint16_t* w0,
+                                                             const std::uint16_t* w1,
+                                                             Index kblocks, float* scratch) {
+  _tile_zero(0);
+  _tile_zero(1);
+  _tile_zero(2);
+  _tile_zero(3);
+  const Index stride = ldx * 2;  // bytes
+  for (Index kb = 0; kb < kblocks; ++kb) {
+    _tile_loadd(4, x + kb * kBlock, stride);
+    _tile_loadd(5, x + 16 * ldx + kb * kBlock, stride);
+    _tile_loadd(6, w0 + kb * 512, 64);
+    _tile_loadd(7, w1 + kb * 512, 64);
+    _tile_dpbf16ps(0, 4, 6);
+    _tile_dpbf16ps(1, 4, 7);
+    _tile_dpbf16ps(2, 5, 6);
+    _tile_dpbf16ps(3, 5, 7);
+  }
+  _tile_stored(0, scratch, 128);
+  _tile_stored(1, scratch + 16, 128);
+  _tile_stored(2, scratch + 16 * 32, 128);
+  _tile_stored(3, scratch + 16 * 32 + 16, 128);
+}
+
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma")
+
+// Hidden layer epilogue: rows [0, rows) of the scratch block -> bf16 max(y + b, 0) at y (ldy).
+void epilogue_hidden(const float* scratch, int rows, const float* bias, std::uint16_t* y,
+                     Index ldy) {
+  const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
+  const __m512 zero = _mm512_setzero_ps();
+  for (int r = 0; r < rows; ++r) {
+    const __m512 v0 = _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(scratch + r * 32), b0), zero);
+    const __m512 v1 =
+        _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(scratch + r * 32 + 16), b1), zero);
+    // NaN -> 0 at the ReLU (second operand); cvtne2ps: high half from the first argument
+    _mm512_storeu_si512(y + r * ldy, (__m512i)_mm512_cvtne2ps_pbh(v1, v0));
+  }
+}
+
+// Last layer epilogue: max-pool max(y + b, 0) of `rows` rows into their output rows at col, the
+// first `left` (<= 32) columns; rows of one centre are consecutive, pooled in registers.
+void epilogue_pool(const float* scratch, int rows, const float* bias, float* const* orow,
+                   Index col, int left) {
+  const __mmask16 m0 = static_cast<__mmask16>(left >= 16 ? 0xffff : (1u << left) - 1u);
+  const __mmask16 m1 =
+      static_cast<__mmask16>(left >= 32 ? 0xffff : left <= 16 ? 0 : (1u << (left - 16)) - 1u);
+  const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
+  const __m512 zero = _mm512_setzero_ps();
+  float* cur = nullptr;
+  __m512 run0 = zero, run1 = zero;
+  for (int r = 0; r < rows; ++r) {
+    const __m512 v0 = _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(scratch + r * 32), b0), zero);
+    const __m512 v1 =
+        _mm512_max_ps(_mm512_add_ps(_mm512_loadu_ps(scratch + r * 32 + 16), b1), zero);
+    if (orow[r] == cur) {
+      run0 = _mm512_max_ps(run0, v0);
+      run1 = _mm512_max_ps(run1, v1);
+      continue;
+    }
+    if (cur != nullptr) {
+      _mm512_mask_storeu_ps(cur + col, m0,
+                            _mm512_max_ps(_mm512_maskz_loadu_ps(m0, cur + col), run0));
+      _mm512_mask_storeu_ps(cur + col + 16, m1,
+                            _mm512_max_ps(_mm512_maskz_loadu_ps(m1, cur + col + 16), run1));
+    }
+    cur = orow[r];
+    run0 = v0;
+    run1 = v1;
+  }
+  if (cur != nullptr) {
+    _mm512_mask_storeu_ps(cur + col, m0, _mm512_max_ps(_mm512_maskz_loadu_ps(m0, cur + col), run0));
+    _mm512_mask_storeu_ps(cur + col + 16, m1,
+                          _mm512_max_ps(_mm512_maskz_loadu_ps(m1, cur + col + 16), run1));
+  }
+}
+
+// Gather one centre's rows: bf16(max(p - ct, 0)), c0 channels of each row (the padding stays 0).
+void gather16_avx512(const float* pt, const float* ct, Index c0, Index ld, const Index* idx,
+                     Index cnt, std::uint16_t* x) {
+  const __m512 zero = _mm512_setzero_ps();
+  for (Index r = 0; r < cnt; ++r) {
+    if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
+    const float* p = pt + idx[r] * c0;
+    std::uint16_t* row = x + r * ld;
+    for (Index c = 0; c < c0; c += 16) {
+      const Index left = std::min<Index>(16, c0 - c);
+      const __mmask16 mk = static_cast<__mmask16>(left == 16 ? 0xffff : (1u << left) - 1u);
+      const __m512 v = _mm512_max_ps(
+          _mm512_sub_ps(_mm512_maskz_loadu_ps(mk, p + c), _mm512_maskz_loadu_ps(mk, ct + c)),
+          zero);
+      _mm256_mask_storeu_epi16(row + c, mk, (__m256i)_mm512_cvtneps_pbh(v));
+    }
+  }
+}
+
+#pragma GCC pop_options
+#endif  // DET6D_MLP16_AMX
+
+bool use_amx() {
+#ifdef DET6D_MLP16_AMX
+  return cpu_isa() == Isa::kAvx512 && amx_permitted();
+#else
+  return false;
+#endif
+}
+
+}  // namespace
+
+const char* mlp_bf16_path() { return use_amx() ? "amx-bf16" : "portable"; }
+
+struct PackedMlpBf16::Impl {
+  Index c0 = 0, kpad0 = 0, c_last = 0, max_npad = kBlock;
+  std::vector<PackedLayer16> layers;
+};
+
+PackedMlpBf16::PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers) : impl_(new Impl) {
+  DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
+  DET6D_CHECK(num_layers >= 1, "layers: the bf16 op expects >= 1 layer after the hoisted one, got ",
+              num_layers);
+  Index cprev = c0;
+  for (int l = 0; l < num_layers; ++l) {
+    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
+                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
+                layers[l].cout, ")");
+    cprev = layers[l].cout;
+  }
+  impl_->c0 = c0;
+  impl_->kpad0 = round_up(c0, kBlock);
+  impl_->c_last = cprev;
+  for (int l = 0; l < num_layers; ++l) {
+    impl_->layers.push_back(pack16(layers[l]));
+    impl_->max_npad = std::max(impl_->max_npad, impl_->layers.back().npad);
+  }
+}
+
+PackedMlpBf16::~PackedMlpBf16() = default;
+PackedMlpBf16::PackedMlpBf16(PackedMlpBf16&&) noexcept = default;
+PackedMlpBf16& PackedMlpBf16::operator=(PackedMlpBf16&&) noexcept = default;
+Index PackedMlpBf16::in_width() const { return impl_->c0; }
+Index PackedMlpBf16::out_width() const { return impl_->c_last; }
+int PackedMlpBf16::num_layers() const { return static_cast<int>(impl_->layers.size()); }
+
+namespace {
+
+struct Bf16Worker {
+  detail::GroupInputs in;
+  Index c0, kpad0, c_last;
+  const std::vector<PackedLayer16>* layers;
+  bool amx;
+  AlignedBuffer<std::uint16_t> xbuf, hbuf[2];
+  AlignedBuffer<float> scratch;
+  std::vector<float*> orow;
+
+  Index add(Index i, Index rows) {
+    float* o = in.out + i * c_last;
+    std::fill(o, o + c_last, 0.f);
+    const Index c = in.counts[i];
+    const float* ct = in.center_terms + i * c0;
+    const Index* idx = in.indices + i * in.k;
+    std::uint16_t* x = xbuf.data() + rows * kpad0;
+#ifdef DET6D_MLP16_AMX
+    if (amx) {
+      gather16_avx512(in.point_terms, ct, c0, kpad0, idx, c, x);
+    } else
+#endif
+    {
+      for (Index r = 0; r < c; ++r) {
+        const float* p = in.point_terms + idx[r] * c0;
+        for (Index q = 0; q < c0; ++q) {
+          const float v = p[q] - ct[q];
+          x[r * kpad0 + q] = to_bf16(v > 0.f ? v : 0.f);  // NaN -> 0
+        }
+      }
+    }
+    for (Index r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
+    return c;
+  }
+
+  void flush(Index rows) {
+#ifdef DET6D_MLP16_AMX
+    if (amx) {
+      flush_amx(rows);
+      return;
+    }
+#endif
+    flush_portable(rows);
+  }
+
+#ifdef DET6D_MLP16_AMX
+  void flush_amx(Index rows) {
+    const std::vector<PackedLayer16>& layers = *this->layers;
+    load_tile_config();
+    const std::uint16_t* x = xbuf.data();
+    Index ldx = kpad0;
+    const Index blocks = round_up(rows, kBlock);
+    for (size_t l = 0; l < layers.size(); ++l) {
+      const PackedLayer16& p = layers[l];
+      const bool last = l + 1 == layers.size();
+      std::uint16_t* hout = hbuf[l & 1].data();
+      const Index kblocks = p.kpad / kBlock;
+      for (Index r0 = 0; r0 < blocks; r0 += kBlock) {
+        const int rt = static_cast<int>(std::min<Index>(kBlock, rows - r0));
+        for (Index n0 = 0; n0 < p.npad; n0 += kBlock) {
+          const std::uint16_t* w0 = p.w.data() + (n0 / 16) * kblocks * 512;
+          block_amx(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, scratch.data());
+          if (last) {
+            const int left = static_cast<int>(std::min<Index>(kBlock, p.cout - n0));
+            if (left > 0) {
+              epilogue_pool(scratch.data(), rt, p.bias.data() + n0, orow.data() + r0, n0, left);
+            }
+          } else {
+            epilogue_hidden(scratch.data(), rt, p.bias.data() + n0, hout + r0 * p.npad + n0,
+                            p.npad);
+          }
+        }
+      }
+      x = hout;
+      ldx = p.npad;
+    }
+    release_tiles();
+  }
+#endif
+
+  // The same products summed in k order, one row and column at a time.
+  void flush_portable(Index rows) {
+    const std::vector<PackedLayer16>& layers = *this->layers;
+    const std::uint16_t* x = xbuf.data();
+    Index ldx = kpad0;
+    for (size_t l = 0; l < layers.size(); ++l) {
+      const PackedLayer16& p = layers[l];
+      const bool last = l + 1 == layers.size();
+      std::uint16_t* hout = hbuf[l & 1].data();
+      for (Index r = 0; r < rows; ++r) {
+        const std::uint16_t* xr = x + r * ldx;
+        for (Index c = 0; c < p.cout; ++c) {
+          float acc = 0.f;
+          for (Index k = 0; k < p.cin; ++k) {
+            acc += from_bf16(xr[k]) * from_bf16(p.wq[static_cast<size_t>(k * p.cout + c)]);
+          }
+          float y = acc + p.bias[c];
+          y = y > 0.f ? y : 0.f;  // NaN -> 0
+          if (last) {
+            float& o = orow[static_cast<size_t>(r)][c];
+            o = y > o ? y : o;
+          } else {
+            hout[r * p.npad + c] = to_bf16(y);
+          }
+        }
+      }
+      x = hout;
+      ldx = p.npad;
+    }
+  }
+};
+
+}  // namespace
+
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms, Index m,
+                     const Index* indices, const Index* counts, Index k, const PackedMlpBf16& mlp,
+                     float* out) {
+  detail::check_groups(n, m, indices, counts, k);
+  if (m == 0) return;
+  const PackedMlpBf16::Impl& im = *mlp.impl_;
+  // a block holds up to kTargetRows - 1 + k rows; the AMX steps read it in 32-row blocks
+  const Index cap = round_up(kTargetRows + k, kBlock);
+  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+  std::vector<Bf16Worker> workers(static_cast<size_t>(plan.workers));
+  for (auto& w : workers) {
+    w.in = {point_terms, center_terms, indices, counts, k, out};
+    w.c0 = im.c0;
+    w.kpad0 = im.kpad0;
+    w.c_last = im.c_last;
+    w.layers = &im.layers;
+    w.amx = use_amx();
+    // zeroed: the channel padding and the rows past a block's end are read by the tiles (their
+    // results are never used, but they must not be NaN-producing garbage either)
+    w.xbuf.reset(cap * im.kpad0, true);
+    w.hbuf[0].reset(cap * im.max_npad, true);
+    w.hbuf[1].reset(cap * im.max_npad, true);
+    w.scratch.reset(kBlock * kBlock);
+    w.orow.resize(static_cast<size_t>(cap));
+  }
+  detail::run_blocks(m, kTargetRows, plan, workers);
+}
+
+}  // namespace det6d
