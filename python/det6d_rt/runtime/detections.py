@@ -30,7 +30,7 @@ class Detections:
     num_clamped : input rows whose intensity was clamped to [0, 1]
     num_dropped_boxes : decoded boxes not below the score threshold that were dropped before NMS
         because a value of the box or its score was NaN / Inf (0 for any sane model and input)
-    precision : the arithmetic of the per-neighbour MLPs that ran: ``"fp32"`` or ``"int8"``
+    precision : the arithmetic of the per-neighbour MLPs that ran: ``"fp32"``, ``"int8"`` or ``"bf16"``
         (``Detector(precision=...)``)
     """
 
