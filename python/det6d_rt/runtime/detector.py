@@ -195,11 +195,11 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``), ``"auto"`` (bf16 where the AMX-BF16 kernel runs; else int8 where
-        the artifact has a calibration and int8 was measured faster: the AVX512-VNNI kernel, or the AVX2 one on a CPU whose fp32 kernels
-        are AVX2 too; else fp32) or ``"bf16"`` (the fused MLPs with bf16 rows and weights and
+        int32 sums; ``det6d/mlp.h``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
         float32 sums on the AMX tile unit; no calibration; fp32 with a RuntimeWarning on a CPU
-        without AMX-BF16).
+        without AMX-BF16) or ``"auto"`` (the fastest mode measured: bf16 where the AMX kernel
+        runs; else int8 where the artifact has a calibration and the int8 kernel is AVX512-VNNI,
+        or AVX2 on a CPU whose fp32 kernels are AVX2 too; else fp32).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
         falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
         ``Detections.precision`` say what ran.
@@ -423,8 +423,8 @@ class Detector:
     PRECISIONS = ("fp32", "int8", "bf16", "auto")
 
     def _load_precision(self, precision, fused_mlp) -> str:
-        """Swap the fused graphs' packed layers for int8 or bf16 ones when `precision` asks for it; returns
-        the precision that runs."""
+        """Swap the fused graphs' packed layers for int8 or bf16 ones when `precision` asks for it;
+        returns the precision that runs."""
         from .quantize import CALIBRATION_FILE, load_calibration
 
         if precision not in self.PRECISIONS:
