@@ -223,7 +223,8 @@ def run_demo(scan: Optional[Path] = None, *, artifact=None, calib: Optional[Path
         print("NOTE: RANDOM weights (no trained model ships in this install): the boxes below "
               "mean nothing.")
     trained = "" if src.get("random_weights") else (
-        f", trained {meta['it']} iterations" if "it" in meta else "")
+        # the checkpoint's own counter: a run resumed from weights with a fresh optimiser restarts it
+        f", checkpoint iteration {meta['it']}" if "it" in meta else "")
     print(f"model    {model_name}{trained}")
     card = Path(det.path) / "README.md"
     if card.is_file():  # a zoo model's card: its title line says what state the model is in
