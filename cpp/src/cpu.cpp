@@ -4,6 +4,11 @@
 #include <cstdlib>
 #include <cstring>
 
+#if (defined(__x86_64__) || defined(__i386__)) && (defined(__GNUC__) || defined(__clang__))
+#define DET6D_CPU_X86 1
+#include <cpuid.h>
+#endif
+
 namespace det6d {
 
 namespace {
@@ -24,7 +29,36 @@ Isa probe() {
   return best;
 }
 
+struct Extensions {
+  bool vnni = false, amx_bf16 = false;
+};
+
+Extensions probe_extensions() {
+  Extensions e;
+#ifdef DET6D_CPU_X86
+  unsigned a = 0, b = 0, c = 0, d = 0;
+  if (__get_cpuid_max(0, nullptr) < 7) return e;
+  __cpuid_count(7, 0, a, b, c, d);
+  const bool bw_vl = ((b >> 30) & 1u) && ((b >> 31) & 1u);  // AVX512BW, AVX512VL
+  const bool vnni = (c >> 11) & 1u;
+  const bool tile = (d >> 24) & 1u, amx_bf16 = (d >> 22) & 1u;
+  __cpuid_count(7, 1, a, b, c, d);
+  const bool avx512_bf16 = (a >> 5) & 1u;
+  e.vnni = bw_vl && vnni;
+  e.amx_bf16 = bw_vl && tile && amx_bf16 && avx512_bf16;
+#endif
+  return e;
+}
+
+const Extensions& extensions() {
+  static const Extensions e = probe_extensions();
+  return e;
+}
+
 }  // namespace
+
+bool cpu_has_avx512_vnni() { return cpu_isa() == Isa::kAvx512 && extensions().vnni; }
+bool cpu_has_amx_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().amx_bf16; }
 
 Isa cpu_isa() {
   static const Isa isa = probe();

@@ -380,15 +380,8 @@ PackedMlp::PackedMlp(Index c0, const DenseLayer* layers, int num_layers)
     : impl_(new Impl) {
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 0, "layers: expected >= 0 layers, got ", num_layers);
-  Index cprev = c0;
-  for (int l = 0; l < num_layers; ++l) {
-    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
-                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
-                layers[l].cout, ")");
-    cprev = layers[l].cout;
-  }
   impl_->c0 = c0;
-  impl_->c_last = cprev;
+  impl_->c_last = detail::check_layer_chain(c0, layers, num_layers);
   impl_->layers.reserve(static_cast<size_t>(num_layers));
   for (int l = 0; l < num_layers; ++l) {
     impl_->layers.push_back(pack(layers[l]));

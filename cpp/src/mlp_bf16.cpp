@@ -25,7 +25,6 @@
 
 #if defined(__x86_64__) && defined(__GNUC__) && defined(__linux__)
 #define DET6D_MLP16_AMX 1
-#include <cpuid.h>
 #include <immintrin.h>
 #include <sys/syscall.h>
 #include <unistd.h>
@@ -92,14 +91,7 @@ PackedLayer16 pack16(const DenseLayer& l) {
 // The tile unit needs the kernel's permission (Linux >= 5.16, once per process) before first use.
 bool amx_permitted() {
   static const bool ok = [] {
-    unsigned a = 0, b = 0, c = 0, d = 0;
-    if (__get_cpuid_max(0, nullptr) < 7) return false;
-    __cpuid_count(7, 0, a, b, c, d);
-    const bool tile = (d >> 24) & 1u, bf16 = (d >> 22) & 1u;
-    const bool avx512bw = (b >> 30) & 1u, avx512vl = (b >> 31) & 1u;
-    __cpuid_count(7, 1, a, b, c, d);
-    const bool avx512bf16 = (a >> 5) & 1u;
-    if (!(tile && bf16 && avx512bw && avx512vl && avx512bf16)) return false;
+    if (!cpu_has_amx_bf16()) return false;
     constexpr long kReqXcompPerm = 0x1023, kXtileData = 18;
     return syscall(SYS_arch_prctl, kReqXcompPerm, kXtileData) == 0;
   }();
@@ -234,7 +226,7 @@ void gather16_avx512(const float* pt, const float* ct, Index c0, Index ld, const
 
 bool use_amx() {
 #ifdef DET6D_MLP16_AMX
-  return cpu_isa() == Isa::kAvx512 && amx_permitted();
+  return amx_permitted();
 #else
   return false;
 #endif
@@ -253,16 +245,9 @@ PackedMlpBf16::PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers)
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 1, "layers: the bf16 op expects >= 1 layer after the hoisted one, got ",
               num_layers);
-  Index cprev = c0;
-  for (int l = 0; l < num_layers; ++l) {
-    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
-                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
-                layers[l].cout, ")");
-    cprev = layers[l].cout;
-  }
   impl_->c0 = c0;
   impl_->kpad0 = round_up(c0, kBlock);
-  impl_->c_last = cprev;
+  impl_->c_last = detail::check_layer_chain(c0, layers, num_layers);
   for (int l = 0; l < num_layers; ++l) {
     impl_->layers.push_back(pack16(layers[l]));
     impl_->max_npad = std::max(impl_->max_npad, impl_->layers.back().npad);

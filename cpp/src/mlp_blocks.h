@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "det6d/common.h"
+#include "det6d/mlp.h"
 #include "det6d/parallel.h"
 
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
@@ -37,6 +38,19 @@ inline void check_groups(Index n, Index m, const Index* indices,
                   " at centre ", i, " slot ", r);
     }
   }
+}
+
+// The packed forms' shared precondition: layer l takes layer l-1's width (layer 0: c0), widths
+// >= 1; returns the last width (c0 without layers).
+inline Index check_layer_chain(Index c0, const DenseLayer* layers, int num_layers) {
+  Index cprev = c0;
+  for (int l = 0; l < num_layers; ++l) {
+    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
+                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
+                layers[l].cout, ")");
+    cprev = layers[l].cout;
+  }
+  return cprev;
 }
 
 // What both ops read and write: the hoisted terms, the groups, the output rows.

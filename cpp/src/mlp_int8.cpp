@@ -385,12 +385,7 @@ bool use_avx2() {
 // AVX512-VNNI where the dispatch allows AVX-512 (DET6D_ISA=avx2 turns it off with the fp32 ones).
 bool use_vnni() {
 #ifdef DET6D_MLP8_X86
-  static const bool has = [] {
-    __builtin_cpu_init();
-    return __builtin_cpu_supports("avx512vnni") && __builtin_cpu_supports("avx512bw") &&
-           __builtin_cpu_supports("avx512vl");
-  }();
-  return has && cpu_isa() == Isa::kAvx512;
+  return cpu_has_avx512_vnni();
 #else
   return false;
 #endif
@@ -415,21 +410,17 @@ PackedMlpInt8::PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers,
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 1, "layers: the int8 op expects >= 1 layer after the hoisted one, got ",
               num_layers);
-  Index cprev = c0;
+  const Index c_last = detail::check_layer_chain(c0, layers, num_layers);
   for (int l = 0; l < num_layers; ++l) {
-    DET6D_CHECK(layers[l].cin == cprev && layers[l].cout >= 1, "layers[", l,
-                "]: expected weights of shape (", cprev, ", C), got (", layers[l].cin, ", ",
-                layers[l].cout, ")");
     DET6D_CHECK(layers[l].cin <= 2048, "layers[", l, "]: expected <= 2048 input channels (int32 "
                 "sums exact in float32), got ", layers[l].cin);
     const float s = act_scales[l];
     DET6D_CHECK(std::isfinite(s) && s > 0.f, "act_scales[", l,
                 "]: expected a positive finite scale, got ", s);
-    cprev = layers[l].cout;
   }
   impl_->c0 = c0;
   impl_->ld0 = round_up(c0, kGroup);
-  impl_->c_last = cprev;
+  impl_->c_last = c_last;
   impl_->scales.assign(act_scales, act_scales + num_layers);
   for (int l = 0; l < num_layers; ++l) impl_->inv.push_back(1.f / act_scales[l]);
   for (int l = 0; l < num_layers; ++l) {
@@ -504,31 +495,15 @@ struct Int8Worker {
         t.ldy = p.ld;
         t.inv = last ? 0.f : (*inv)[l + 1];
         t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
+        // VNNI on 16-column panels: two panels per tile where the next one is full too (the row
+        // broadcasts then serve 32 columns), 6 rows; else 3 rows of one panel
+        const bool wide = vnni && g == 2;
+        const int np = wide && q + 1 < p.groups.size() && p.groups[q + 1] == 2 ? 2 : 1;
+        const Index th = wide ? kTileRowsVnni : kTileRows;
+        if (wide) t.ncols = static_cast<int>(std::min<Index>(16 * np, p.cout - p.col0[q]));
         float* shifted[kTileRowsVnni];
-#ifdef DET6D_MLP8_X86
-        if (vnni && g == 2) {
-          // two panels per tile where the next one is full too: the row broadcasts serve 32 columns
-          const int np = q + 1 < p.groups.size() && p.groups[q + 1] == 2 ? 2 : 1;
-          t.ncols = static_cast<int>(std::min<Index>(16 * np, p.cout - p.col0[q]));
-          const Index pstride = t.octets * 128;
-          for (Index r0 = 0; r0 < rows; r0 += kTileRowsVnni) {
-            const int rt = static_cast<int>(std::min<Index>(kTileRowsVnni, rows - r0));
-            t.x = x + r0 * ldx;
-            t.y = hout + r0 * p.ld + p.col0[q];
-            if (last) {
-              for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
-              t.orow = shifted;
-            } else {
-              t.orow = nullptr;
-            }
-            tile8_run_vnni(t, rt, np, pstride);
-          }
-          q += np - 1;
-          continue;
-        }
-#endif
-        for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
-          const int rt = static_cast<int>(std::min<Index>(kTileRows, rows - r0));
+        for (Index r0 = 0; r0 < rows; r0 += th) {
+          const int rt = static_cast<int>(std::min<Index>(th, rows - r0));
           t.x = x + r0 * ldx;
           t.y = hout + r0 * p.ld + p.col0[q];
           if (last) {
@@ -538,6 +513,10 @@ struct Int8Worker {
             t.orow = nullptr;
           }
 #ifdef DET6D_MLP8_X86
+          if (wide) {
+            tile8_run_vnni(t, rt, np, t.octets * 128);
+            continue;
+          }
           if (avx2) {
             tile8_run_avx2(t, rt, g);
             continue;
@@ -545,6 +524,7 @@ struct Int8Worker {
 #endif
           tile8_scalar(t, rt, g);
         }
+        q += static_cast<size_t>(np - 1);
       }
       x = hout;
       ldx = p.ld;

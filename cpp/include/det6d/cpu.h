@@ -17,6 +17,12 @@ enum class Isa : int { kPortable = 0, kAvx2 = 1, kAvx512 = 2 };
 Isa cpu_isa();
 const char* isa_name(Isa isa);  // "avx512", "avx2", "portable"
 
+// Extensions of the AVX-512 level that single kernels use on top of it (the answer already capped:
+// false unless cpu_isa() is kAvx512): AVX512-VNNI (+ BW, VL) for the int8 MLP kernel; AMX-TILE +
+// AMX-BF16 + AVX512-BF16 (+ BW, VL) for the bf16 one (its OS permission is the kernel's to ask).
+bool cpu_has_avx512_vnni();
+bool cpu_has_amx_bf16();
+
 }  // namespace det6d
 
 // DET6D_MULTIVERSIONED(ret, name, (params), (args)) { body } defines `ret name(params)`: the body is
