@@ -3,7 +3,7 @@
 Every section checks that our results equal the reference before timing, times the peers in the
 same run on the same input, and returns table rows (median ms, ratios). Run:
 
-    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping mlp] [--quick]
+    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping mlp dense] [--quick]
 
 (`taskset` pins the single-thread rows to one core; multi-thread rows are skipped when only one
 core is available; `DET6D_ISA=avx2` or `=portable` times the AVX2 / portable kernels (8 / 4 FPS
@@ -473,7 +473,62 @@ def section_mlp(ctx) -> List[Dict]:
     return rows
 
 
-SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp]
+# The post layers of the default Det6D model on a KITTI frame (rows, widths, last ReLU'd): the
+# dense form of the fused op (runtime/post.py runs them so).
+_DENSE_CASES = [
+    ("sa0 aggregation 4096x128->64", 4096, (128, 64), True),
+    ("sa0 next terms 4096x67->192", 4096, (67, 192), False),
+    ("sa1 aggregation 1024x384->128", 1024, (384, 128), True),
+    ("sa2 head terms 512x259->512", 512, (259, 512), False),
+    ("head shared 256x1536->512->256", 256, (1536, 512, 256), True),
+]
+
+
+def section_dense(ctx) -> List[Dict]:
+    """The dense form of the fused op (``_ext.mlp_dense``: the post layers), fp32 and bf16, against
+    numpy's float32 matmul + bias + ReLU (its BLAS, its own threads) on the same rows and weights;
+    bf16 checked within 3 % of the output range of fp32 before timing."""
+    rng = np.random.default_rng(1)
+    rows = []
+    reps = 3 if ctx["quick"] else 21
+    for name, m, w, relu_last in _DENSE_CASES:
+        x = rng.normal(size=(m, w[0])).astype(F32)
+        ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F32) for a, b in zip(w, w[1:])]
+        bs = [(rng.normal(size=b) * 0.1).astype(F32) for b in w[1:]]
+        packed = {"fp32": _ext.PackedMlp(w[0], ws, bs), "bf16": _ext.PackedMlpBf16(w[0], ws, bs)}
+
+        def numpy_chain():
+            h = x
+            for i, (wt, b) in enumerate(zip(ws, bs)):
+                h = h @ wt + b
+                if i + 1 < len(ws) or relu_last:
+                    h = np.maximum(h, 0)
+            return h
+
+        ref = numpy_chain()
+        scale = max(float(np.abs(ref).max()), 1e-30)
+        dev = {"numpy": 0.0}
+        for mode, pk in packed.items():
+            dev[mode] = float(np.abs(_ext.mlp_dense(x, pk, relu_last) - ref).max()) / scale
+            if dev[mode] > 0.03:
+                raise AssertionError(f"{name}: dense {mode} deviates {dev[mode]:.3f} of the range")
+        flops = 2.0 * m * sum(a * b for a, b in zip(w, w[1:]))
+        for threads in (1, 2) if _cores() >= 2 else (1,):
+            t = {mode: _with_threads(threads, lambda pk=pk: timeit(
+                lambda: _ext.mlp_dense(x, pk, relu_last), repeats=reps))
+                 for mode, pk in packed.items()}
+            t["numpy"] = timeit(numpy_chain, repeats=reps)  # numpy picks its own BLAS threads
+            for mode in ("numpy", "fp32", "bf16"):
+                ms = t[mode]["median_ms"]
+                impl = "numpy matmul (BLAS threads: its own)" if mode == "numpy" else (
+                    f"dense {mode}" + (f" ({ops.mlp_bf16_path()})" if mode == "bf16" else ""))
+                rows.append(dict(section="dense", case=name, impl=impl, threads=threads, ms=ms,
+                                 **{"G(FL)OP/s": flops / ms / 1e6},
+                                 vs_fp32=ms / t["fp32"]["median_ms"], max_dev=dev[mode]))
+    return rows
+
+
+SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp, section_dense]
 
 
 def _columns(rows: List[Dict]) -> List[str]:

@@ -1,5 +1,6 @@
 """Fused-only artifacts (``det6d-export --no-mlp-graphs``, what the model zoo ships: the per-neighbour
-MLP weights once, in mlp_weights.npz, ~30 % smaller) and the verifier's tolerance for NMS score ties."""
+MLP weights and the post graphs' layers once, in mlp_weights.npz, no ONNX copy of them) and the
+verifier's tolerance for NMS score ties."""
 
 from __future__ import annotations
 
@@ -9,11 +10,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from det6d_rt import ops
 from det6d_rt.runtime import ArtifactError
 from helpers import random_artifact
 
 MLPS = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
+POSTS = ("sa0_post", "sa1_post", "sa2_post", "head_post")
 
 
 @pytest.fixture(scope="module")
@@ -35,9 +36,10 @@ def test_fused_only_artifact_leaves_out_the_mlp_graphs(artifacts):
     _, full, lean = artifacts
     man = json.loads((lean / "manifest.json").read_text())
     assert sorted(man["mlp_weights"]["fused_only"]) == sorted(MLPS)
-    assert not set(MLPS) & set(man["graphs"]) and not any((lean / f"{g}.onnx").exists()
-                                                            for g in MLPS)
-    saved = sum((full / f"{g}.onnx").stat().st_size for g in MLPS)
+    assert sorted(man["mlp_weights"]["post_only"]) == sorted(POSTS)
+    assert not set(MLPS + POSTS) & set(man["graphs"]) and not any(
+        (lean / f"{g}.onnx").exists() for g in MLPS + POSTS)
+    saved = sum((full / f"{g}.onnx").stat().st_size for g in MLPS + POSTS)
     m = ("manifest.json",)  # the manifests differ by the graph entries only
     assert _size(full, m) - _size(lean, m) == saved and _size(lean) < 12_000_000 < _size(full)
 
@@ -50,15 +52,25 @@ def test_fused_only_gives_the_full_artifacts_detections(artifacts, rng):
     pts = synthetic_scene(30000, seed=2)
     a = Detector(lean, num_threads=1)
     assert all(a.backends[g] == "c++ fused" for g in MLPS)
+    assert all(a.backends[g] == "c++ dense" for g in POSTS)
     ra = a.run(pts)
-    if ops.mlp_max_has_fast_path():  # both run the same fused kernel: the same bits
-        rb = Detector(full, num_threads=1).run(pts)
-        np.testing.assert_array_equal(ra.boxes, rb.boxes)
-        np.testing.assert_array_equal(ra.scores, rb.scores)
-    else:  # the portable fused kernel here, onnxruntime for the full artifact
-        rb = Detector(full, num_threads=1).run(pts)
-        assert len(ra) == len(rb) > 0
-        np.testing.assert_allclose(ra.scores, rb.scores, atol=1e-5)
+    # the post layers: the dense form of the fused op here, onnxruntime's Gemms for the full
+    # artifact (the same float32 weights, other summation orders)
+    b = Detector(full, num_threads=1)
+    assert all(b.backends.get(g) is None for g in POSTS)
+    rb = b.run(pts)
+    assert len(ra) == len(rb) > 0
+    np.testing.assert_allclose(ra.scores, rb.scores, atol=1e-5)
+    np.testing.assert_allclose(ra.boxes, rb.boxes, atol=1e-3)
+    # stage by stage, with the full artifact's sampling replayed: the post outputs agree
+    got = a.run_with_intermediates(pts)[1]
+    want = b.run_with_intermediates(pts)[1]
+    for key in ("sa0_features", "sa1_conf_logits", "sa2_features", "vote_xyz",
+                "head_cls_logits", "head_reg_codes"):
+        if key in want:
+            scale = max(1.0, float(np.abs(want[key]).max()))
+            np.testing.assert_allclose(got[key], want[key], rtol=0, atol=1e-4 * scale,
+                                       err_msg=key)
     with pytest.raises(ValueError, match=r"fused_mlp: 'none' would run .*fused-only"):
         Detector(lean, fused_mlp="none")
     with pytest.raises(ValueError, match="fused-only"):
@@ -88,6 +100,55 @@ def test_fused_only_manifest_errors(artifacts, tmp_path):
         Detector(bad)
 
 
+def test_post_only_manifest_errors(artifacts, tmp_path):
+    from det6d_rt import Detector
+    from det6d_rt.runtime.artifact import load_manifest
+
+    _, _, lean = artifacts
+    bad = tmp_path / "bad"
+    shutil.copytree(lean, bad)
+    good = json.loads((bad / "manifest.json").read_text())
+
+    def write(edit):
+        man = json.loads(json.dumps(good))
+        edit(man["mlp_weights"])
+        (bad / "manifest.json").write_text(json.dumps(man))
+
+    write(lambda mw: mw.__setitem__("post_only", ["sa0_pre"]))  # has an ONNX file, no post entry
+    with pytest.raises(ArtifactError, match=r"post_only' lists 'sa0_pre', which must be in"):
+        load_manifest(bad)
+    write(lambda mw: mw["post"]["sa1_post"].__setitem__("agg", {"layers": 0, "relu_last": True}))
+    with pytest.raises(ArtifactError, match=r"post.sa1_post.agg' must be"):
+        load_manifest(bad)
+    write(lambda mw: mw["post"]["sa1_post"]["next"].__setitem__("split", [1, 2]))
+    with pytest.raises(ArtifactError, match=r"sa1_post.next': split widths \[1, 2\] do not sum"):
+        Detector(bad)
+    write(lambda mw: mw["post"]["head_post"].__setitem__("cls", {"layers": 5, "relu_last": False}))
+    with pytest.raises(ArtifactError, match=r"head_post.cls': array 'head_post.cls.l2.wt'"):
+        Detector(bad)
+    write(lambda mw: mw["post"]["head_post"].pop("reg"))
+    with pytest.raises(ArtifactError, match=r"head_post': block 'reg' is missing"):
+        Detector(bad)
+
+
+def test_post_only_head_widths_are_checked_against_the_config(artifacts, tmp_path):
+    from det6d_rt import Detector
+
+    _, _, lean = artifacts
+    bad = tmp_path / "bad"
+    shutil.copytree(lean, bad)
+    with np.load(bad / "mlp_weights.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    last = max(int(k.split(".l")[1].split(".")[0]) for k in arrays if k.startswith("head_post.cls."))
+    arrays[f"head_post.cls.l{last}.wt"] = np.concatenate([arrays[f"head_post.cls.l{last}.wt"]] * 2,
+                                                         axis=1)
+    arrays[f"head_post.cls.l{last}.b"] = np.concatenate([arrays[f"head_post.cls.l{last}.b"]] * 2)
+    np.savez(bad / "mlp_weights.npz", **arrays)
+    with pytest.raises(ArtifactError, match=r"output 'cls_logits' of graph 'head_post' has 2 "
+                                             r"columns, expected 1"):
+        Detector(bad, verify_checksums=False)
+
+
 def test_verifier_checks_the_fused_only_weights(artifacts, tmp_path):
     from det6d_export.verify import check_graphs
 
@@ -95,6 +156,7 @@ def test_verifier_checks_the_fused_only_weights(artifacts, tmp_path):
     res = check_graphs(lean, ckpt, log=lambda s: None)
     names = [r[0] for r in res]
     assert all(any(n.startswith(g + ".values_") for n in names) for g in MLPS)
+    assert {"sa0_post.features", "sa2_post.vote_xyz", "head_post.reg_codes"} <= set(names)
     assert all(ok for *_, ok in res)
     # a changed weight in mlp_weights.npz is caught (checksums off: the weights themselves)
     bad = tmp_path / "bad"
@@ -110,6 +172,14 @@ def test_verifier_checks_the_fused_only_weights(artifacts, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(man))
     res = dict((r[0], r[3]) for r in check_graphs(bad, ckpt, log=lambda s: None))
     assert not res["sa2_mlp.values_1"] and res["sa2_mlp.values_0"]
+    # and so is a changed post layer
+    arrays["sa2_mlp.s1.l0.wt"] = arrays["sa2_mlp.s1.l0.wt"] / 1.01
+    arrays["head_post.reg.l0.wt"] = arrays["head_post.reg.l0.wt"] * 1.01
+    np.savez(bad / "mlp_weights.npz", **arrays)
+    man["mlp_weights"]["sha256"] = sha256_file(bad / "mlp_weights.npz")
+    (bad / "manifest.json").write_text(json.dumps(man))
+    res = dict((r[0], r[3]) for r in check_graphs(bad, ckpt, log=lambda s: None))
+    assert res["head_post.shared_features"] and not res["head_post.reg_codes"]
 
 
 def test_kept_sets_differing_by_score_ties_are_accepted():

@@ -99,6 +99,37 @@ CArray<float> run_mlp_max(CArray<float> point_terms, CArray<float> center_terms,
   return res;
 }
 
+template <class Packed>
+CArray<float> run_dense(const py::list& xs, const Packed& mlp, bool relu_last) {
+  DET6D_CHECK(py::len(xs) >= 1, "x: expected at least one array");
+  std::vector<CArray<float>> parts;
+  std::vector<const float*> ptrs;
+  std::vector<std::int64_t> widths;
+  py::ssize_t mm = -1, total = 0;
+  for (size_t q = 0; q < py::len(xs); ++q) {
+    const py::object a = xs[q];
+    DET6D_CHECK(CArray<float>::check_(a), "x[", q, "]: expected a C-contiguous float32 array");
+    parts.push_back(py::reinterpret_borrow<CArray<float>>(a));
+    const std::string name = "x[" + std::to_string(q) + "]";
+    require_shape(parts[q], name.c_str(), {mm, -1},
+                  q == 0 ? "(M, C)" : "(M, C) with the rows of x[0]");
+    mm = parts[q].shape(0);
+    total += parts[q].shape(1);
+    ptrs.push_back(parts[q].data());
+    widths.push_back(parts[q].shape(1));
+  }
+  const py::ssize_t c0 = mlp.in_width();
+  DET6D_CHECK(total == c0, "x: expected ", c0, " columns in all (the MLP's input), got ", total);
+  DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
+  auto out = empty<float>({mm, static_cast<py::ssize_t>(mlp.out_width())});
+  const det6d::DenseInput in{ptrs.data(), widths.data(), static_cast<int>(ptrs.size()), mm};
+  {
+    py::gil_scoped_release release;
+    det6d::mlp_dense(in, mlp, relu_last, out.mutable_data());
+  }
+  return out;
+}
+
 }  // namespace
 
 void bind_mlp(py::module_& m) {
@@ -168,6 +199,28 @@ void bind_mlp(py::module_& m) {
       "Fused hoisted SA scale: max over hits of relu-MLP(relu(point_terms[j] - center_terms[m]))"
       " -> (M, C_L) float32; a PackedMlpInt8 runs the int8 mode, a PackedMlpBf16 the bf16 mode"
       " (det6d/mlp.h).");
+  m.def(
+      "mlp_dense",
+      [](const py::object& x, const py::object& mlp, bool relu_last) {
+        // one array, or a list of arrays side by side (read in place, never concatenated)
+        py::list xs;
+        if (py::isinstance<py::list>(x) || py::isinstance<py::tuple>(x)) {
+          for (const auto& a : x) xs.append(a);
+        } else {
+          xs.append(x);
+        }
+        if (py::isinstance<det6d::PackedMlp>(mlp)) {
+          return run_dense(xs, mlp.cast<const det6d::PackedMlp&>(), relu_last);
+        }
+        if (py::isinstance<det6d::PackedMlpBf16>(mlp)) {
+          return run_dense(xs, mlp.cast<const det6d::PackedMlpBf16&>(), relu_last);
+        }
+        throw py::type_error("mlp: expected a PackedMlp or PackedMlpBf16, got " +
+                             std::string(py::str(py::type::of(mlp).attr("__name__"))));
+      },
+      py::arg("x"), py::arg("mlp"), py::arg("relu_last"),
+      "Dense layers on rows: x (M, C0), or a list of (M, C_i) parts side by side, -> (M, C_L) float32, hidden layers ReLU'd, the last when "
+      "relu_last; a PackedMlpBf16 runs the bf16 mode (det6d/mlp.h, mlp_dense).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {

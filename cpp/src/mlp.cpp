@@ -102,6 +102,7 @@ struct Tile {
   float* const* orow;  // last layer: output row of each tile row, at the panel's first column
   int ncols;           // valid columns of this panel (last layer)
   bool first, final;   // first k block: start from the bias; final k block: ReLU / max pool
+  bool relu = true;    // final k block stored (orow null): ReLU'd (false: the dense form's last)
 };
 
 // ---- portable path ------------------------------------------------------------------------------
@@ -117,10 +118,12 @@ void tile_scalar(const Tile& t, int rows, int groups) {
         t.y[r * t.ldy + c] = acc;
         continue;
       }
-      acc = acc > 0.f ? acc : 0.f;
       if (t.orow == nullptr) {
-        t.y[r * t.ldy + c] = acc;
-      } else if (c < t.ncols) {
+        t.y[r * t.ldy + c] = t.relu ? (acc > 0.f ? acc : 0.f) : acc;
+        continue;
+      }
+      acc = acc > 0.f ? acc : 0.f;
+      if (c < t.ncols) {
         float& o = t.orow[r][c];
         o = acc > o ? acc : o;
       }
@@ -168,7 +171,7 @@ void tile_avx512(const Tile& t) {
     for (int r = 0; r < RT; ++r) {
       for (int v = 0; v < NV; ++v) {
         _mm512_storeu_ps(t.y + r * t.ldy + v * kLanes,
-                         t.final ? _mm512_max_ps(acc[r][v], zero) : acc[r][v]);
+                         t.final && t.relu ? _mm512_max_ps(acc[r][v], zero) : acc[r][v]);
       }
     }
     return;
@@ -271,7 +274,7 @@ void group_avx2(const Tile& t, int pw, int v, const float* x, Index r_off) {
     for (int r = 0; r < RT; ++r) {
       for (int j = 0; j < 2; ++j) {
         float* y = t.y + (r_off + r) * t.ldy + v * kLanes + 8 * j;
-        _mm256_storeu_ps(y, t.final ? _mm256_max_ps(acc[r][j], zero) : acc[r][j]);
+        _mm256_storeu_ps(y, t.final && t.relu ? _mm256_max_ps(acc[r][j], zero) : acc[r][j]);
       }
     }
     return;
@@ -416,8 +419,22 @@ struct Fp32Worker {
   std::unique_ptr<float[]> xbuf;
   AlignedBuffer<float> hbuf[2];
   std::vector<float*> orow;
+  // the dense form (mlp_dense): one row of `dense_x` per "centre"; the last layer is computed as a
+  // hidden one (ReLU'd when relu_last) and its rows copied out, not pooled
+  const DenseInput* dense_x = nullptr;
+  bool relu_last = true;
 
   Index add(Index i, Index rows) {
+    if (dense_x != nullptr) {
+      float* x = xbuf.get() + rows * c0;
+      for (int q = 0; q < dense_x->nparts; ++q) {
+        const Index w = dense_x->widths[q];
+        std::copy(dense_x->parts[q] + i * w, dense_x->parts[q] + (i + 1) * w, x);
+        x += w;
+      }
+      orow[static_cast<size_t>(rows)] = in.out + i * c_last;
+      return 1;
+    }
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
     const Index c = in.counts[i];
@@ -438,6 +455,7 @@ struct Fp32Worker {
     for (int l = 0; l < num_layers; ++l) {
       const PackedLayer& p = (*packed)[static_cast<size_t>(l)];
       const bool last = l + 1 == num_layers;
+      const bool pool = last && dense_x == nullptr;
       // Partial sums of the last layer live in hbuf too until the final k block pools them.
       float* hout = hbuf[l & 1].data();
       for (size_t q = 0; q < p.groups.size(); ++q) {
@@ -448,6 +466,7 @@ struct Fp32Worker {
         t.b = p.b.data() + p.b_off[q];
         t.ldy = p.ld;
         t.ncols = static_cast<int>(std::min<Index>(pw, p.cout - p.col0[q]));
+        t.relu = !last || relu_last;
         float* shifted[kMaxTileRows];
         const int tr = tile_rows(g);
         // k blocks of <= kKc rows of the panel (kKc x 64 floats = 32 KB stay in L1 while every
@@ -461,7 +480,7 @@ struct Fp32Worker {
             const int rt = static_cast<int>(std::min<Index>(tr, rows - r0));
             t.x = x + r0 * ldx + k0;
             t.y = hout + r0 * p.ld + p.col0[q];
-            if (last && t.final) {
+            if (pool && t.final) {
               for (int r = 0; r < rt; ++r) {
                 shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
               }
@@ -476,37 +495,62 @@ struct Fp32Worker {
       x = hout;
       ldx = p.ld;
     }
+    if (dense_x != nullptr) {
+      for (Index r = 0; r < rows; ++r) {
+        std::copy(x + r * ldx, x + r * ldx + c_last, orow[static_cast<size_t>(r)]);
+      }
+    }
   }
 };
+
+template <class PackedImpl>
+std::vector<Fp32Worker> make_fp32_workers(const PackedImpl& im, const detail::CentreBlocks& plan,
+                                          const detail::GroupInputs& in) {
+  const Index cap = kTargetRows + in.k;
+  // Work blocks are allocated here, in the calling thread, so they come from one malloc arena
+  // rather than from arenas of the short-lived worker threads (peak RSS measured the same either
+  // way: 112-113 MB for a 5-frame KITTI run).
+  std::vector<Fp32Worker> workers(static_cast<size_t>(plan.workers));
+  for (auto& w : workers) {
+    w.in = in;
+    w.c0 = im.c0;
+    w.c_last = im.c_last;
+    w.packed = &im.layers;
+    w.fast = kernel_isa();
+    w.xbuf.reset(new float[static_cast<size_t>(cap * im.c0)]);
+    if (!im.layers.empty()) {
+      w.hbuf[0].reset(cap * im.max_ld);
+      w.hbuf[1].reset(cap * im.max_ld);
+    }
+    w.orow.resize(static_cast<size_t>(cap));
+  }
+  return workers;
+}
 
 }  // namespace
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlp& mlp, float* out) {
-  const Index c0 = mlp.in_width();
   detail::check_groups(n, m, indices, counts, k);
   if (m == 0) return;
-  const std::vector<PackedLayer>& packed = mlp.impl_->layers;
-  const Index max_ld = mlp.impl_->max_ld;
-  const Index cap = kTargetRows + k;
   const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
-  // Work blocks are allocated here, in the calling thread, so they come from one malloc arena
-  // rather than from arenas of the short-lived worker threads (peak RSS measured the same either
-  // way: 112-113 MB for a 5-frame KITTI run).
-  std::vector<Fp32Worker> workers(static_cast<size_t>(plan.workers));
+  std::vector<Fp32Worker> workers =
+      make_fp32_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
+  detail::run_blocks(m, kTargetRows, plan, workers);
+}
+
+void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out) {
+  detail::check_dense(x, mlp.in_width());
+  DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
+  const Index m = x.m;
+  if (m == 0) return;
+  const detail::CentreBlocks plan = detail::dense_blocks(m, kTargetRows);
+  std::vector<Fp32Worker> workers =
+      make_fp32_workers(*mlp.impl_, plan, {nullptr, nullptr, nullptr, nullptr, 1, out});
   for (auto& w : workers) {
-    w.in = {point_terms, center_terms, indices, counts, k, out};
-    w.c0 = c0;
-    w.c_last = mlp.out_width();
-    w.packed = &packed;
-    w.fast = kernel_isa();
-    w.xbuf.reset(new float[static_cast<size_t>(cap * c0)]);
-    if (!packed.empty()) {
-      w.hbuf[0].reset(cap * max_ld);
-      w.hbuf[1].reset(cap * max_ld);
-    }
-    w.orow.resize(static_cast<size_t>(cap));
+    w.dense_x = &x;
+    w.relu_last = relu_last;
   }
   detail::run_blocks(m, kTargetRows, plan, workers);
 }

@@ -202,6 +202,36 @@ void epilogue_pool(const float* scratch, int rows, const float* bias, float* con
   }
 }
 
+// Last layer epilogue of the dense form: y + b (ReLU'd when `relu`) of `rows` rows stored at
+// their output rows' column col, the first `left` (<= 32) columns.
+void epilogue_store(const float* scratch, int rows, const float* bias, float* const* orow,
+                    Index col, int left, bool relu) {
+  const __mmask16 m0 = static_cast<__mmask16>(left >= 16 ? 0xffff : (1u << left) - 1u);
+  const __mmask16 m1 =
+      static_cast<__mmask16>(left >= 32 ? 0xffff : left <= 16 ? 0 : (1u << (left - 16)) - 1u);
+  const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
+  const __m512 zero = _mm512_setzero_ps();
+  for (int r = 0; r < rows; ++r) {
+    __m512 v0 = _mm512_add_ps(_mm512_loadu_ps(scratch + r * 32), b0);
+    __m512 v1 = _mm512_add_ps(_mm512_loadu_ps(scratch + r * 32 + 16), b1);
+    if (relu) {
+      v0 = _mm512_max_ps(v0, zero);
+      v1 = _mm512_max_ps(v1, zero);
+    }
+    _mm512_mask_storeu_ps(orow[r] + col, m0, v0);
+    _mm512_mask_storeu_ps(orow[r] + col + 16, m1, v1);
+  }
+}
+
+// One dense row: bf16(x), c0 channels (no ReLU: the dense form's input may be negative).
+void convert16_avx512(const float* x, Index c0, std::uint16_t* row) {
+  for (Index c = 0; c < c0; c += 16) {
+    const Index left = std::min<Index>(16, c0 - c);
+    const __mmask16 mk = static_cast<__mmask16>(left == 16 ? 0xffff : (1u << left) - 1u);
+    _mm256_mask_storeu_epi16(row + c, mk, (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(mk, x + c)));
+  }
+}
+
 // Gather one centre's rows: bf16(max(p - ct, 0)), c0 channels of each row (the padding stays 0).
 void gather16_avx512(const float* pt, const float* ct, Index c0, Index ld, const Index* idx,
                      Index cnt, std::uint16_t* x) {
@@ -268,11 +298,15 @@ struct Bf16Worker {
   Index c0, kpad0, c_last;
   const std::vector<PackedLayer16>* layers;
   bool amx;
+  // the dense form (mlp_dense): one row of `dense_x` per "centre", the last layer stored, not pooled
+  const DenseInput* dense_x = nullptr;
+  bool relu_last = true;
   AlignedBuffer<std::uint16_t> xbuf, hbuf[2];
   AlignedBuffer<float> scratch;
   std::vector<float*> orow;
 
   Index add(Index i, Index rows) {
+    if (dense_x != nullptr) return add_dense(i, rows);
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
     const Index c = in.counts[i];
@@ -295,6 +329,25 @@ struct Bf16Worker {
     }
     for (Index r = 0; r < c; ++r) orow[static_cast<size_t>(rows + r)] = o;
     return c;
+  }
+
+  Index add_dense(Index i, Index rows) {
+    std::uint16_t* x = xbuf.data() + rows * kpad0;
+    for (int q = 0; q < dense_x->nparts; ++q) {
+      const Index w = dense_x->widths[q];
+      const float* xi = dense_x->parts[q] + i * w;
+#ifdef DET6D_MLP16_AMX
+      if (amx) {
+        convert16_avx512(xi, w, x);
+      } else
+#endif
+      {
+        for (Index c = 0; c < w; ++c) x[c] = to_bf16(xi[c]);
+      }
+      x += w;
+    }
+    orow[static_cast<size_t>(rows)] = in.out + i * c_last;
+    return 1;
   }
 
   void flush(Index rows) {
@@ -326,7 +379,10 @@ struct Bf16Worker {
           block_amx(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, scratch.data());
           if (last) {
             const int left = static_cast<int>(std::min<Index>(kBlock, p.cout - n0));
-            if (left > 0) {
+            if (left > 0 && dense_x != nullptr) {
+              epilogue_store(scratch.data(), rt, p.bias.data() + n0, orow.data() + r0, n0, left,
+                             relu_last);
+            } else if (left > 0) {
               epilogue_pool(scratch.data(), rt, p.bias.data() + n0, orow.data() + r0, n0, left);
             }
           } else {
@@ -358,13 +414,15 @@ struct Bf16Worker {
           for (Index k = 0; k < p.cin; ++k) {
             acc += from_bf16(xr[k]) * from_bf16(p.wq[static_cast<size_t>(k * p.cout + c)]);
           }
-          float y = acc + p.bias[c];
-          y = y > 0.f ? y : 0.f;  // NaN -> 0
-          if (last) {
+          const float y = acc + p.bias[c];
+          const float ry = y > 0.f ? y : 0.f;  // NaN -> 0
+          if (last && dense_x != nullptr) {
+            orow[static_cast<size_t>(r)][c] = relu_last ? ry : y;
+          } else if (last) {
             float& o = orow[static_cast<size_t>(r)][c];
-            o = y > o ? y : o;
+            o = ry > o ? ry : o;
           } else {
-            hout[r * p.npad + c] = to_bf16(y);
+            hout[r * p.npad + c] = to_bf16(ry);
           }
         }
       }
@@ -374,20 +432,16 @@ struct Bf16Worker {
   }
 };
 
-}  // namespace
-
-void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms, Index m,
-                     const Index* indices, const Index* counts, Index k, const PackedMlpBf16& mlp,
-                     float* out) {
-  detail::check_groups(n, m, indices, counts, k);
-  if (m == 0) return;
-  const PackedMlpBf16::Impl& im = *mlp.impl_;
+// Workers of either form (built in the calling thread: one malloc arena for their blocks). A
+// template so that the private PackedMlpBf16::Impl is never named outside its friends.
+template <class PackedImpl>
+std::vector<Bf16Worker> make_workers(const PackedImpl& im, const detail::CentreBlocks& plan,
+                                     const detail::GroupInputs& in) {
   // a block holds up to kTargetRows - 1 + k rows; the AMX steps read it in 32-row blocks
-  const Index cap = round_up(kTargetRows + k, kBlock);
-  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+  const Index cap = round_up(kTargetRows + in.k, kBlock);
   std::vector<Bf16Worker> workers(static_cast<size_t>(plan.workers));
   for (auto& w : workers) {
-    w.in = {point_terms, center_terms, indices, counts, k, out};
+    w.in = in;
     w.c0 = im.c0;
     w.kpad0 = im.kpad0;
     w.c_last = im.c_last;
@@ -400,6 +454,33 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
     w.hbuf[1].reset(cap * im.max_npad, true);
     w.scratch.reset(kBlock * kBlock);
     w.orow.resize(static_cast<size_t>(cap));
+  }
+  return workers;
+}
+
+}  // namespace
+
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms, Index m,
+                     const Index* indices, const Index* counts, Index k, const PackedMlpBf16& mlp,
+                     float* out) {
+  detail::check_groups(n, m, indices, counts, k);
+  if (m == 0) return;
+  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+  std::vector<Bf16Worker> workers =
+      make_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
+  detail::run_blocks(m, kTargetRows, plan, workers);
+}
+
+void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last, float* out) {
+  detail::check_dense(x, mlp.in_width());
+  const Index m = x.m;
+  if (m == 0) return;
+  const detail::CentreBlocks plan = detail::dense_blocks(m, kTargetRows);
+  std::vector<Bf16Worker> workers =
+      make_workers(*mlp.impl_, plan, {nullptr, nullptr, nullptr, nullptr, 1, out});
+  for (auto& w : workers) {
+    w.dense_x = &x;
+    w.relu_last = relu_last;
   }
   detail::run_blocks(m, kTargetRows, plan, workers);
 }

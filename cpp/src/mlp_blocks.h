@@ -40,6 +40,18 @@ inline void check_groups(Index n, Index m, const Index* indices,
   }
 }
 
+// The dense forms' precondition: rows >= 0, parts of widths >= 1 summing to c0.
+inline void check_dense(const DenseInput& x, Index c0) {
+  DET6D_CHECK(x.m >= 0 && x.nparts >= 1, "mlp_dense: bad sizes M=", x.m, " parts=", x.nparts);
+  Index sum = 0;
+  for (int q = 0; q < x.nparts; ++q) {
+    DET6D_CHECK(x.widths[q] >= 1, "x[", q, "]: expected >= 1 column, got ", x.widths[q]);
+    sum += x.widths[q];
+  }
+  DET6D_CHECK(sum == c0, "x: expected parts of ", c0, " columns in all (the MLP's input), got ",
+              sum);
+}
+
 // The packed forms' shared precondition: layer l takes layer l-1's width (layer 0: c0), widths
 // >= 1; returns the last width (c0 without layers).
 inline Index check_layer_chain(Index c0, const DenseLayer* layers, int num_layers) {
@@ -110,6 +122,15 @@ inline CentreBlocks plan_blocks(Index m, const Index* counts, Index target) {
   const Index avg = std::max<Index>(1, total / std::max<Index>(m, 1));
   b.step = std::max<Index>(
       1, std::min({target / avg, m / (b.workers * 16), Index{64}}));
+  return b;
+}
+
+// The dense forms' claims (one row per "centre"): a worker per 32 rows up to the thread count,
+// >= 16 claims per worker, at most `target` rows per claim.
+inline CentreBlocks dense_blocks(Index m, Index target) {
+  CentreBlocks b;
+  b.workers = std::max<Index>(1, std::min<Index>(get_num_threads(), m / 32 + 1));
+  b.step = std::max<Index>(1, std::min<Index>(m / (b.workers * 16), target));
   return b;
 }
 

@@ -8,7 +8,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import onnx
@@ -163,6 +163,67 @@ def mlp_weight_arrays(folded: Dict[str, Any], plan: Plan):
     return arrays, index, centre
 
 
+def _concat_firsts(firsts) -> Tuple[Layer, List[int]]:
+    """The first layers of several scales as one layer over the same input (the graphs' one Gemm
+    + Split): weights stacked along the output axis, no ReLU (hoisted pre-activations)."""
+    widths = [int(l.weight.shape[0]) for l in firsts]
+    w = np.concatenate([l.weight for l in firsts], axis=0)
+    b = np.concatenate([l.bias for l in firsts], axis=0)
+    return Layer(w, b, False), widths
+
+
+def post_weight_arrays(folded: Dict[str, Any], plan: Plan):
+    """The dense layers of every ``sa*_post`` / ``head_post`` graph, block by block, for the
+    runtime's own post stage (``det6d_rt.runtime.post``; the bf16 mode runs them in the dense form
+    of the bf16 op, a fused-only artifact in every mode).
+
+    Blocks, in the order the graphs apply them (``graphs.build_sa_post`` / ``build_head_post``):
+    SA layer post: ``agg`` (on the concatenated pooled scales), ``conf`` (on its output), ``next``
+    (the next layer's hoisted first layers on [xyz, features], split per scale) or, for the last
+    layer, ``vote`` (on the vote candidates' features) and ``head_pt`` (the head SA's hoisted first
+    layers, split per scale); head post: ``shared``, then ``cls`` and ``reg`` on its output.
+    Returns ``(arrays {"<graph>.<block>.l<l>.wt": (C_in, C_out), ".b": (C_out,)}, index {graph:
+    {block: {"layers": n, "relu_last": bool, "split": [widths]?}}})``; a graph with a block whose
+    hidden layers are not all ReLU'd (not the dense form's contract) is left out (it runs in
+    onnxruntime).
+    """
+    arrays: Dict[str, np.ndarray] = {}
+    index: Dict[str, Dict[str, Any]] = {}
+    sa = folded["sa"]
+    stages = []
+    for i, (layer, names) in enumerate(zip(sa, plan.layers)):
+        blocks: List[Tuple[str, List[Layer], Optional[List[int]]]] = []
+        if layer["agg"]:
+            blocks.append(("agg", layer["agg"], None))
+        if layer["conf"]:
+            blocks.append(("conf", layer["conf"], None))
+        if i < len(sa) - 1:
+            first, widths = _concat_firsts([ls[0] for ls in sa[i + 1]["scales"]])
+            blocks.append(("next", [first], widths))
+        else:
+            blocks.append(("vote", folded["vote"], None))
+            first, widths = _concat_firsts([ls[0] for ls in folded["head"]])
+            blocks.append(("head_pt", [first], widths))
+        stages.append((names.graphs.post, blocks))
+    stages.append((plan.head.graphs.post, [("shared", folded["shared"], None),
+                                          ("cls", folded["cls"], None),
+                                          ("reg", folded["reg"], None)]))
+    for graph, blocks in stages:
+        if not all(all(l.relu for l in ls[:-1]) for _, ls, _ in blocks):
+            continue
+        entry: Dict[str, Any] = {}
+        for block, ls, widths in blocks:
+            for k, layer in enumerate(ls):
+                arrays[f"{graph}.{block}.l{k}.wt"] = np.ascontiguousarray(
+                    layer.weight.T.astype(np.float32))
+                arrays[f"{graph}.{block}.l{k}.b"] = layer.bias.astype(np.float32)
+            entry[block] = {"layers": len(ls), "relu_last": bool(ls[-1].relu)}
+            if widths is not None:
+                entry[block]["split"] = widths
+        index[graph] = entry
+    return arrays, index
+
+
 def padded_flops(plan: Plan, folded: Dict[str, Any]) -> Dict[str, float]:
     """FLOPs of the MLPs as the official model runs them (padded groups), for the benchmark
     report."""
@@ -261,7 +322,9 @@ def export_artifact(
     in ``mlp_weights`` (those the runtime's fused C++ op runs) are left out — they hold the same
     weights a second time, ~4.5 MB of the default model's 15 MB — and listed in
     ``mlp_weights.fused_only``; the runtime then runs them in the fused op on every CPU (its
-    portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. For shipping.
+    portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. The post graphs
+    (``sa*_post``, ``head_post``) are left out the same way (``mlp_weights.post_only``; their
+    layers are in ``mlp_weights.post``, run by ``det6d_rt.runtime.post``). For shipping.
 
     precision: ``"fp32"``, the only one (exact up to float summation order): the reduced-precision
     mode is the runtime's (``det6d-rt calibrate`` + ``Detector(precision="int8")``).
@@ -329,10 +392,16 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
 
     graphs: Dict[str, Any] = {}
     arrays, index, centre = mlp_weight_arrays(folded, plan)
+    post_arrays, post_index = post_weight_arrays(folded, plan)
+    arrays.update(post_arrays)
+    # fused-only: the graphs whose weights mlp_weights holds are not written a second time — the
+    # per-neighbour MLPs (the fused op runs them) and the post stages (the runtime's post module)
     fused_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
                                         if role in ("sa_mlp", "head_mlp") and n in index]
+    post_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
+                                       if role in ("sa_post", "head_post") and n in post_index]
     for name, (role, model) in models.items():
-        if name in fused_only:
+        if name in fused_only or name in post_only:
             continue
         file = f"{name}.onnx"
         onnx.save(model, str(out / file))
@@ -348,9 +417,12 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
         "sha256": sha256_file(out / WEIGHTS_FILE),
         "mlps": index,
         "center_terms": centre,
+        "post": post_index,
     }
     if fused_only:
         weights["fused_only"] = fused_only
+    if post_only:
+        weights["post_only"] = post_only
     n_params = int(
         sum(
             v.size

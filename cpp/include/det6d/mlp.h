@@ -42,6 +42,15 @@
 
 namespace det6d {
 
+// The input rows of the dense form: m rows of parts[0..nparts) side by side, part p (m, widths[p])
+// row-major, the widths summing to the MLP's input width.
+struct DenseInput {
+  const float* const* parts;
+  const Index* widths;
+  int nparts;
+  Index m;
+};
+
 struct DenseLayer {
   const float* wt;    // (cin, cout) row-major
   const float* bias;  // (cout,)
@@ -70,11 +79,21 @@ class PackedMlp {
   friend void mlp_max_hoisted(const float*, Index, const float*, Index,
                               const Index*, const Index*, Index,
                               const PackedMlp&, float*);
+  friend void mlp_dense(const DenseInput&, const PackedMlp&, bool, float*);
 };
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlp& mlp, float* out);
+
+// The dense form, for the per-centre layers after the pool (aggregation, confidence, vote, the
+// next layer's hoisted terms, the head's shared / cls / reg layers): out (M, C_L) = the packed
+// layers applied to the rows x (M, c0) = [part_0 | part_1 | ...] (the parts side by side, read in
+// place: the pooled scales, or xyz and the features, need no concatenated copy) as they are (no gather, no input ReLU: these inputs may be
+// negative, e.g. xyz), every hidden layer ReLU'd, the last one only when relu_last; no pooling.
+// The same kernels and summation order as the fused op (the fp32 form: bit-identical across ISA
+// paths and thread counts); threads take blocks of rows. Requires >= 1 layer.
+void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out);
 
 // Convenience form: packs `layers` for this one call.
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
@@ -169,16 +188,21 @@ class PackedMlpBf16 {
   friend void mlp_max_hoisted(const float*, Index, const float*, Index,
                               const Index*, const Index*, Index,
                               const PackedMlpBf16&, float*);
+  friend void mlp_dense(const DenseInput&, const PackedMlpBf16&, bool, float*);
 };
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlpBf16& mlp, float* out);
 
+
 // "amx-bf16" or "portable": the bf16 kernel this process runs (AMX-TILE + AMX-BF16 +
 // AVX512-BF16 / BW / VL, the kernel's permission to use the tile registers granted, and
 // cpu_isa() AVX-512, which DET6D_ISA caps).
 const char* mlp_bf16_path();
+
+// The dense form (above) with bf16 operands, the arithmetic of the bf16 mode.
+void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last, float* out);
 
 // Per-centre hoisted terms of a first layer: out (M, C)[m, c] = (x_m * wx[0, c] + y_m * wx[1, c])
 // + z_m * wx[2, c], each product and sum rounded to float32 in that order (the build uses

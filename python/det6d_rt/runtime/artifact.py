@@ -31,7 +31,11 @@ An artifact is one directory::
   and for the graphs in ``mlps`` (those whose layers all end in a ReLU; optional per graph: the
   others run in onnxruntime) the per-neighbour layers after the hoisted one,
   ``"<graph>.s<s>.l<l>.wt"`` (C_in, C_out) float32 = Wᵀ and ``".b"`` (C_out,), the same float32
-  values as the graph's Gemms, which the fused C++ op :func:`det6d_rt.ops.mlp_max_hoisted` runs.
+  values as the graph's Gemms, which the fused C++ op :func:`det6d_rt.ops.mlp_max_hoisted` runs;
+  ``post: {graph: {block: {layers, relu_last[, split]}}}`` (optional) the dense layers of the post
+  graphs, ``"<graph>.<block>.l<l>.wt"`` / ``".b"``, which :mod:`det6d_rt.runtime.post` runs (the
+  bf16 mode; in every mode for the graphs of ``post_only``, which have no ONNX file); and
+  ``fused_only`` the MLP graphs without an ONNX file.
 
 Graph tensors are named by role (:data:`SCALE_ROLES`, :func:`scale_tensor`: ``rows_0``,
 ``pooled_1``, …); both the exporter and the runtime build the names from that one table.
@@ -248,10 +252,12 @@ def load_mlp_weights(manifest: Dict[str, Any]) -> Dict[str, np.ndarray]:
     return arrays
 
 
-def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any]) -> None:
+def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any],
+                       post_widths: Optional[Dict[str, int]] = None) -> None:
     """The head's static output widths against the config: ``cls_logits`` has one column per class
     and ``reg_codes`` the box code's ``code_size`` (what the decoder reads). `sessions` maps graph
-    names to objects with ``get_outputs()`` (onnxruntime sessions)."""
+    names to objects with ``get_outputs()`` (onnxruntime sessions); `post_widths` gives the widths
+    of a head post stage that runs from ``mlp_weights.post`` ({output name: columns})."""
     plan = manifest["_plan"]
     code, n_class = plan.box_code, len(plan.class_names)
     graph = plan.head.graphs.post
@@ -264,17 +270,22 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any]) -> No
             f"{code.angle_bin_num}, pitch rule {code.pitch!r})"
         ),
     }
+    got: Dict[str, int] = {}
     sess = sessions.get(graph)
-    if sess is None:
-        return
-    file = Path(manifest["_dir"]) / manifest["graphs"][graph]["file"]
-    for o in sess.get_outputs():
-        if o.name in want and len(o.shape) == 2 and isinstance(o.shape[1], int):
-            if o.shape[1] != want[o.name]:
-                raise ArtifactError(
-                    f"{file}: output '{o.name}' of graph '{graph}' has {o.shape[1]} columns, "
-                    f"expected {want[o.name]} ({why[o.name]})"
-                )
+    if sess is not None:
+        where = str(Path(manifest["_dir"]) / manifest["graphs"][graph]["file"])
+        for o in sess.get_outputs():
+            if len(o.shape) == 2 and isinstance(o.shape[1], int):
+                got[o.name] = o.shape[1]
+    elif post_widths:
+        where = f"{manifest['_path']}: field 'mlp_weights.post.{graph}'"
+        got = dict(post_widths)
+    for name, cols in got.items():
+        if name in want and cols != want[name]:
+            raise ArtifactError(
+                f"{where}: output '{name}' of graph '{graph}' has {cols} columns, "
+                f"expected {want[name]} ({why[name]})"
+            )
 
 
 def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
@@ -366,6 +377,33 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                 raise ArtifactError(
                     f"{manifest_path}: field '{where}fused_only' lists '{g}', which must be in "
                     f"'{where}mlps' and not in 'graphs' (a fused-only graph has no ONNX file)"
+                )
+        post = mw.get("post", {})
+        if not isinstance(post, dict):
+            raise ArtifactError(f"{manifest_path}: field '{where}post' must be an object")
+        for g, blocks in post.items():
+            if not isinstance(blocks, dict) or not blocks:
+                raise ArtifactError(
+                    f"{manifest_path}: field '{where}post.{g}' must map block names to layers")
+            for b, spec in blocks.items():
+                n = spec.get("layers") if isinstance(spec, dict) else None
+                split = spec.get("split", []) if isinstance(spec, dict) else None
+                if (not isinstance(n, int) or isinstance(n, bool) or n < 1
+                        or not isinstance(spec.get("relu_last"), bool)
+                        or not isinstance(split, list)
+                        or not all(isinstance(w, int) and w >= 1 for w in split)):
+                    raise ArtifactError(
+                        f"{manifest_path}: field '{where}post.{g}.{b}' must be {{'layers': n >= 1, "
+                        f"'relu_last': bool[, 'split': [widths]]}}, got {spec!r}")
+        post_only = mw.get("post_only", [])
+        if not isinstance(post_only, list) or not all(isinstance(g, str) for g in post_only):
+            raise ArtifactError(
+                f"{manifest_path}: field '{where}post_only' must be a list of graph names")
+        for g in post_only:
+            if g not in post or g in graphs:
+                raise ArtifactError(
+                    f"{manifest_path}: field '{where}post_only' lists '{g}', which must be in "
+                    f"'{where}post' and not in 'graphs' (a post-only graph has no ONNX file)"
                 )
         _check_file(directory, file, digest, where, "weights", manifest_path, verify_checksums)
     else:

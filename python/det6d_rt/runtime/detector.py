@@ -65,6 +65,7 @@ from .artifact import (
     scale_tensor,
 )
 from .detections import Detections
+from .post import load_post_stages
 
 __all__ = ["Detector"]
 
@@ -306,9 +307,6 @@ class Detector:
                 )
             self._sessions[name] = sess
             self._outputs[name] = outs
-        # the head's static output widths against the config (a manifest whose config and
-        # pipeline were edited together still cannot disagree with its graphs)
-        check_graph_widths(self.manifest, self._sessions)
         self.backends = dict(K.BACKENDS)
         self._arrays = load_mlp_weights(self.manifest)
         self._wx = self._load_center_weights()
@@ -317,6 +315,12 @@ class Detector:
             self.backends[g] = "c++ fused"
         self._observer = None  # calibration hook (runtime.quantize): sees each fused op's inputs
         self.precision = self._load_precision(precision, fused_mlp)
+        self._post = self._load_post()
+        head = self._post.get(pipeline.head.graphs.post)
+        # the head's static output widths against the config (a manifest whose config and
+        # pipeline were edited together still cannot disagree with its graphs)
+        check_graph_widths(self.manifest, self._sessions, head and {
+            "cls_logits": head.blocks["cls"].out_width, "reg_codes": head.blocks["reg"].out_width})
 
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 
@@ -491,6 +495,18 @@ class Detector:
             self.backends[g] = "c++ fused bf16"
         return "bf16"
 
+    def _load_post(self) -> Dict[str, Any]:
+        """The post stages that run from ``mlp_weights.post`` (runtime/post.py) rather than
+        onnxruntime: the post-only graphs in every mode; in the bf16 mode every one described
+        there, in the dense form of the bf16 op."""
+        mw = self.manifest["mlp_weights"]
+        bf16 = self.precision == "bf16"
+        graphs = list(mw.get("post", {})) if bf16 else list(mw.get("post_only", []))
+        stages = load_post_stages(self.manifest, self._arrays, graphs, bf16)
+        for g in stages:
+            self.backends[g] = "c++ dense bf16" if bf16 else "c++ dense"
+        return stages
+
     # ---- construction helpers -------------------------------------------------------------------
 
     def _check_graphs(self, plan: Plan) -> None:
@@ -498,9 +514,10 @@ class Detector:
         needed = [plan.layers[0].graphs.pre]
         needed += [n for l in plan.layers for n in (l.graphs.mlp, l.graphs.post)]
         needed += [plan.head.graphs.pre, plan.head.graphs.mlp, plan.head.graphs.post]
-        fused_only = self.manifest["mlp_weights"].get("fused_only", [])
+        mw = self.manifest["mlp_weights"]
+        without_file = set(mw.get("fused_only", [])) | set(mw.get("post_only", []))
         for n in needed:
-            if n not in self.manifest["graphs"] and n not in fused_only:
+            if n not in self.manifest["graphs"] and n not in without_file:
                 raise ArtifactError(
                     f"{self.manifest['_path']}: field 'graphs.{n}' is missing (needed by the "
                     "pipeline)"
@@ -601,6 +618,10 @@ class Detector:
     def _ort(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         outs = self._outputs[name]
         return dict(zip(outs, self._sessions[name].run(outs, feeds)))
+
+    def _run_post(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        stage = self._post.get(name)
+        return stage.run(feeds) if stage is not None else self._ort(name, feeds)
 
     def _group_pool(self, scales, mlp, src_xyz, centers, point_terms, center_terms, tag, clock):
         """Ball/shell query (all scales in one grid scan) → per scale: hoisted ragged grouping → ORT
@@ -754,7 +775,7 @@ class Detector:
         tap.put_balls(tag, balls, inverse if dedup else None)
         pooled = tap.replace_scales(f"{tag}_features_pre_agg", pooled)
         feeds = {scale_tensor("pooled", s): p for s, p in enumerate(pooled)}
-        post = self._ort(layer.graphs.post, {**feeds, "xyz": new_xyz})
+        post = self._run_post(layer.graphs.post, {**feeds, "xyz": new_xyz})
         clock.lap(f"{tag}.post")
         tap.put(**{f"{tag}_sample_idx": idx, f"{tag}_xyz": new_xyz,
                    f"{tag}_features": post["features"]})
@@ -793,7 +814,8 @@ class Detector:
         tap.put_balls("head_sa", balls, None)
         tap.put(vote_offsets_raw=post["vote_offsets_raw"])
         pooled = tap.replace_scales("head_sa_features", pooled)
-        out = self._ort(head.graphs.post, {scale_tensor("pooled", s): p for s, p in enumerate(pooled)})
+        out = self._run_post(head.graphs.post,
+                             {scale_tensor("pooled", s): p for s, p in enumerate(pooled)})
         clock.lap("head.post")
         return out, vote_xyz, rows
 

@@ -1,0 +1,154 @@
+"""The per-centre layers after each pool, run from the artifact's weights instead of its
+``sa*_post`` / ``head_post`` graphs: an SA layer's aggregation and confidence layers, then the next
+layer's hoisted first-layer terms or (last layer) the vote layer and the head SA's hoisted terms;
+the head's shared, cls and reg layers. Same outputs, by the same names, as the graphs
+(``det6d_export.graphs.build_sa_post`` / ``build_head_post``), from the layers the exporter writes
+to ``mlp_weights.post`` (``det6d_export.exporter.post_weight_arrays``: ``"<graph>.<block>.l<l>.wt"``
+(C_in, C_out) float32 and ``".b"``, every hidden layer ReLU'd, the last one per ``relu_last``).
+
+Why a second way to run these layers: in the bf16 mode they are a third of the frame once the
+per-neighbour MLPs run on AMX (1.3 GFLOP per KITTI frame in fp32 onnxruntime: 11 of 33 ms on the
+2-core Xeon); the dense form of the bf16 op (``_ext.mlp_dense``, ``det6d/mlp.h``) runs them at
+350-850 GFLOP/s. And a shipped artifact is post-only (``mlp_weights.post_only``: no post graphs)
+because the zoo's size limit leaves no room for these 1.5 M weights twice; there every precision
+runs them here, fp32 and int8 in the dense form of the fp32 op (the graphs' arithmetic up to
+summation order, like the fused MLP op against its graphs; numpy's own sgemm was tried and left:
+its BLAS threads spin after each call and took the two cores from the C++ ops, 62 -> 105 ms).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from .. import _ext
+from .artifact import ArtifactError, scale_tensor
+
+_F32 = np.float32
+
+
+class DenseBlock:
+    """A chain of dense layers: ``y = relu(x · wt_l + b_l)`` for every layer, the ReLU of the last
+    one only when `relu_last` — the dense form of the fused MLP op (``_ext.mlp_dense``: fp32, or
+    bf16 when `bf16`). A block with a ``split`` (the hoisted terms of several scales) is packed as
+    one chain per scale, its last layer's columns sliced, so each scale's output is its own
+    contiguous array (the graphs' Gemm + Split, without the copies)."""
+
+    def __init__(self, layers, relu_last: bool, split: Optional[List[int]], bf16: bool):
+        self.relu_last = relu_last
+        self.split = split
+        self.in_width = int(layers[0][0].shape[0])
+        self.out_width = int(layers[-1][0].shape[1])
+        pack = _ext.PackedMlpBf16 if bf16 else _ext.PackedMlp
+        edges = np.cumsum([0] + list(split or [self.out_width]))
+        *hidden, (wt, b) = layers
+        self.packed = [
+            pack(self.in_width, [w for w, _ in hidden] + [np.ascontiguousarray(wt[:, lo:hi])],
+                 [c for _, c in hidden] + [np.ascontiguousarray(b[lo:hi])])
+            for lo, hi in zip(edges[:-1], edges[1:])
+        ]
+
+    def __call__(self, *x: np.ndarray) -> np.ndarray:
+        """Rows x (M, C_in), or parts of them side by side (read in place, not concatenated) →
+        (M, C_out); a split block: its first scale's output (see :meth:`parts`)."""
+        return self.parts(*x)[0]
+
+    def parts(self, *x: np.ndarray) -> List[np.ndarray]:
+        """→ one (M, C_s) array per scale of the split (one array without)."""
+        xs = [np.ascontiguousarray(a, _F32) for a in x]
+        return [_ext.mlp_dense(xs, p, self.relu_last) for p in self.packed]
+
+
+class PostStage:
+    """One post graph's layers; ``run(feeds)`` → ``{output name: array}`` as the graph gives."""
+
+    SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
+    HOISTED = ("next", "head_pt")
+    HEAD_BLOCKS = ("shared", "cls", "reg")
+
+    def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
+                 n_scales: int, plan, bf16: bool, manifest_path: str):
+        self.graph = graph
+        self.n_scales = n_scales
+        self.head = "shared" in entry
+        allowed = self.HEAD_BLOCKS if self.head else self.SA_BLOCKS
+        self.blocks: Dict[str, DenseBlock] = {}
+        field = f"{manifest_path}: field 'mlp_weights.post.{graph}"  # the quote closes per message
+        for block, spec in entry.items():
+            where = f"{field}.{block}'"
+            if block not in allowed:
+                raise ArtifactError(f"{where}: unknown block (expected one of {allowed})")
+            layers = []
+            for k in range(int(spec["layers"])):
+                key = f"{graph}.{block}.l{k}"
+                if f"{key}.wt" not in arrays or f"{key}.b" not in arrays:
+                    raise ArtifactError(f"{where}: array '{key}.wt' or '{key}.b' is missing "
+                                        "from the weights file")
+                wt, b = arrays[f"{key}.wt"], arrays[f"{key}.b"]
+                want = layers[-1][0].shape[1] if layers else wt.shape[0]
+                if wt.ndim != 2 or wt.shape[0] != want or b.shape != (wt.shape[1],):
+                    raise ArtifactError(
+                        f"{where}: array '{key}.wt' {wt.shape} / '.b' {b.shape} do not "
+                        f"chain (expected ({want}, C) and (C,))")
+                layers.append((np.ascontiguousarray(wt, _F32), np.ascontiguousarray(b, _F32)))
+            if not layers:
+                raise ArtifactError(f"{where}: expected >= 1 layer")
+            split = spec.get("split")
+            if split is not None and sum(split) != layers[-1][0].shape[1]:
+                raise ArtifactError(f"{where}: split widths {split} do not sum to the block's "
+                                    f"{layers[-1][0].shape[1]} outputs")
+            # hoisted terms stay fp32 in the bf16 mode: they hold W_x·xyz (xyz up to ~70 m) from
+            # which the gather subtracts the centre's W_x·c, and bf16's 8-bit mantissa would leave
+            # errors of ~0.3 m in the local difference the ball radii (0.2-4 m) measure
+            self.blocks[block] = DenseBlock(layers, bool(spec["relu_last"]), split,
+                                            bf16 and block not in self.HOISTED)
+        need = ("shared", "cls", "reg") if self.head else (
+            ("vote", "head_pt") if "vote" in self.blocks else ("next",))
+        missing = [b for b in need if b not in self.blocks]
+        if missing:
+            raise ArtifactError(f"{field}': block '{missing[0]}' is missing")
+        self.vote_range = tuple(plan.vote.sample_range)
+        self.vote_lim = np.asarray(plan.vote.max_translation, _F32)
+
+    def run(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        pooled = [feeds[scale_tensor("pooled", s)] for s in range(self.n_scales)]
+        b = self.blocks
+        if self.head:
+            shared = b["shared"](*pooled)
+            return {"shared_features": shared, "cls_logits": b["cls"](shared),
+                    "reg_codes": b["reg"](shared)}
+        if "agg" in b:
+            x = b["agg"](*pooled)
+        else:
+            x = pooled[0] if len(pooled) == 1 else np.concatenate(pooled, axis=1)
+        out = {"features": x}
+        if "conf" in b:
+            out["conf_logits"] = b["conf"](x).reshape(-1)
+        xyz = feeds["xyz"]
+        if "next" in b:
+            for s, p in enumerate(b["next"].parts(xyz, x)):
+                out[scale_tensor("next_point_terms", s)] = p
+        if "vote" in b:
+            lo, hi = self.vote_range
+            off = b["vote"](x[lo:hi])
+            out["vote_offsets_raw"] = off
+            out["vote_xyz"] = xyz[lo:hi] + np.minimum(np.maximum(off, -self.vote_lim),
+                                                      self.vote_lim)
+            for s, p in enumerate(b["head_pt"].parts(xyz, x)):
+                out[scale_tensor("head_point_terms", s)] = p
+        return out
+
+
+def load_post_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], graphs,
+                     bf16: bool) -> Dict[str, PostStage]:
+    """{graph: PostStage} for the post graphs in `graphs` that ``mlp_weights.post`` describes."""
+    plan = manifest["_plan"]
+    entries = manifest["mlp_weights"].get("post", {})
+    scales = {layer.graphs.post: len(layer.scales) for layer in plan.layers}
+    scales[plan.head.graphs.post] = len(plan.head.scales)
+    out = {}
+    for g in graphs:
+        if g in entries:
+            out[g] = PostStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"])
+    return out

@@ -1,0 +1,109 @@
+"""The dense form of the fused MLP op (``_ext.mlp_dense``, det6d/mlp.h): the post stages' layers on
+plain rows, fp32 (``PackedMlp``) and bf16 (``PackedMlpBf16``), against numpy loops — float64 sums
+of the fp32 products, and of the bf16-rounded operands (test_mlp_bf16.ref_bf16) for the bf16 form.
+.ci/run reruns this file with DET6D_ISA=avx2 and portable (the other kernel paths)."""
+
+import numpy as np
+import pytest
+
+from det6d_rt import _ext, ops
+
+from test_mlp_bf16 import ref_bf16
+
+F = np.float32
+
+
+def make_layers(rng, widths):
+    ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F) for a, b in zip(widths, widths[1:])]
+    bs = [rng.normal(size=b).astype(F) for b in widths[1:]]
+    return ws, bs
+
+
+def ref_dense(x, ws, bs, relu_last, bf16=False):
+    """Row by row: each layer a float64 sum of the products, ReLU on the hidden layers (and on the
+    last when relu_last); bf16: the row and every weight rounded first, each hidden output too."""
+    rnd = ref_bf16 if bf16 else (lambda v: np.asarray(v, F))
+    wr = [rnd(w).astype(np.float64) for w in ws]
+    out = np.zeros((x.shape[0], ws[-1].shape[1]), F)
+    for m in range(x.shape[0]):
+        h = rnd(x[m])
+        for l, (w, b) in enumerate(zip(wr, bs)):
+            y = (h.astype(np.float64) @ w).astype(F) + b
+            last = l + 1 == len(wr)
+            if not last or relu_last:
+                y = np.maximum(y, F(0))
+            h = y if last else rnd(y)
+        out[m] = h
+    return out
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+@pytest.mark.parametrize(
+    "m,widths",
+    # rows below / at / past the 32-row AMX blocks and the 96-row worker blocks; widths that are
+    # not multiples of the 16-lane panels or 32-channel k blocks; one layer and several
+    [(1, (3, 5)), (31, (67, 64)), (97, (13, 40, 1)), (130, (128, 64, 32, 1)), (64, (259, 3))],
+)
+def test_matches_the_numpy_loop(m, widths, bf16):
+    rng = np.random.default_rng(m + sum(widths))
+    ws, bs = make_layers(rng, widths)
+    x = (rng.normal(size=(m, widths[0])) * 10).astype(F)  # negative inputs stay negative
+    packed = (_ext.PackedMlpBf16 if bf16 else _ext.PackedMlp)(widths[0], ws, bs)
+    for relu_last in (True, False):
+        got = _ext.mlp_dense(x, packed, relu_last)
+        want = ref_dense(x, ws, bs, relu_last, bf16)
+        assert got.dtype == F and got.shape == (m, widths[-1])
+        scale = float(np.abs(want).max())
+        tol = 2.0 ** -7 if bf16 and len(ws) > 1 else 2.0 ** -18
+        np.testing.assert_allclose(got, want, rtol=0, atol=tol * scale)
+        if not relu_last:
+            assert (got < 0).any()  # the last layer is not ReLU'd
+    if bf16 and ops.mlp_bf16_path() == "amx-bf16":
+        # it is the bf16 arithmetic, not fp32's
+        f32 = _ext.mlp_dense(x, _ext.PackedMlp(widths[0], ws, bs), False)
+        assert np.abs(_ext.mlp_dense(x, packed, False) - f32).max() > 2.0 ** -20 * scale
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_parts_threads_and_the_fused_op_agree(bf16):
+    """Parts side by side give the concatenated rows' bits; 1 and 2 threads the same bits; and the
+    fp32 dense form equals the fused op on one-row groups of the same (non-negative) rows."""
+    rng = np.random.default_rng(11)
+    ws, bs = make_layers(rng, (70, 48, 33))
+    x = np.abs(rng.normal(size=(300, 70))).astype(F)
+    packed = (_ext.PackedMlpBf16 if bf16 else _ext.PackedMlp)(70, ws, bs)
+    whole = _ext.mlp_dense(x, packed, True)
+    parts = [np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(x[:, 3:40]),
+             np.ascontiguousarray(x[:, 40:])]
+    np.testing.assert_array_equal(_ext.mlp_dense(parts, packed, True), whole)
+    prev = ops.get_num_threads()
+    try:
+        ops.set_num_threads(1)
+        one = _ext.mlp_dense(x, packed, True)
+    finally:
+        ops.set_num_threads(prev)
+    np.testing.assert_array_equal(one, whole)
+    # the fused op's rows are relu(point_terms[j] - centre_terms[m]): x itself for zero centres
+    idx = np.arange(300, dtype=np.int64)[:, None]
+    pooled = ops.mlp_max_hoisted(x, np.zeros_like(x), idx, np.ones(300, np.int64), packed)
+    np.testing.assert_array_equal(pooled, whole)
+
+
+def test_no_rows_and_bad_arguments():
+    rng = np.random.default_rng(2)
+    ws, bs = make_layers(rng, (8, 4))
+    for packed in (_ext.PackedMlp(8, ws, bs), _ext.PackedMlpBf16(8, ws, bs)):
+        assert _ext.mlp_dense(np.zeros((0, 8), F), packed, True).shape == (0, 4)
+        with pytest.raises(ValueError, match=r"x\[0\]: expected shape \(M, C\), got \(3,\)"):
+            _ext.mlp_dense(np.zeros(3, F), packed, True)
+        with pytest.raises(ValueError, match=r"x: expected 8 columns in all .*got 7"):
+            _ext.mlp_dense(np.zeros((2, 7), F), packed, True)
+        with pytest.raises(ValueError, match=r"x\[1\]: expected shape \(M, C\) with the rows of "
+                                             r"x\[0\], got \(3, 5\)"):
+            _ext.mlp_dense([np.zeros((2, 3), F), np.zeros((3, 5), F)], packed, True)
+        with pytest.raises(ValueError, match=r"x\[0\]: expected a C-contiguous float32 array"):
+            _ext.mlp_dense(np.zeros((2, 8)), packed, True)
+    with pytest.raises(ValueError, match="the dense form expects >= 1 layer"):
+        _ext.mlp_dense(np.zeros((2, 8), F), _ext.PackedMlp(8, [], []), True)
+    with pytest.raises(TypeError, match="mlp: expected a PackedMlp or PackedMlpBf16"):
+        _ext.mlp_dense(np.zeros((2, 8), F), ops.pack_mlp_int8(ws, bs, np.ones(1, F)), True)
