@@ -1,9 +1,12 @@
 // det6d/parallel.h — the one thread budget of the C++ ops.
 //
 // parallel_for(n, grain, fn) splits [0, n) into at most num_threads() contiguous chunks of at least
-// `grain` items and calls fn(begin, end) on each; the calling thread runs the first chunk, so with one
-// thread there is no thread creation at all. Chunks are contiguous and their results are written to
-// disjoint output slices, so results never depend on the thread count.
+// `grain` items and calls fn(begin, end) on each; the calling thread runs the first chunk, the others
+// run on a pool of threads started once and kept (waiting, not spinning, between calls; a caller
+// that finds the pool in use by another thread gets threads of its own for that call; a
+// parallel_for inside a chunk runs inline). With one thread nothing is started at all. Chunks are
+// contiguous and their results are written to disjoint output slices, so results never depend on
+// the thread count.
 //
 // The thread count is the only mutable global of the library (an atomic). Its default is 1 so that
 // the C++ ops never oversubscribe the cores with onnxruntime's own pool; the runtime sets both from
