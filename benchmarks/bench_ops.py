@@ -474,7 +474,7 @@ def section_mlp(ctx) -> List[Dict]:
 
 
 # The post layers of the default Det6D model on a KITTI frame (rows, widths, last ReLU'd): the
-# dense form of the fused op (runtime/post.py runs them so).
+# dense form of the fused op (runtime/dense.py runs them so).
 _DENSE_CASES = [
     ("sa0 aggregation 4096x128->64", 4096, (128, 64), True),
     ("sa0 next terms 4096x67->192", 4096, (67, 192), False),

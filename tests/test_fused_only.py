@@ -15,6 +15,7 @@ from helpers import random_artifact
 
 MLPS = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 POSTS = ("sa0_post", "sa1_post", "sa2_post", "head_post")
+DENSE = ("sa0_pre",) + POSTS  # the graphs runtime/dense.py runs from mlp_weights
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +37,10 @@ def test_fused_only_artifact_leaves_out_the_mlp_graphs(artifacts):
     _, full, lean = artifacts
     man = json.loads((lean / "manifest.json").read_text())
     assert sorted(man["mlp_weights"]["fused_only"]) == sorted(MLPS)
-    assert sorted(man["mlp_weights"]["post_only"]) == sorted(POSTS)
-    assert not set(MLPS + POSTS) & set(man["graphs"]) and not any(
-        (lean / f"{g}.onnx").exists() for g in MLPS + POSTS)
-    saved = sum((full / f"{g}.onnx").stat().st_size for g in MLPS + POSTS)
+    assert sorted(man["mlp_weights"]["dense_only"]) == sorted(DENSE)
+    assert not set(MLPS + DENSE) & set(man["graphs"]) and not any(
+        (lean / f"{g}.onnx").exists() for g in MLPS + DENSE)
+    saved = sum((full / f"{g}.onnx").stat().st_size for g in MLPS + DENSE)
     m = ("manifest.json",)  # the manifests differ by the graph entries only
     assert _size(full, m) - _size(lean, m) == saved and _size(lean) < 12_000_000 < _size(full)
 
@@ -52,12 +53,12 @@ def test_fused_only_gives_the_full_artifacts_detections(artifacts, rng):
     pts = synthetic_scene(30000, seed=2)
     a = Detector(lean, num_threads=1)
     assert all(a.backends[g] == "c++ fused" for g in MLPS)
-    assert all(a.backends[g] == "c++ dense" for g in POSTS)
+    assert all(a.backends[g] == "c++ dense" for g in DENSE)
     ra = a.run(pts)
     # the post layers: the dense form of the fused op here, onnxruntime's Gemms for the full
     # artifact (the same float32 weights, other summation orders)
     b = Detector(full, num_threads=1)
-    assert all(b.backends.get(g) is None for g in POSTS)
+    assert all(b.backends.get(g) is None for g in DENSE)
     rb = b.run(pts)
     assert len(ra) == len(rb) > 0
     np.testing.assert_allclose(ra.scores, rb.scores, atol=1e-5)
@@ -100,7 +101,7 @@ def test_fused_only_manifest_errors(artifacts, tmp_path):
         Detector(bad)
 
 
-def test_post_only_manifest_errors(artifacts, tmp_path):
+def test_dense_only_manifest_errors(artifacts, tmp_path):
     from det6d_rt import Detector
     from det6d_rt.runtime.artifact import load_manifest
 
@@ -114,24 +115,24 @@ def test_post_only_manifest_errors(artifacts, tmp_path):
         edit(man["mlp_weights"])
         (bad / "manifest.json").write_text(json.dumps(man))
 
-    write(lambda mw: mw.__setitem__("post_only", ["sa0_pre"]))  # has an ONNX file, no post entry
-    with pytest.raises(ArtifactError, match=r"post_only' lists 'sa0_pre', which must be in"):
+    write(lambda mw: mw.__setitem__("dense_only", ["head_pre"]))  # an ONNX file, no dense entry
+    with pytest.raises(ArtifactError, match=r"dense_only' lists 'head_pre', which must be in"):
         load_manifest(bad)
-    write(lambda mw: mw["post"]["sa1_post"].__setitem__("agg", {"layers": 0, "relu_last": True}))
-    with pytest.raises(ArtifactError, match=r"post.sa1_post.agg' must be"):
+    write(lambda mw: mw["dense"]["sa1_post"].__setitem__("agg", {"layers": 0, "relu_last": True}))
+    with pytest.raises(ArtifactError, match=r"dense.sa1_post.agg' must be"):
         load_manifest(bad)
-    write(lambda mw: mw["post"]["sa1_post"]["next"].__setitem__("split", [1, 2]))
+    write(lambda mw: mw["dense"]["sa1_post"]["next"].__setitem__("split", [1, 2]))
     with pytest.raises(ArtifactError, match=r"sa1_post.next': split widths \[1, 2\] do not sum"):
         Detector(bad)
-    write(lambda mw: mw["post"]["head_post"].__setitem__("cls", {"layers": 5, "relu_last": False}))
+    write(lambda mw: mw["dense"]["head_post"].__setitem__("cls", {"layers": 5, "relu_last": False}))
     with pytest.raises(ArtifactError, match=r"head_post.cls': array 'head_post.cls.l2.wt'"):
         Detector(bad)
-    write(lambda mw: mw["post"]["head_post"].pop("reg"))
+    write(lambda mw: mw["dense"]["head_post"].pop("reg"))
     with pytest.raises(ArtifactError, match=r"head_post': block 'reg' is missing"):
         Detector(bad)
 
 
-def test_post_only_head_widths_are_checked_against_the_config(artifacts, tmp_path):
+def test_dense_only_head_widths_are_checked_against_the_config(artifacts, tmp_path):
     from det6d_rt import Detector
 
     _, _, lean = artifacts

@@ -172,13 +172,15 @@ def _concat_firsts(firsts) -> Tuple[Layer, List[int]]:
     return Layer(w, b, False), widths
 
 
-def post_weight_arrays(folded: Dict[str, Any], plan: Plan):
-    """The dense layers of every ``sa*_post`` / ``head_post`` graph, block by block, for the
-    runtime's own post stage (``det6d_rt.runtime.post``; the bf16 mode runs them in the dense form
-    of the bf16 op, a fused-only artifact in every mode).
+def dense_weight_arrays(folded: Dict[str, Any], plan: Plan):
+    """The dense layers of the ``sa0_pre`` graph and of every ``sa*_post`` / ``head_post`` graph,
+    block by block, for the runtime's own dense stages (``det6d_rt.runtime.dense``, in the dense
+    form of the fused op: in every mode for a fused-only artifact, which leaves these graphs out;
+    the bf16 mode runs them so in any artifact).
 
-    Blocks, in the order the graphs apply them (``graphs.build_sa_post`` / ``build_head_post``):
-    SA layer post: ``agg`` (on the concatenated pooled scales), ``conf`` (on its output), ``next``
+    Blocks, in the order the graphs apply them (``graphs.build_pre`` / ``build_sa_post`` /
+    ``build_head_post``): ``sa0_pre``: ``pre`` (layer 0's hoisted first layers on [xyz, features],
+    split per scale); SA layer post: ``agg`` (on the concatenated pooled scales), ``conf`` (on its output), ``next``
     (the next layer's hoisted first layers on [xyz, features], split per scale) or, for the last
     layer, ``vote`` (on the vote candidates' features) and ``head_pt`` (the head SA's hoisted first
     layers, split per scale); head post: ``shared``, then ``cls`` and ``reg`` on its output.
@@ -190,7 +192,8 @@ def post_weight_arrays(folded: Dict[str, Any], plan: Plan):
     arrays: Dict[str, np.ndarray] = {}
     index: Dict[str, Dict[str, Any]] = {}
     sa = folded["sa"]
-    stages = []
+    first, widths = _concat_firsts([ls[0] for ls in sa[0]["scales"]])
+    stages = [(plan.layers[0].graphs.pre, [("pre", [first], widths)])]
     for i, (layer, names) in enumerate(zip(sa, plan.layers)):
         blocks: List[Tuple[str, List[Layer], Optional[List[int]]]] = []
         if layer["agg"]:
@@ -322,9 +325,10 @@ def export_artifact(
     in ``mlp_weights`` (those the runtime's fused C++ op runs) are left out — they hold the same
     weights a second time, ~4.5 MB of the default model's 15 MB — and listed in
     ``mlp_weights.fused_only``; the runtime then runs them in the fused op on every CPU (its
-    portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. The post graphs
-    (``sa*_post``, ``head_post``) are left out the same way (``mlp_weights.post_only``; their
-    layers are in ``mlp_weights.post``, run by ``det6d_rt.runtime.post``). For shipping.
+    portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. The ``sa0_pre`` and
+    post graphs (``sa*_post``, ``head_post``) are left out the same way
+    (``mlp_weights.dense_only``; their layers are in ``mlp_weights.dense``, run by
+    ``det6d_rt.runtime.dense``). For shipping.
 
     precision: ``"fp32"``, the only one (exact up to float summation order): the reduced-precision
     mode is the runtime's (``det6d-rt calibrate`` + ``Detector(precision="int8")``).
@@ -392,16 +396,18 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
 
     graphs: Dict[str, Any] = {}
     arrays, index, centre = mlp_weight_arrays(folded, plan)
-    post_arrays, post_index = post_weight_arrays(folded, plan)
-    arrays.update(post_arrays)
+    dense_arrays, dense_index = dense_weight_arrays(folded, plan)
+    arrays.update(dense_arrays)
     # fused-only: the graphs whose weights mlp_weights holds are not written a second time — the
-    # per-neighbour MLPs (the fused op runs them) and the post stages (the runtime's post module)
+    # per-neighbour MLPs (the fused op runs them), layer 0's hoisted terms and the post stages
+    # (runtime/dense.py)
     fused_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
                                         if role in ("sa_mlp", "head_mlp") and n in index]
-    post_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
-                                       if role in ("sa_post", "head_post") and n in post_index]
+    dense_only = [] if mlp_graphs else [n for n, (role, _) in models.items()
+                                       if role in ("sa_pre", "sa_post", "head_post")
+                                       and n in dense_index]
     for name, (role, model) in models.items():
-        if name in fused_only or name in post_only:
+        if name in fused_only or name in dense_only:
             continue
         file = f"{name}.onnx"
         onnx.save(model, str(out / file))
@@ -417,12 +423,12 @@ def _write(out, models, folded, plan, cfg, cfg_source, ckpt, checkpoint, opset, 
         "sha256": sha256_file(out / WEIGHTS_FILE),
         "mlps": index,
         "center_terms": centre,
-        "post": post_index,
+        "dense": dense_index,
     }
     if fused_only:
         weights["fused_only"] = fused_only
-    if post_only:
-        weights["post_only"] = post_only
+    if dense_only:
+        weights["dense_only"] = dense_only
     n_params = int(
         sum(
             v.size

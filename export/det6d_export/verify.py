@@ -92,9 +92,9 @@ class _WeightsMLP:
         return out
 
 
-class _PostSession:
+class _DenseSession:
     """A post-only graph (no ONNX file) in the graph's place: the runtime's fp32 post stage
-    (``det6d_rt.runtime.post``) on the artifact's ``mlp_weights.post`` arrays, behind the two
+    (``det6d_rt.runtime.dense``) on the artifact's ``mlp_weights.dense`` arrays, behind the two
     session calls check_graphs makes — so verification checks those weights against the unfolded
     checkpoint as it checks the graphs' (the bf16 dense kernel itself is tested in
     tests/test_mlp_bf16.py)."""
@@ -114,12 +114,14 @@ class _PostSession:
         return [out[n] for n in self.names]
 
 
-def _post_output_names(stage) -> List[str]:
+def _dense_output_names(stage) -> List[str]:
     from det6d_rt.runtime.artifact import scale_tensor
 
     b = stage.blocks
     if stage.head:
         return ["shared_features", "cls_logits", "reg_codes"]
+    if stage.pre:
+        return [scale_tensor("point_terms", s) for s in range(len(b["pre"].split or [0]))]
     names = ["features"] + (["conf_logits"] if "conf" in b else [])
     if "next" in b:
         names += [scale_tensor("next_point_terms", s) for s in range(len(b["next"].split or [0]))]
@@ -159,11 +161,11 @@ def check_graphs(
     arrays = load_mlp_weights(man)
     for g in man["mlp_weights"].get("fused_only", []):
         sess[g] = _WeightsMLP(g, man["mlp_weights"]["mlps"][g], arrays)
-    from det6d_rt.runtime.post import load_post_stages
+    from det6d_rt.runtime.dense import load_dense_stages
 
-    post_only = man["mlp_weights"].get("post_only", [])
-    for g, stage in load_post_stages(man, arrays, post_only, bf16=False).items():
-        sess[g] = _PostSession(stage, _post_output_names(stage))
+    dense_only = man["mlp_weights"].get("dense_only", [])
+    for g, stage in load_dense_stages(man, arrays, dense_only, bf16=False).items():
+        sess[g] = _DenseSession(stage, _dense_output_names(stage))
     results = []
 
     def record(name, got, want):

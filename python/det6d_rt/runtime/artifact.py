@@ -32,10 +32,11 @@ An artifact is one directory::
   others run in onnxruntime) the per-neighbour layers after the hoisted one,
   ``"<graph>.s<s>.l<l>.wt"`` (C_in, C_out) float32 = Wᵀ and ``".b"`` (C_out,), the same float32
   values as the graph's Gemms, which the fused C++ op :func:`det6d_rt.ops.mlp_max_hoisted` runs;
-  ``post: {graph: {block: {layers, relu_last[, split]}}}`` (optional) the dense layers of the post
-  graphs, ``"<graph>.<block>.l<l>.wt"`` / ``".b"``, which :mod:`det6d_rt.runtime.post` runs (the
-  bf16 mode; in every mode for the graphs of ``post_only``, which have no ONNX file); and
-  ``fused_only`` the MLP graphs without an ONNX file.
+  ``dense: {graph: {block: {layers, relu_last[, split]}}}`` (optional) the dense layers of the
+  ``sa0_pre`` and post graphs, ``"<graph>.<block>.l<l>.wt"`` / ``".b"``, which
+  :mod:`det6d_rt.runtime.dense` runs (the graphs of ``dense_only``, which have no ONNX file, in
+  every mode; in the bf16 mode all of them); and ``fused_only`` the MLP graphs without an ONNX
+  file.
 
 Graph tensors are named by role (:data:`SCALE_ROLES`, :func:`scale_tensor`: ``rows_0``,
 ``pooled_1``, …); both the exporter and the runtime build the names from that one table.
@@ -257,7 +258,7 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any],
     """The head's static output widths against the config: ``cls_logits`` has one column per class
     and ``reg_codes`` the box code's ``code_size`` (what the decoder reads). `sessions` maps graph
     names to objects with ``get_outputs()`` (onnxruntime sessions); `post_widths` gives the widths
-    of a head post stage that runs from ``mlp_weights.post`` ({output name: columns})."""
+    of a head post stage that runs from ``mlp_weights.dense`` ({output name: columns})."""
     plan = manifest["_plan"]
     code, n_class = plan.box_code, len(plan.class_names)
     graph = plan.head.graphs.post
@@ -278,7 +279,7 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any],
             if len(o.shape) == 2 and isinstance(o.shape[1], int):
                 got[o.name] = o.shape[1]
     elif post_widths:
-        where = f"{manifest['_path']}: field 'mlp_weights.post.{graph}'"
+        where = f"{manifest['_path']}: field 'mlp_weights.dense.{graph}'"
         got = dict(post_widths)
     for name, cols in got.items():
         if name in want and cols != want[name]:
@@ -378,13 +379,13 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                     f"{manifest_path}: field '{where}fused_only' lists '{g}', which must be in "
                     f"'{where}mlps' and not in 'graphs' (a fused-only graph has no ONNX file)"
                 )
-        post = mw.get("post", {})
-        if not isinstance(post, dict):
-            raise ArtifactError(f"{manifest_path}: field '{where}post' must be an object")
-        for g, blocks in post.items():
+        dense = mw.get("dense", {})
+        if not isinstance(dense, dict):
+            raise ArtifactError(f"{manifest_path}: field '{where}dense' must be an object")
+        for g, blocks in dense.items():
             if not isinstance(blocks, dict) or not blocks:
                 raise ArtifactError(
-                    f"{manifest_path}: field '{where}post.{g}' must map block names to layers")
+                    f"{manifest_path}: field '{where}dense.{g}' must map block names to layers")
             for b, spec in blocks.items():
                 n = spec.get("layers") if isinstance(spec, dict) else None
                 split = spec.get("split", []) if isinstance(spec, dict) else None
@@ -393,17 +394,17 @@ def load_manifest(artifact, *, verify_checksums: bool = True) -> Dict[str, Any]:
                         or not isinstance(split, list)
                         or not all(isinstance(w, int) and w >= 1 for w in split)):
                     raise ArtifactError(
-                        f"{manifest_path}: field '{where}post.{g}.{b}' must be {{'layers': n >= 1, "
+                        f"{manifest_path}: field '{where}dense.{g}.{b}' must be {{'layers': n >= 1, "
                         f"'relu_last': bool[, 'split': [widths]]}}, got {spec!r}")
-        post_only = mw.get("post_only", [])
-        if not isinstance(post_only, list) or not all(isinstance(g, str) for g in post_only):
+        dense_only = mw.get("dense_only", [])
+        if not isinstance(dense_only, list) or not all(isinstance(g, str) for g in dense_only):
             raise ArtifactError(
-                f"{manifest_path}: field '{where}post_only' must be a list of graph names")
-        for g in post_only:
-            if g not in post or g in graphs:
+                f"{manifest_path}: field '{where}dense_only' must be a list of graph names")
+        for g in dense_only:
+            if g not in dense or g in graphs:
                 raise ArtifactError(
-                    f"{manifest_path}: field '{where}post_only' lists '{g}', which must be in "
-                    f"'{where}post' and not in 'graphs' (a post-only graph has no ONNX file)"
+                    f"{manifest_path}: field '{where}dense_only' lists '{g}', which must be in "
+                    f"'{where}dense' and not in 'graphs' (a dense-only graph has no ONNX file)"
                 )
         _check_file(directory, file, digest, where, "weights", manifest_path, verify_checksums)
     else:

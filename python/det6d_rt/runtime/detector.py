@@ -65,7 +65,7 @@ from .artifact import (
     scale_tensor,
 )
 from .detections import Detections
-from .post import load_post_stages
+from .dense import load_dense_stages
 
 __all__ = ["Detector"]
 
@@ -315,8 +315,8 @@ class Detector:
             self.backends[g] = "c++ fused"
         self._observer = None  # calibration hook (runtime.quantize): sees each fused op's inputs
         self.precision = self._load_precision(precision, fused_mlp)
-        self._post = self._load_post()
-        head = self._post.get(pipeline.head.graphs.post)
+        self._dense = self._load_dense()
+        head = self._dense.get(pipeline.head.graphs.post)
         # the head's static output widths against the config (a manifest whose config and
         # pipeline were edited together still cannot disagree with its graphs)
         check_graph_widths(self.manifest, self._sessions, head and {
@@ -495,14 +495,14 @@ class Detector:
             self.backends[g] = "c++ fused bf16"
         return "bf16"
 
-    def _load_post(self) -> Dict[str, Any]:
-        """The post stages that run from ``mlp_weights.post`` (runtime/post.py) rather than
+    def _load_dense(self) -> Dict[str, Any]:
+        """The post stages that run from ``mlp_weights.dense`` (runtime/dense.py) rather than
         onnxruntime: the post-only graphs in every mode; in the bf16 mode every one described
         there, in the dense form of the bf16 op."""
         mw = self.manifest["mlp_weights"]
         bf16 = self.precision == "bf16"
-        graphs = list(mw.get("post", {})) if bf16 else list(mw.get("post_only", []))
-        stages = load_post_stages(self.manifest, self._arrays, graphs, bf16)
+        graphs = list(mw.get("dense", {})) if bf16 else list(mw.get("dense_only", []))
+        stages = load_dense_stages(self.manifest, self._arrays, graphs, bf16)
         for g in stages:
             self.backends[g] = "c++ dense bf16" if bf16 else "c++ dense"
         return stages
@@ -515,7 +515,7 @@ class Detector:
         needed += [n for l in plan.layers for n in (l.graphs.mlp, l.graphs.post)]
         needed += [plan.head.graphs.pre, plan.head.graphs.mlp, plan.head.graphs.post]
         mw = self.manifest["mlp_weights"]
-        without_file = set(mw.get("fused_only", [])) | set(mw.get("post_only", []))
+        without_file = set(mw.get("fused_only", [])) | set(mw.get("dense_only", []))
         for n in needed:
             if n not in self.manifest["graphs"] and n not in without_file:
                 raise ArtifactError(
@@ -619,8 +619,8 @@ class Detector:
         outs = self._outputs[name]
         return dict(zip(outs, self._sessions[name].run(outs, feeds)))
 
-    def _run_post(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
-        stage = self._post.get(name)
+    def _run_dense(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
+        stage = self._dense.get(name)
         return stage.run(feeds) if stage is not None else self._ort(name, feeds)
 
     def _group_pool(self, scales, mlp, src_xyz, centers, point_terms, center_terms, tag, clock):
@@ -740,7 +740,7 @@ class Detector:
         if plan.feature_channels:
             feeds["features"] = np.ascontiguousarray(pts[:, 3:])
         first = plan.layers[0]
-        terms = self._ort(first.graphs.pre, feeds)
+        terms = self._run_dense(first.graphs.pre, feeds)
         point_terms = [terms[scale_tensor("point_terms", s)] for s in range(len(first.scales))]
         clock.lap("sa0.pre")
         # origin: the raw input row each point of the current layer is a copy of
@@ -775,7 +775,7 @@ class Detector:
         tap.put_balls(tag, balls, inverse if dedup else None)
         pooled = tap.replace_scales(f"{tag}_features_pre_agg", pooled)
         feeds = {scale_tensor("pooled", s): p for s, p in enumerate(pooled)}
-        post = self._run_post(layer.graphs.post, {**feeds, "xyz": new_xyz})
+        post = self._run_dense(layer.graphs.post, {**feeds, "xyz": new_xyz})
         clock.lap(f"{tag}.post")
         tap.put(**{f"{tag}_sample_idx": idx, f"{tag}_xyz": new_xyz,
                    f"{tag}_features": post["features"]})
@@ -814,7 +814,7 @@ class Detector:
         tap.put_balls("head_sa", balls, None)
         tap.put(vote_offsets_raw=post["vote_offsets_raw"])
         pooled = tap.replace_scales("head_sa_features", pooled)
-        out = self._run_post(head.graphs.post,
+        out = self._run_dense(head.graphs.post,
                              {scale_tensor("pooled", s): p for s, p in enumerate(pooled)})
         clock.lap("head.post")
         return out, vote_xyz, rows

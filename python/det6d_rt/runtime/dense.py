@@ -1,15 +1,16 @@
-"""The per-centre layers after each pool, run from the artifact's weights instead of its
-``sa*_post`` / ``head_post`` graphs: an SA layer's aggregation and confidence layers, then the next
-layer's hoisted first-layer terms or (last layer) the vote layer and the head SA's hoisted terms;
-the head's shared, cls and reg layers. Same outputs, by the same names, as the graphs
-(``det6d_export.graphs.build_sa_post`` / ``build_head_post``), from the layers the exporter writes
-to ``mlp_weights.post`` (``det6d_export.exporter.post_weight_arrays``: ``"<graph>.<block>.l<l>.wt"``
+"""The network's dense (per-point and per-centre) layers, run from the artifact's weights instead of
+its ``sa0_pre`` / ``sa*_post`` / ``head_post`` graphs: layer 0's hoisted first-layer terms of the
+input points; after each pool an SA layer's aggregation and confidence layers, then the next layer's
+hoisted terms or (last layer) the vote layer and the head SA's hoisted terms; the head's shared, cls
+and reg layers. Same outputs, by the same names, as the graphs (``det6d_export.graphs.build_pre`` /
+``build_sa_post`` / ``build_head_post``), from the layers the exporter writes to
+``mlp_weights.dense`` (``det6d_export.exporter.dense_weight_arrays``: ``"<graph>.<block>.l<l>.wt"``
 (C_in, C_out) float32 and ``".b"``, every hidden layer ReLU'd, the last one per ``relu_last``).
 
 Why a second way to run these layers: in the bf16 mode they are a third of the frame once the
 per-neighbour MLPs run on AMX (1.3 GFLOP per KITTI frame in fp32 onnxruntime: 11 of 33 ms on the
 2-core Xeon); the dense form of the bf16 op (``_ext.mlp_dense``, ``det6d/mlp.h``) runs them at
-350-850 GFLOP/s. And a shipped artifact is post-only (``mlp_weights.post_only``: no post graphs)
+350-850 GFLOP/s. And a shipped artifact is post-only (``mlp_weights.dense_only``: no post graphs)
 because the zoo's size limit leaves no room for these 1.5 M weights twice; there every precision
 runs them here, fp32 and int8 in the dense form of the fp32 op (the graphs' arithmetic up to
 summation order, like the fused MLP op against its graphs; numpy's own sgemm was tried and left:
@@ -60,21 +61,24 @@ class DenseBlock:
         return [_ext.mlp_dense(xs, p, self.relu_last) for p in self.packed]
 
 
-class PostStage:
-    """One post graph's layers; ``run(feeds)`` → ``{output name: array}`` as the graph gives."""
+class DenseStage:
+    """One graph's layers; ``run(feeds)`` → ``{output name: array}`` as the graph gives."""
 
     SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
-    HOISTED = ("next", "head_pt")
     HEAD_BLOCKS = ("shared", "cls", "reg")
+    PRE_BLOCKS = ("pre",)
+    HOISTED = ("pre", "next", "head_pt")
 
     def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
                  n_scales: int, plan, bf16: bool, manifest_path: str):
         self.graph = graph
         self.n_scales = n_scales
         self.head = "shared" in entry
-        allowed = self.HEAD_BLOCKS if self.head else self.SA_BLOCKS
+        self.pre = "pre" in entry
+        allowed = (self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre
+                   else self.SA_BLOCKS)
         self.blocks: Dict[str, DenseBlock] = {}
-        field = f"{manifest_path}: field 'mlp_weights.post.{graph}"  # the quote closes per message
+        field = f"{manifest_path}: field 'mlp_weights.dense.{graph}"  # the quote closes per message
         for block, spec in entry.items():
             where = f"{field}.{block}'"
             if block not in allowed:
@@ -103,7 +107,7 @@ class PostStage:
             # errors of ~0.3 m in the local difference the ball radii (0.2-4 m) measure
             self.blocks[block] = DenseBlock(layers, bool(spec["relu_last"]), split,
                                             bf16 and block not in self.HOISTED)
-        need = ("shared", "cls", "reg") if self.head else (
+        need = self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre else (
             ("vote", "head_pt") if "vote" in self.blocks else ("next",))
         missing = [b for b in need if b not in self.blocks]
         if missing:
@@ -112,8 +116,11 @@ class PostStage:
         self.vote_lim = np.asarray(plan.vote.max_translation, _F32)
 
     def run(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
-        pooled = [feeds[scale_tensor("pooled", s)] for s in range(self.n_scales)]
         b = self.blocks
+        if self.pre:
+            x = [feeds["xyz"]] + ([feeds["features"]] if "features" in feeds else [])
+            return {scale_tensor("point_terms", s): p for s, p in enumerate(b["pre"].parts(*x))}
+        pooled = [feeds[scale_tensor("pooled", s)] for s in range(self.n_scales)]
         if self.head:
             shared = b["shared"](*pooled)
             return {"shared_features": shared, "cls_logits": b["cls"](shared),
@@ -140,15 +147,16 @@ class PostStage:
         return out
 
 
-def load_post_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], graphs,
-                     bf16: bool) -> Dict[str, PostStage]:
-    """{graph: PostStage} for the post graphs in `graphs` that ``mlp_weights.post`` describes."""
+def load_dense_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], graphs,
+                     bf16: bool) -> Dict[str, DenseStage]:
+    """{graph: DenseStage} for the post graphs in `graphs` that ``mlp_weights.dense`` describes."""
     plan = manifest["_plan"]
-    entries = manifest["mlp_weights"].get("post", {})
+    entries = manifest["mlp_weights"].get("dense", {})
     scales = {layer.graphs.post: len(layer.scales) for layer in plan.layers}
+    scales[plan.layers[0].graphs.pre] = len(plan.layers[0].scales)
     scales[plan.head.graphs.post] = len(plan.head.scales)
     out = {}
     for g in graphs:
         if g in entries:
-            out[g] = PostStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"])
+            out[g] = DenseStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"])
     return out
