@@ -131,6 +131,14 @@ def test_dense_only_manifest_errors(artifacts, tmp_path):
     with pytest.raises(ArtifactError, match=r"head_post': block 'reg' is missing"):
         Detector(bad)
 
+    def foreign(mw):  # an entry (and no-file listing) for a graph the dense stages do not run
+        mw["dense"]["sa1_mlp"] = {"agg": {"layers": 1, "relu_last": True}}
+        mw["dense_only"].append("sa1_mlp")
+
+    write(foreign)
+    with pytest.raises(ArtifactError, match=r"dense.sa1_mlp': not a graph this runtime runs"):
+        Detector(bad)
+
 
 def test_dense_only_head_widths_are_checked_against_the_config(artifacts, tmp_path):
     from det6d_rt import Detector

@@ -10,9 +10,9 @@ and reg layers. Same outputs, by the same names, as the graphs (``det6d_export.g
 Why a second way to run these layers: in the bf16 mode they are a third of the frame once the
 per-neighbour MLPs run on AMX (1.3 GFLOP per KITTI frame in fp32 onnxruntime: 11 of 33 ms on the
 2-core Xeon); the dense form of the bf16 op (``_ext.mlp_dense``, ``det6d/mlp.h``) runs them at
-350-850 GFLOP/s. And a shipped artifact is post-only (``mlp_weights.dense_only``: no post graphs)
-because the zoo's size limit leaves no room for these 1.5 M weights twice; there every precision
-runs them here, fp32 and int8 in the dense form of the fp32 op (the graphs' arithmetic up to
+350-850 GFLOP/s. And a shipped (fused-only) artifact leaves these graphs out
+(``mlp_weights.dense_only``) because the zoo's size limit leaves no room for their 1.5 M weights
+twice; there every precision runs them here, fp32 and int8 in the dense form of the fp32 op (the graphs' arithmetic up to
 summation order, like the fused MLP op against its graphs; numpy's own sgemm was tried and left:
 its BLAS threads spin after each call and took the two cores from the C++ ops, 62 -> 105 ms).
 """
@@ -149,7 +149,7 @@ class DenseStage:
 
 def load_dense_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], graphs,
                      bf16: bool) -> Dict[str, DenseStage]:
-    """{graph: DenseStage} for the post graphs in `graphs` that ``mlp_weights.dense`` describes."""
+    """{graph: DenseStage} for the graphs in `graphs` that ``mlp_weights.dense`` describes."""
     plan = manifest["_plan"]
     entries = manifest["mlp_weights"].get("dense", {})
     scales = {layer.graphs.post: len(layer.scales) for layer in plan.layers}
@@ -157,6 +157,9 @@ def load_dense_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], g
     scales[plan.head.graphs.post] = len(plan.head.scales)
     out = {}
     for g in graphs:
+        if g in entries and g not in scales:
+            raise ArtifactError(f"{manifest['_path']}: field 'mlp_weights.dense.{g}': not a graph "
+                                f"this runtime runs from weights (expected one of {sorted(scales)})")
         if g in entries:
             out[g] = DenseStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"])
     return out
