@@ -53,7 +53,8 @@ def executed_flops(artifact: Path, rec: dict, n_points: int) -> dict:
     plan = man["pipeline"]
 
     fused_only = man["mlp_weights"].get("fused_only", [])
-    if fused_only:
+    dense_only = man["mlp_weights"].get("dense_only", [])
+    if fused_only or dense_only:
         with np.load(artifact / man["mlp_weights"]["file"]) as z:
             shapes = {k: z[k].shape for k in z.files}
 
@@ -64,6 +65,13 @@ def executed_flops(artifact: Path, rec: dict, n_points: int) -> dict:
                 for l in range(n_layers):
                     k, n = shapes[f"{name}.s{sc}.l{l}.wt"]
                     total += 2.0 * k * n * rows_of(f"v{sc}_")
+            return total
+        if name in dense_only:  # no ONNX file: its blocks' layers, from the npz (rows by block)
+            total = 0.0
+            for block, spec in man["mlp_weights"]["dense"][name].items():
+                for l in range(spec["layers"]):
+                    k, n = shapes[f"{name}.{block}.l{l}.wt"]
+                    total += 2.0 * k * n * rows_of(block)
             return total
         model = onnx.load(str(artifact / man["graphs"][name]["file"]))
         inits = {i.name: numpy_helper.to_array(i).shape for i in model.graph.initializer}
@@ -388,8 +396,8 @@ def main() -> int:
     )
     print(
         f"executed GEMM FLOPs {total_flops / 1e9:.2f} G vs padded {padded / 1e9:.1f} G "
-        f"({padded / total_flops:.1f}x fewer); MLP stages (.pre/.mlp/.post: onnxruntime + fused "
-        f"C++) {mlp_ms:.1f} ms → "
+        f"({padded / total_flops:.1f}x fewer); MLP stages (.pre/.mlp/.post: onnxruntime or the C++ "
+        f"ops) {mlp_ms:.1f} ms → "
         f"{total_flops / mlp_ms / 1e6:.0f} GFLOP/s; whole run "
         f"{total_flops / stats['median_ms'] / 1e6:.0f} GFLOP/s"
     )

@@ -66,8 +66,9 @@ def test_int8_finds_the_same_cars_as_fp32(scene):
         m = match_ground_truth(res.boxes[keep], res.scores[keep], scene.gt_boxes[cars],
                                min_iou=e["min_iou_bev"])
         assert set(e["found"]) <= {int(j) for j in m[m >= 0]}
-    # the confident boxes of both runs pair up (most nearly unchanged) and their scores stay close
-    a, b = ref.scores >= 0.3, got.scores >= 0.3
+    # fp32's confident boxes find their int8 partners (most nearly unchanged) with close scores;
+    # the partners may sit just under 0.3 (the score tolerance below: a 0.303 box scores 0.294)
+    a, b = ref.scores >= 0.3, got.scores >= 0.3 - 0.05
     iou = ops.iou_bev(ref.boxes[a], got.boxes[b])
     assert iou.shape[0] > 0 and np.all(iou.max(axis=1) >= 0.5)
     assert np.median(iou.max(axis=1)) >= 0.9

@@ -1,4 +1,4 @@
-# Phase 3 of the shipped model's training (the model card, one folder up): python/det6d_rt/configs/
+# Phases 3 and 4 of the shipped model's training (the model card, one folder up): python/det6d_rt/configs/
 # det6d_car_sim.yaml with a short one-cycle warm-up for a run that continues from trained weights with a
 # fresh optimiser — OPTIMIZATION.PCT_START 0.4 -> 0.1, DIV_FACTOR 10 -> 2 (the LR starts at half its peak).
 # Everything else, the model included, is that file's.
