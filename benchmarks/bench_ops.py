@@ -487,44 +487,54 @@ _DENSE_CASES = [
 def section_dense(ctx) -> List[Dict]:
     """The dense form of the fused op (``_ext.mlp_dense``: the post layers), fp32 and bf16, against
     numpy's float32 matmul + bias + ReLU (its BLAS, its own threads) on the same rows and weights;
-    bf16 checked within 3 % of the output range of fp32 before timing."""
+    bf16 checked within 3 % of the output range of fp32 before timing. numpy is timed after every
+    dense case: its BLAS threads spin for a while after each call and would take the cores from the
+    C++ ops timed next (the reason runtime/dense.py does not use it)."""
     rng = np.random.default_rng(1)
-    rows = []
     reps = 3 if ctx["quick"] else 21
+    cases = []
     for name, m, w, relu_last in _DENSE_CASES:
         x = rng.normal(size=(m, w[0])).astype(F32)
         ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F32) for a, b in zip(w, w[1:])]
         bs = [(rng.normal(size=b) * 0.1).astype(F32) for b in w[1:]]
+        cases.append((name, m, w, relu_last, x, ws, bs))
+
+    def numpy_chain(x, ws, bs, relu_last):
+        h = x
+        for i, (wt, b) in enumerate(zip(ws, bs)):
+            h = h @ wt + b
+            if i + 1 < len(ws) or relu_last:
+                h = np.maximum(h, 0)
+        return h
+
+    timed = []
+    for name, m, w, relu_last, x, ws, bs in cases:
         packed = {"fp32": _ext.PackedMlp(w[0], ws, bs), "bf16": _ext.PackedMlpBf16(w[0], ws, bs)}
-
-        def numpy_chain():
-            h = x
-            for i, (wt, b) in enumerate(zip(ws, bs)):
-                h = h @ wt + b
-                if i + 1 < len(ws) or relu_last:
-                    h = np.maximum(h, 0)
-            return h
-
-        ref = numpy_chain()
+        ref = numpy_chain(x, ws, bs, relu_last).astype(np.float64)  # one call: no timing follows
         scale = max(float(np.abs(ref).max()), 1e-30)
         dev = {"numpy": 0.0}
         for mode, pk in packed.items():
             dev[mode] = float(np.abs(_ext.mlp_dense(x, pk, relu_last) - ref).max()) / scale
             if dev[mode] > 0.03:
                 raise AssertionError(f"{name}: dense {mode} deviates {dev[mode]:.3f} of the range")
-        flops = 2.0 * m * sum(a * b for a, b in zip(w, w[1:]))
         for threads in (1, 2) if _cores() >= 2 else (1,):
             t = {mode: _with_threads(threads, lambda pk=pk: timeit(
-                lambda: _ext.mlp_dense(x, pk, relu_last), repeats=reps))
+                lambda: _ext.mlp_dense(x, pk, relu_last), repeats=reps))["median_ms"]
                  for mode, pk in packed.items()}
-            t["numpy"] = timeit(numpy_chain, repeats=reps)  # numpy picks its own BLAS threads
-            for mode in ("numpy", "fp32", "bf16"):
-                ms = t[mode]["median_ms"]
-                impl = "numpy matmul (BLAS threads: its own)" if mode == "numpy" else (
-                    f"dense {mode}" + (f" ({ops.mlp_bf16_path()})" if mode == "bf16" else ""))
-                rows.append(dict(section="dense", case=name, impl=impl, threads=threads, ms=ms,
-                                 **{"G(FL)OP/s": flops / ms / 1e6},
-                                 vs_fp32=ms / t["fp32"]["median_ms"], max_dev=dev[mode]))
+            timed.append((name, m, w, threads, t, dev))
+    numpy_ms = {name: timeit(lambda: numpy_chain(x, ws, bs, relu_last), repeats=reps)["median_ms"]
+                for name, m, w, relu_last, x, ws, bs in cases}
+    rows = []
+    for name, m, w, threads, t, dev in timed:
+        flops = 2.0 * m * sum(a * b for a, b in zip(w, w[1:]))
+        t["numpy"] = numpy_ms[name]
+        for mode in ("numpy", "fp32", "bf16"):
+            ms = t[mode]
+            impl = "numpy matmul (BLAS threads: its own)" if mode == "numpy" else (
+                f"dense {mode}" + (f" ({ops.mlp_bf16_path()})" if mode == "bf16" else ""))
+            rows.append(dict(section="dense", case=name, impl=impl, threads=threads, ms=ms,
+                             **{"G(FL)OP/s": flops / ms / 1e6}, vs_fp32=ms / t["fp32"],
+                             max_dev=dev[mode]))
     return rows
 
 
