@@ -19,15 +19,20 @@ def make_layers(rng, widths):
     return ws, bs
 
 
-def ref_dense(x, ws, bs, relu_last, bf16=False):
+def ref_dense(x, ws, bs, relu_last, bf16=False, prefix=0):
     """Row by row: each layer a float64 sum of the products, ReLU on the hidden layers (and on the
-    last when relu_last); bf16: the row and every weight rounded first, each hidden output too."""
+    last when relu_last); bf16: the row and every weight rounded first, each hidden output too —
+    but the first `prefix` input channels of layer 0 and their weights, kept float32."""
     rnd = ref_bf16 if bf16 else (lambda v: np.asarray(v, F))
     wr = [rnd(w).astype(np.float64) for w in ws]
+    w0 = np.asarray(ws[0], np.float64)
     out = np.zeros((x.shape[0], ws[-1].shape[1]), F)
     for m in range(x.shape[0]):
         h = rnd(x[m])
+        h[:prefix] = x[m, :prefix]
         for l, (w, b) in enumerate(zip(wr, bs)):
+            if l == 0 and prefix:
+                w = np.concatenate([w0[:prefix], w[prefix:]])
             y = (h.astype(np.float64) @ w).astype(F) + b
             last = l + 1 == len(wr)
             if not last or relu_last:
@@ -89,6 +94,31 @@ def test_parts_threads_and_the_fused_op_agree(bf16):
     np.testing.assert_array_equal(pooled, whole)
 
 
+@pytest.mark.parametrize("m,widths,prefix", [(40, (67, 64), 3), (97, (259, 512), 3),
+                                             (33, (20, 40, 5), 7)])
+def test_an_fp32_prefix_keeps_its_channels_exact(m, widths, prefix):
+    """xyz-like inputs (tens of metres) ahead of the features: with the prefix their products
+    are float32 (the bound is fp32 rounding of the xyz part, not bf16's 2^-9 of it)."""
+    rng = np.random.default_rng(m)
+    ws, bs = make_layers(rng, widths)
+    x = rng.normal(size=(m, widths[0])).astype(F)
+    x[:, :prefix] *= 70.0  # large coordinates
+    packed = _ext.PackedMlpBf16(widths[0], ws, bs, fp32_prefix=prefix)
+    assert packed.fp32_prefix == prefix
+    parts = [np.ascontiguousarray(x[:, :2]), np.ascontiguousarray(x[:, 2:])]  # a part straddles
+    got = _ext.mlp_dense(parts, packed, False)
+    want = ref_dense(x, ws, bs, False, bf16=True, prefix=prefix)
+    plain = ref_dense(x, ws, bs, False, bf16=True)  # the same without the prefix
+    contrib = np.abs(x[:, :prefix].astype(np.float64) @ ws[0][:prefix].astype(np.float64)).max()
+    tol = (2.0 ** -7 if len(ws) > 1 else 2.0 ** -18) * float(np.abs(want).max())
+    np.testing.assert_allclose(got, want, rtol=0, atol=tol)
+    if len(ws) == 1:
+        assert np.abs(plain - want).max() > 2.0 ** -12 * contrib  # it is not the all-bf16 result
+    with pytest.raises(ValueError, match="for the dense form only"):
+        idx = np.zeros((m, 1), np.int64)
+        ops.mlp_max_hoisted(x, np.zeros_like(x), idx, np.ones(m, np.int64), packed)
+
+
 def test_no_rows_and_bad_arguments():
     rng = np.random.default_rng(2)
     ws, bs = make_layers(rng, (8, 4))
@@ -103,6 +133,9 @@ def test_no_rows_and_bad_arguments():
             _ext.mlp_dense([np.zeros((2, 3), F), np.zeros((3, 5), F)], packed, True)
         with pytest.raises(ValueError, match=r"x\[0\]: expected a C-contiguous float32 array"):
             _ext.mlp_dense(np.zeros((2, 8)), packed, True)
+    with pytest.raises(ValueError, match=r"fp32_prefix: expected 0 <= k < 8 \(the input width\), "
+                                         r"got 8"):
+        _ext.PackedMlpBf16(8, ws, bs, fp32_prefix=8)
     with pytest.raises(ValueError, match="the dense form expects >= 1 layer"):
         _ext.mlp_dense(np.zeros((2, 8), F), _ext.PackedMlp(8, [], []), True)
     with pytest.raises(TypeError, match="mlp: expected a PackedMlp or PackedMlpBf16"):

@@ -59,10 +59,10 @@ det6d::PackedMlpInt8 make_packed_int8(py::ssize_t c0, const py::list& weights,
 }
 
 det6d::PackedMlpBf16 make_packed_bf16(py::ssize_t c0, const py::list& weights,
-                                      const py::list& biases) {
+                                      const py::list& biases, py::ssize_t fp32_prefix) {
   std::vector<CArray<float>> ws, bs;
   const auto layers = dense_layers(c0, weights, biases, ws, bs);
-  return det6d::PackedMlpBf16(c0, layers.data(), static_cast<int>(layers.size()));
+  return det6d::PackedMlpBf16(c0, layers.data(), static_cast<int>(layers.size()), fp32_prefix);
 }
 
 // Shape checks and the call of any packed form (fp32, int8 or bf16: the same op).
@@ -168,8 +168,10 @@ void bind_mlp(py::module_& m) {
   py::class_<det6d::PackedMlpBf16>(
       m, "PackedMlpBf16",
       "Dense ReLU layers rounded to bf16 and packed once for mlp_max_hoisted (immutable).")
-      .def(py::init(&make_packed_bf16), py::arg("c0"), py::arg("weights"), py::arg("biases"))
+      .def(py::init(&make_packed_bf16), py::arg("c0"), py::arg("weights"), py::arg("biases"),
+           py::arg("fp32_prefix") = 0)
       .def_property_readonly("in_width", &det6d::PackedMlpBf16::in_width)
+      .def_property_readonly("fp32_prefix", &det6d::PackedMlpBf16::fp32_prefix)
       .def_property_readonly("out_width", &det6d::PackedMlpBf16::out_width)
       .def_property_readonly("num_layers", &det6d::PackedMlpBf16::num_layers);
 

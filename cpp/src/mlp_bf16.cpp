@@ -223,6 +223,22 @@ void epilogue_store(const float* scratch, int rows, const float* bias, float* co
   }
 }
 
+// The fp32 prefix of layer 0 added to the block's float32 sums: scratch[r][c] += Σ_k xf[r][k] *
+// wf[k][c] for the block's 32 columns (wf at the block's first column, row stride ldw), FMAs in k
+// order after the bf16 sum.
+void prefix_add(float* scratch, int rows, const float* xf, Index k32, const float* wf, Index ldw) {
+  for (int r = 0; r < rows; ++r) {
+    __m512 a0 = _mm512_loadu_ps(scratch + r * 32), a1 = _mm512_loadu_ps(scratch + r * 32 + 16);
+    for (Index k = 0; k < k32; ++k) {
+      const __m512 xb = _mm512_set1_ps(xf[r * k32 + k]);
+      a0 = _mm512_fmadd_ps(xb, _mm512_loadu_ps(wf + k * ldw), a0);
+      a1 = _mm512_fmadd_ps(xb, _mm512_loadu_ps(wf + k * ldw + 16), a1);
+    }
+    _mm512_storeu_ps(scratch + r * 32, a0);
+    _mm512_storeu_ps(scratch + r * 32 + 16, a1);
+  }
+}
+
 // One dense row: bf16(x), c0 channels (no ReLU: the dense form's input may be negative).
 void convert16_avx512(const float* x, Index c0, std::uint16_t* row) {
   for (Index c = 0; c < c0; c += 16) {
@@ -268,19 +284,35 @@ const char* mlp_bf16_path() { return use_amx() ? "amx-bf16" : "portable"; }
 
 struct PackedMlpBf16::Impl {
   Index c0 = 0, kpad0 = 0, c_last = 0, max_npad = kBlock;
+  Index k32 = 0;            // fp32 prefix: layer 0's first k32 input channels stay float32
+  AlignedBuffer<float> wf;  // (k32, npad of layer 0) their weights, zero padded
   std::vector<PackedLayer16> layers;
 };
 
-PackedMlpBf16::PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers) : impl_(new Impl) {
+PackedMlpBf16::PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers, Index fp32_prefix)
+    : impl_(new Impl) {
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 1, "layers: the bf16 op expects >= 1 layer after the hoisted one, got ",
               num_layers);
+  DET6D_CHECK(fp32_prefix >= 0 && fp32_prefix < c0, "fp32_prefix: expected 0 <= k < ", c0,
+              " (the input width), got ", fp32_prefix);
   impl_->c0 = c0;
-  impl_->kpad0 = round_up(c0, kBlock);
+  impl_->k32 = fp32_prefix;
+  impl_->kpad0 = round_up(c0 - fp32_prefix, kBlock);
   impl_->c_last = detail::check_layer_chain(c0, layers, num_layers);
   for (int l = 0; l < num_layers; ++l) {
-    impl_->layers.push_back(pack16(layers[l]));
+    DenseLayer rest = layers[l];
+    if (l == 0) {  // the bf16 rows of layer 0: those after the prefix
+      rest.wt += fp32_prefix * rest.cout;
+      rest.cin -= fp32_prefix;
+    }
+    impl_->layers.push_back(pack16(rest));
     impl_->max_npad = std::max(impl_->max_npad, impl_->layers.back().npad);
+  }
+  const Index npad = impl_->layers[0].npad;
+  impl_->wf.reset(std::max<Index>(1, fp32_prefix * npad), true);
+  for (Index k = 0; k < fp32_prefix; ++k) {
+    for (Index c = 0; c < layers[0].cout; ++c) impl_->wf[k * npad + c] = layers[0].wt[k * layers[0].cout + c];
   }
 }
 
@@ -288,6 +320,7 @@ PackedMlpBf16::~PackedMlpBf16() = default;
 PackedMlpBf16::PackedMlpBf16(PackedMlpBf16&&) noexcept = default;
 PackedMlpBf16& PackedMlpBf16::operator=(PackedMlpBf16&&) noexcept = default;
 Index PackedMlpBf16::in_width() const { return impl_->c0; }
+Index PackedMlpBf16::fp32_prefix() const { return impl_->k32; }
 Index PackedMlpBf16::out_width() const { return impl_->c_last; }
 int PackedMlpBf16::num_layers() const { return static_cast<int>(impl_->layers.size()); }
 
@@ -298,6 +331,9 @@ struct Bf16Worker {
   Index c0, kpad0, c_last;
   const std::vector<PackedLayer16>* layers;
   bool amx;
+  Index k32 = 0;                // the fp32 prefix (dense form only): its rows' values, its weights
+  const float* wf = nullptr;
+  AlignedBuffer<float> xf;      // (block rows, k32)
   // the dense form (mlp_dense): one row of `dense_x` per "centre", the last layer stored, not pooled
   const DenseInput* dense_x = nullptr;
   bool relu_last = true;
@@ -333,9 +369,13 @@ struct Bf16Worker {
 
   Index add_dense(Index i, Index rows) {
     std::uint16_t* x = xbuf.data() + rows * kpad0;
+    float* xp = xf.data() + rows * k32;
+    Index col = 0;  // input column of the current part's first value
     for (int q = 0; q < dense_x->nparts; ++q) {
-      const Index w = dense_x->widths[q];
+      Index w = dense_x->widths[q];
       const float* xi = dense_x->parts[q] + i * w;
+      for (; col < k32 && w > 0; ++col, --w) *xp++ = *xi++;  // the fp32 prefix, as it is
+      col += w;
 #ifdef DET6D_MLP16_AMX
       if (amx) {
         convert16_avx512(xi, w, x);
@@ -377,6 +417,8 @@ struct Bf16Worker {
         for (Index n0 = 0; n0 < p.npad; n0 += kBlock) {
           const std::uint16_t* w0 = p.w.data() + (n0 / 16) * kblocks * 512;
           block_amx(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, scratch.data());
+          if (l == 0 && k32 > 0) prefix_add(scratch.data(), rt, xf.data() + r0 * k32, k32,
+                                            wf + n0, p.npad);
           if (last) {
             const int left = static_cast<int>(std::min<Index>(kBlock, p.cout - n0));
             if (left > 0 && dense_x != nullptr) {
@@ -414,6 +456,9 @@ struct Bf16Worker {
           for (Index k = 0; k < p.cin; ++k) {
             acc += from_bf16(xr[k]) * from_bf16(p.wq[static_cast<size_t>(k * p.cout + c)]);
           }
+          if (l == 0) {  // the fp32 prefix, after the bf16 sum (the AMX path's order)
+            for (Index k = 0; k < k32; ++k) acc = std::fma(xf[r * k32 + k], wf[k * p.npad + c], acc);
+          }
           const float y = acc + p.bias[c];
           const float ry = y > 0.f ? y : 0.f;  // NaN -> 0
           if (last && dense_x != nullptr) {
@@ -450,6 +495,9 @@ std::vector<Bf16Worker> make_workers(const PackedImpl& im, const detail::CentreB
     // zeroed: the channel padding and the rows past a block's end are read by the tiles (their
     // results are never used, but they must not be NaN-producing garbage either)
     w.xbuf.reset(cap * im.kpad0, true);
+    w.k32 = im.k32;
+    w.wf = im.wf.data();
+    w.xf.reset(std::max<Index>(1, cap * im.k32), true);
     w.hbuf[0].reset(cap * im.max_npad, true);
     w.hbuf[1].reset(cap * im.max_npad, true);
     w.scratch.reset(kBlock * kBlock);
@@ -465,6 +513,8 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
                      float* out) {
   detail::check_groups(n, m, indices, counts, k);
   if (m == 0) return;
+  DET6D_CHECK(mlp.impl_->k32 == 0, "mlp: an fp32 prefix (", mlp.impl_->k32,
+              " channels) is for the dense form only; mlp_max_hoisted takes none");
   const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
   std::vector<Bf16Worker> workers =
       make_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});

@@ -172,7 +172,11 @@ const char* mlp_int8_path();
 // deterministic for a given CPU kind), tests bound them against a float64 emulation.
 class PackedMlpBf16 {
  public:
-  PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers);
+  // fp32_prefix (the dense form only): layer 0's first k input channels and their weights stay
+  // float32 — their products are added in float32 to the bf16 sum, before the bias. For inputs
+  // like [xyz, features] whose xyz part must not lose bf16's low bits (hoisted terms: the gather
+  // later subtracts a centre's W_x·c from them).
+  PackedMlpBf16(Index c0, const DenseLayer* layers, int num_layers, Index fp32_prefix = 0);
   ~PackedMlpBf16();
   PackedMlpBf16(PackedMlpBf16&&) noexcept;
   PackedMlpBf16& operator=(PackedMlpBf16&&) noexcept;
@@ -181,6 +185,7 @@ class PackedMlpBf16 {
   Index in_width() const;
   Index out_width() const;
   int num_layers() const;
+  Index fp32_prefix() const;
 
  private:
   struct Impl;

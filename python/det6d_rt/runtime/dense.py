@@ -36,16 +36,23 @@ class DenseBlock:
     one chain per scale, its last layer's columns sliced, so each scale's output is its own
     contiguous array (the graphs' Gemm + Split, without the copies)."""
 
-    def __init__(self, layers, relu_last: bool, split: Optional[List[int]], bf16: bool):
+    def __init__(self, layers, relu_last: bool, split: Optional[List[int]], bf16: bool,
+                 fp32_prefix: int = 0):
         self.relu_last = relu_last
         self.split = split
         self.in_width = int(layers[0][0].shape[0])
         self.out_width = int(layers[-1][0].shape[1])
-        pack = _ext.PackedMlpBf16 if bf16 else _ext.PackedMlp
+        self.bf16 = bf16
         edges = np.cumsum([0] + list(split or [self.out_width]))
         *hidden, (wt, b) = layers
+
+        def pack(ws, bs):
+            if bf16:
+                return _ext.PackedMlpBf16(self.in_width, ws, bs, fp32_prefix=fp32_prefix)
+            return _ext.PackedMlp(self.in_width, ws, bs)
+
         self.packed = [
-            pack(self.in_width, [w for w, _ in hidden] + [np.ascontiguousarray(wt[:, lo:hi])],
+            pack([w for w, _ in hidden] + [np.ascontiguousarray(wt[:, lo:hi])],
                  [c for _, c in hidden] + [np.ascontiguousarray(b[lo:hi])])
             for lo, hi in zip(edges[:-1], edges[1:])
         ]
@@ -67,7 +74,7 @@ class DenseStage:
     SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
     HEAD_BLOCKS = ("shared", "cls", "reg")
     PRE_BLOCKS = ("pre",)
-    HOISTED = ("pre", "next", "head_pt")
+    HOISTED = ("next", "head_pt")  # on [xyz, features]
 
     def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
                  n_scales: int, plan, bf16: bool, manifest_path: str):
@@ -102,11 +109,16 @@ class DenseStage:
             if split is not None and sum(split) != layers[-1][0].shape[1]:
                 raise ArtifactError(f"{where}: split widths {split} do not sum to the block's "
                                     f"{layers[-1][0].shape[1]} outputs")
-            # hoisted terms stay fp32 in the bf16 mode: they hold W_x·xyz (xyz up to ~70 m) from
-            # which the gather subtracts the centre's W_x·c, and bf16's 8-bit mantissa would leave
-            # errors of ~0.3 m in the local difference the ball radii (0.2-4 m) measure
-            self.blocks[block] = DenseBlock(layers, bool(spec["relu_last"]), split,
-                                            bf16 and block not in self.HOISTED)
+            # Hoisted terms hold W_x·xyz (xyz up to ~70 m), from which the gather subtracts the
+            # centre's W_x·c: bf16's 8-bit mantissa would leave errors of ~0.3 m in the local
+            # difference the ball radii (0.2-4 m) measure (all-bf16 terms moved KITTI 000001's
+            # kept boxes 114 -> 111). In the bf16 mode their xyz channels stay fp32 (the op's fp32
+            # prefix) and only the feature channels are bf16; layer 0's terms (xyz + intensity:
+            # nothing to gain) stay all fp32.
+            hoisted = block in self.HOISTED
+            self.blocks[block] = DenseBlock(
+                layers, bool(spec["relu_last"]), split, bf16 and block != "pre",
+                fp32_prefix=3 if bf16 and hoisted else 0)
         need = self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre else (
             ("vote", "head_pt") if "vote" in self.blocks else ("next",))
         missing = [b for b in need if b not in self.blocks]
