@@ -29,6 +29,18 @@ def artifacts(tmp_path_factory):
     return root / "random.pth", full, lean
 
 
+def _copy(artifact, tmp_path):
+    """A copy of `artifact` to break."""
+    bad = tmp_path / "bad"
+    shutil.copytree(artifact, bad)
+    return bad
+
+
+def _arrays(artifact):
+    with np.load(artifact / "mlp_weights.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
 def _size(folder, skip=()):
     return sum(f.stat().st_size for f in folder.iterdir() if f.name not in skip)
 
@@ -82,8 +94,7 @@ def test_fused_only_manifest_errors(artifacts, tmp_path):
     from det6d_rt.runtime.artifact import load_manifest
 
     _, _, lean = artifacts
-    bad = tmp_path / "bad"
-    shutil.copytree(lean, bad)
+    bad = _copy(lean, tmp_path)
     man = json.loads((bad / "manifest.json").read_text())
     man["mlp_weights"]["fused_only"] = ["sa0_post"]  # has an ONNX file, holds no MLP weights
     (bad / "manifest.json").write_text(json.dumps(man))
@@ -106,8 +117,7 @@ def test_dense_only_manifest_errors(artifacts, tmp_path):
     from det6d_rt.runtime.artifact import load_manifest
 
     _, _, lean = artifacts
-    bad = tmp_path / "bad"
-    shutil.copytree(lean, bad)
+    bad = _copy(lean, tmp_path)
     good = json.loads((bad / "manifest.json").read_text())
 
     def write(edit):
@@ -144,10 +154,8 @@ def test_dense_only_head_widths_are_checked_against_the_config(artifacts, tmp_pa
     from det6d_rt import Detector
 
     _, _, lean = artifacts
-    bad = tmp_path / "bad"
-    shutil.copytree(lean, bad)
-    with np.load(bad / "mlp_weights.npz") as z:
-        arrays = {k: z[k] for k in z.files}
+    bad = _copy(lean, tmp_path)
+    arrays = _arrays(bad)
     last = max(int(k.split(".l")[1].split(".")[0]) for k in arrays if k.startswith("head_post.cls."))
     arrays[f"head_post.cls.l{last}.wt"] = np.concatenate([arrays[f"head_post.cls.l{last}.wt"]] * 2,
                                                          axis=1)
@@ -168,10 +176,8 @@ def test_verifier_checks_the_fused_only_weights(artifacts, tmp_path):
     assert {"sa0_post.features", "sa2_post.vote_xyz", "head_post.reg_codes"} <= set(names)
     assert all(ok for *_, ok in res)
     # a changed weight in mlp_weights.npz is caught (checksums off: the weights themselves)
-    bad = tmp_path / "bad"
-    shutil.copytree(lean, bad)
-    with np.load(bad / "mlp_weights.npz") as z:
-        arrays = {k: z[k] for k in z.files}
+    bad = _copy(lean, tmp_path)
+    arrays = _arrays(bad)
     arrays["sa2_mlp.s1.l0.wt"] = arrays["sa2_mlp.s1.l0.wt"] * 1.01
     np.savez(bad / "mlp_weights.npz", **arrays)
     man = json.loads((bad / "manifest.json").read_text())

@@ -541,18 +541,11 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 }
 
 void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out) {
-  detail::check_dense(x, mlp.in_width());
   DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
-  const Index m = x.m;
-  if (m == 0) return;
-  const detail::CentreBlocks plan = detail::dense_blocks(m, kTargetRows);
-  std::vector<Fp32Worker> workers =
-      make_fp32_workers(*mlp.impl_, plan, {nullptr, nullptr, nullptr, nullptr, 1, out});
-  for (auto& w : workers) {
-    w.dense_x = &x;
-    w.relu_last = relu_last;
-  }
-  detail::run_blocks(m, kTargetRows, plan, workers);
+  detail::run_dense_form(x, mlp.in_width(), kTargetRows, relu_last, out,
+                         [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                           return make_fp32_workers(*mlp.impl_, plan, in);
+                         });
 }
 
 }  // namespace det6d

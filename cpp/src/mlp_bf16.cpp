@@ -522,17 +522,10 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 }
 
 void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last, float* out) {
-  detail::check_dense(x, mlp.in_width());
-  const Index m = x.m;
-  if (m == 0) return;
-  const detail::CentreBlocks plan = detail::dense_blocks(m, kTargetRows);
-  std::vector<Bf16Worker> workers =
-      make_workers(*mlp.impl_, plan, {nullptr, nullptr, nullptr, nullptr, 1, out});
-  for (auto& w : workers) {
-    w.dense_x = &x;
-    w.relu_last = relu_last;
-  }
-  detail::run_blocks(m, kTargetRows, plan, workers);
+  detail::run_dense_form(x, mlp.in_width(), kTargetRows, relu_last, out,
+                         [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                           return make_workers(*mlp.impl_, plan, in);
+                         });
 }
 
 }  // namespace det6d

@@ -134,6 +134,23 @@ inline CentreBlocks dense_blocks(Index m, Index target) {
   return b;
 }
 
+// The dense forms' entry (either packed form): checks the rows, gives each worker of
+// `make(plan, inputs)` the rows and the last layer's ReLU flag, and runs them (one row per
+// "centre").
+template <class Make>
+void run_dense_form(const DenseInput& x, Index c0, Index target, bool relu_last, float* out,
+                    Make make) {
+  check_dense(x, c0);
+  if (x.m == 0) return;
+  const CentreBlocks plan = dense_blocks(x.m, target);
+  auto workers = make(plan, GroupInputs{nullptr, nullptr, nullptr, nullptr, 1, out});
+  for (auto& w : workers) {
+    w.dense_x = &x;
+    w.relu_last = relu_last;
+  }
+  run_blocks(x.m, target, plan, workers);
+}
+
 // Runs `make_worker(w)` → worker on each of plan.workers threads; a worker is called as
 // `add(i, rows)` for every claimed centre i (it gathers centre i's rows at row `rows` of its block
 // and returns how many it added) and `flush(rows)` when its block holds >= target rows and once
