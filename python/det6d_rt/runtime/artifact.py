@@ -254,10 +254,10 @@ def load_mlp_weights(manifest: Dict[str, Any]) -> Dict[str, np.ndarray]:
 
 
 def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any],
-                       post_widths: Optional[Dict[str, int]] = None) -> None:
+                       dense_widths: Optional[Dict[str, int]] = None) -> None:
     """The head's static output widths against the config: ``cls_logits`` has one column per class
     and ``reg_codes`` the box code's ``code_size`` (what the decoder reads). `sessions` maps graph
-    names to objects with ``get_outputs()`` (onnxruntime sessions); `post_widths` gives the widths
+    names to objects with ``get_outputs()`` (onnxruntime sessions); `dense_widths` gives the widths
     of a head post stage that runs from ``mlp_weights.dense`` ({output name: columns})."""
     plan = manifest["_plan"]
     code, n_class = plan.box_code, len(plan.class_names)
@@ -278,9 +278,9 @@ def check_graph_widths(manifest: Dict[str, Any], sessions: Dict[str, Any],
         for o in sess.get_outputs():
             if len(o.shape) == 2 and isinstance(o.shape[1], int):
                 got[o.name] = o.shape[1]
-    elif post_widths:
+    elif dense_widths:
         where = f"{manifest['_path']}: field 'mlp_weights.dense.{graph}'"
-        got = dict(post_widths)
+        got = dict(dense_widths)
     for name, cols in got.items():
         if name in want and cols != want[name]:
             raise ArtifactError(

@@ -197,8 +197,9 @@ class Detector:
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
         int32 sums; ``det6d/mlp.h``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
-        float32 sums on the AMX tile unit; no calibration; fp32 with a RuntimeWarning on a CPU
-        without AMX-BF16) or ``"auto"`` (the fastest mode measured: bf16 where the AMX kernel
+        float32 sums on the AMX tile unit, and so the per-centre layers after each pool, from
+        ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of hoisted terms stay fp32); no
+        calibration; fp32 with a RuntimeWarning on a CPU without AMX-BF16) or ``"auto"`` (the fastest mode measured: bf16 where the AMX kernel
         runs; else int8 where the artifact has a calibration and the int8 kernel is AVX512-VNNI,
         or AVX2 on a CPU whose fp32 kernels are AVX2 too; else fp32).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
@@ -319,7 +320,7 @@ class Detector:
         head = self._dense.get(pipeline.head.graphs.post)
         # the head's static output widths against the config (a manifest whose config and
         # pipeline were edited together still cannot disagree with its graphs)
-        check_graph_widths(self.manifest, self._sessions, head and {
+        check_graph_widths(self.manifest, self._sessions, dense_widths=head and {
             "cls_logits": head.blocks["cls"].out_width, "reg_codes": head.blocks["reg"].out_width})
 
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
@@ -496,9 +497,9 @@ class Detector:
         return "bf16"
 
     def _load_dense(self) -> Dict[str, Any]:
-        """The post stages that run from ``mlp_weights.dense`` (runtime/dense.py) rather than
-        onnxruntime: the post-only graphs in every mode; in the bf16 mode every one described
-        there, in the dense form of the bf16 op."""
+        """The dense stages that run from ``mlp_weights.dense`` (runtime/dense.py) rather than
+        onnxruntime: the dense-only graphs in every mode; in the bf16 mode every one described
+        there (in the dense form of the bf16 op)."""
         mw = self.manifest["mlp_weights"]
         bf16 = self.precision == "bf16"
         graphs = list(mw.get("dense", {})) if bf16 else list(mw.get("dense_only", []))
