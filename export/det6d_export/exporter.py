@@ -180,8 +180,9 @@ def dense_weight_arrays(folded: Dict[str, Any], plan: Plan):
 
     Blocks, in the order the graphs apply them (``graphs.build_pre`` / ``build_sa_post`` /
     ``build_head_post``): ``sa0_pre``: ``pre`` (layer 0's hoisted first layers on [xyz, features],
-    split per scale); SA layer post: ``agg`` (on the concatenated pooled scales), ``conf`` (on its output), ``next``
-    (the next layer's hoisted first layers on [xyz, features], split per scale) or, for the last
+    split per scale); SA layer post: ``agg`` (on the concatenated pooled scales), ``conf`` (on its
+    output), ``next`` (the next layer's hoisted first layers on [xyz, features], split per scale)
+    or, for the last
     layer, ``vote`` (on the vote candidates' features) and ``head_pt`` (the head SA's hoisted first
     layers, split per scale); head post: ``shared``, then ``cls`` and ``reg`` on its output.
     Returns ``(arrays {"<graph>.<block>.l<l>.wt": (C_in, C_out), ".b": (C_out,)}, index {graph:
@@ -323,12 +324,13 @@ def export_artifact(
 
     mlp_graphs: False writes a *fused-only* artifact: the per-neighbour MLP graphs whose layers are
     in ``mlp_weights`` (those the runtime's fused C++ op runs) are left out — they hold the same
-    weights a second time, ~4.5 MB of the default model's 15 MB — and listed in
+    weights a second time — and listed in
     ``mlp_weights.fused_only``; the runtime then runs them in the fused op on every CPU (its
     portable kernel where there is no AVX2) and refuses ``fused_mlp="none"``. The ``sa0_pre`` and
     post graphs (``sa*_post``, ``head_post``) are left out the same way
     (``mlp_weights.dense_only``; their layers are in ``mlp_weights.dense``, run by
-    ``det6d_rt.runtime.dense``). For shipping.
+    ``det6d_rt.runtime.dense``). For shipping: the default model's artifact is 10.5 MB so, 21 MB
+    with every graph (mlp_weights holds all MLP and dense layers in either form).
 
     precision: ``"fp32"``, the only one (exact up to float summation order): the reduced-precision
     mode is the runtime's (``det6d-rt calibrate`` + ``Detector(precision="int8")``).
