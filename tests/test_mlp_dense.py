@@ -3,12 +3,20 @@ plain rows, fp32 (``PackedMlp``) and bf16 (``PackedMlpBf16``), against numpy loo
 of the fp32 products, and of the bf16-rounded operands (test_mlp_bf16.ref_bf16) for the bf16 form.
 .ci/run reruns this file with DET6D_ISA=avx2 and portable (the other kernel paths)."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from det6d_rt import _ext, ops
 
+from helpers import child_env
 from test_mlp_bf16 import ref_bf16
+
+REPO = Path(__file__).resolve().parents[1]
 
 F = np.float32
 
@@ -117,6 +125,32 @@ def test_an_fp32_prefix_keeps_its_channels_exact(m, widths, prefix):
     with pytest.raises(ValueError, match="for the dense form only"):
         idx = np.zeros((m, 1), np.int64)
         ops.mlp_max_hoisted(x, np.zeros_like(x), idx, np.ones(m, np.int64), packed)
+
+
+def _isa_case():
+    rng = np.random.default_rng(3)
+    ws, bs = make_layers(rng, (67, 40, 33))
+    x = (rng.normal(size=(300, 67)) * 5).astype(F)
+    return [np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(x[:, 3:])], ws, bs
+
+
+def test_fp32_form_gives_the_same_bits_on_every_isa_path():
+    """FMAs in k order on every path (as the fused op): AVX2 and portable give AVX-512's bits."""
+    parts, ws, bs = _isa_case()
+    here = _ext.mlp_dense(parts, _ext.PackedMlp(67, ws, bs), False)
+    code = ("import sys, numpy as np; sys.path.insert(0, 'tests')\n"
+            "from test_mlp_dense import _isa_case\n"
+            "from det6d_rt import _ext\n"
+            "parts, ws, bs = _isa_case()\n"
+            "np.save(sys.argv[1], _ext.mlp_dense(parts, _ext.PackedMlp(67, ws, bs), False))\n")
+    for isa in ("avx2", "portable"):
+        out = Path(os.environ.get("TMPDIR", "/tmp")) / f"dense_{isa}_{os.getpid()}.npy"
+        subprocess.run([sys.executable, "-c", code, str(out)], cwd=REPO,
+                       env=child_env(DET6D_ISA=isa), check=True)
+        try:
+            np.testing.assert_array_equal(np.load(out), here, err_msg=isa)
+        finally:
+            out.unlink()
 
 
 def test_no_rows_and_bad_arguments():
