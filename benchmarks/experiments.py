@@ -263,6 +263,11 @@ def write_document(results: Dict[int, dict], runs: Path, out: Path, a) -> None:
              + (f", LR {a.lr}" if a.lr else ", the config's LR") + ", seed 0. "
              "Paper figures: SlopedKITTI (3D AP R40 moderate, AOS and RODS at the 1 m centre "
              "threshold, yaw and pitch & roll errors in rad).", ""]
+    missing = sorted(set(ROWS) - set(results))
+    if missing:
+        lines += [f"**Partial: rows {', '.join(map(str, sorted(results)))} of {len(ROWS)}** — rows "
+                  f"{', '.join(map(str, missing))} are not trained yet (rerun the command to resume "
+                  "them).", ""]
     for s in results[next(iter(results))]["sets"]:
         lines += [f"## {s}", "",
                   "| row | model | train h | 3D easy | 3D mod | 3D hard | BEV mod | AP_cd | ATS | "
@@ -293,10 +298,11 @@ def write_document(results: Dict[int, dict], runs: Path, out: Path, a) -> None:
             lines.append(f"| {r} | {t['matched']} | {_f(t['mean_deg'])} | {_f(t['median_deg'])} "
                          f"| {_f(t['ground_tilt_mean_deg'])} |")
         lines.append("")
-    png = plot_rows(results, runs / "ap_vs_slope_rows.png")
+    # the pictures go beside the document (the run folders stay outside the repository)
+    png = plot_rows(results, out.with_name(out.stem + "_ap_vs_slope.png"))
     if png:
         lines += ["## AP vs slope", "", f"![AP vs slope]({os.path.relpath(png, out.parent)})", ""]
-    pic = scene_picture(results, runs, a.data)
+    pic = scene_picture(results, runs, a.data, out.with_name(out.stem + "_scene.png"))
     if pic:
         lines += ["## One sloped scene, rows " + " and ".join(str(r) for r in pic[1]), "",
                   f"![scene]({os.path.relpath(pic[0], out.parent)})", ""]
@@ -335,7 +341,7 @@ def plot_rows(results: Dict[int, dict], path: Path) -> Optional[Path]:
     return path
 
 
-def scene_picture(results: Dict[int, dict], runs: Path, data: Path):
+def scene_picture(results: Dict[int, dict], runs: Path, data: Path, path: Path):
     """The first sim_slopes frame detected by row 1 and row 5 (or the first and last rows run):
     bird's-eye and side view per row, ground truth dashed. Returns (path, rows) or None."""
     if not results:
@@ -356,7 +362,7 @@ def scene_picture(results: Dict[int, dict], runs: Path, data: Path):
         viz.side_view(fig.add_subplot(len(rows), 2, 2 * i + 2), pts, res.boxes, res.scores, gt,
                       ["Car"] * len(gt), plane="xz", band=12.0, horizontal=(0, 60),
                       exaggerate=2.5, title=f"row {r}: side view, |y| < 12 m", colorbar=False)
-    path = runs / "scene_rows.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     return path, rows
 
