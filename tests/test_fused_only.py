@@ -71,6 +71,8 @@ def test_fused_only_gives_the_full_artifacts_detections(artifacts, rng):
     # artifact (the same float32 weights, other summation orders)
     b = Detector(full, num_threads=1)
     assert all(b.backends.get(g) is None for g in DENSE)
+    for g in DENSE:  # the dense stages name their outputs as the graphs do, in the graphs' order
+        assert a._dense[g].output_names() == b._outputs[g], g
     rb = b.run(pts)
     assert len(ra) == len(rb) > 0
     np.testing.assert_allclose(ra.scores, rb.scores, atol=1e-5)

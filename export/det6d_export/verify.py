@@ -114,23 +114,6 @@ class _DenseSession:
         return [out[n] for n in self.names]
 
 
-def _dense_output_names(stage) -> List[str]:
-    from det6d_rt.runtime.artifact import scale_tensor
-
-    b = stage.blocks
-    if stage.head:
-        return ["shared_features", "cls_logits", "reg_codes"]
-    if stage.pre:
-        return [scale_tensor("point_terms", s) for s in range(len(b["pre"].split or [0]))]
-    names = ["features"] + (["conf_logits"] if "conf" in b else [])
-    if "next" in b:
-        names += [scale_tensor("next_point_terms", s) for s in range(len(b["next"].split or [0]))]
-    if "vote" in b:
-        names += ["vote_offsets_raw", "vote_xyz"]
-        names += [scale_tensor("head_point_terms", s) for s in range(len(b["head_pt"].split or [0]))]
-    return names
-
-
 def check_graphs(
     artifact: Path,
     checkpoint: Path,
@@ -165,7 +148,7 @@ def check_graphs(
 
     dense_only = man["mlp_weights"].get("dense_only", [])
     for g, stage in load_dense_stages(man, arrays, dense_only, bf16=False).items():
-        sess[g] = _DenseSession(stage, _dense_output_names(stage))
+        sess[g] = _DenseSession(stage, stage.output_names())
     results = []
 
     def record(name, got, want):

@@ -127,6 +127,24 @@ class DenseStage:
         self.vote_range = tuple(plan.vote.sample_range)
         self.vote_lim = np.asarray(plan.vote.max_translation, _F32)
 
+    def output_names(self) -> List[str]:
+        """The names :meth:`run` returns, in the graph's output order."""
+        b = self.blocks
+
+        def scales(role, block):
+            return [scale_tensor(role, s) for s in range(len(b[block].split or [0]))]
+
+        if self.head:
+            return ["shared_features", "cls_logits", "reg_codes"]
+        if self.pre:
+            return scales("point_terms", "pre")
+        names = ["features"] + (["conf_logits"] if "conf" in b else [])
+        if "next" in b:
+            names += scales("next_point_terms", "next")
+        if "vote" in b:
+            names += ["vote_offsets_raw", "vote_xyz"] + scales("head_point_terms", "head_pt")
+        return names
+
     def run(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         b = self.blocks
         if self.pre:
