@@ -49,6 +49,39 @@ def test_crop_is_xy_inclusive_and_z_optional():
     np.testing.assert_array_equal(out_z.source_index, [0, 2, 3, 4])
 
 
+def test_crop_float32_bounds_decide_as_float64_compare(rng):
+    """crop_mask compares float32 points against float32 bounds; every value near a limit (the
+    float32 neighbours of it), NaN, ±inf and limits beyond float32's range must fall on the side
+    the float64 comparison of the official code puts them."""
+    from det6d_rt.preprocess import crop_mask
+
+    f32 = np.float32
+    limits = [0.0, -40.0, 70.4, 40.0, 0.1, -0.1, 1e-45, 3e38, 1e40, -1e40, float(rng.normal())]
+    for lo in limits:
+        for hi in limits:
+            vals = [np.nan, np.inf, -np.inf, 0.0]
+            for lim in (lo, hi):
+                with np.errstate(over="ignore"):
+                    c = f32(lim)
+                for _ in range(3):
+                    vals += [c]
+                    c = np.nextafter(c, f32(np.inf))
+                c = f32(lim) if abs(lim) < 3.4e38 else f32(np.copysign(3.4e38, lim))
+                for _ in range(3):
+                    c = np.nextafter(c, f32(-np.inf))
+                    vals += [c]
+            v = np.array(vals, dtype=np.float32)
+            pts = np.zeros((v.size * v.size, 4), dtype=np.float32)
+            pts[:, 0] = np.repeat(v, v.size)
+            pts[:, 1] = np.tile(v, v.size)
+            pcr = [lo, lo, lo, hi, hi, hi]
+            want = np.array([lo <= float(x) <= hi and lo <= float(y) <= hi
+                             for x, y in pts[:, :2]])
+            np.testing.assert_array_equal(crop_mask(pts, pcr), want, err_msg=f"[{lo}, {hi}]")
+            # float64 points take the float64 comparison itself
+            np.testing.assert_array_equal(crop_mask(pts.astype(np.float64), pcr), want)
+
+
 def test_nonfinite_rows_dropped_and_counted(rng):
     pts = _cloud(rng, 2000)
     pts[5, 0] = np.nan

@@ -57,17 +57,35 @@ class Preprocessed:
         return max(0, int(self.points.shape[0]) - self.n_cropped)
 
 
+def _f32_bounds(lo: float, hi: float) -> Tuple[np.float32, np.float32]:
+    """The float32 interval [a, b] holding exactly the float32 values v with lo <= v <= hi (float64
+    comparison): a is the smallest float32 >= lo, b the largest <= hi."""
+    with np.errstate(over="ignore"):  # a limit beyond float32's range rounds to ±inf: still right
+        a, b = np.float32(lo), np.float32(hi)
+    if np.float64(a) < lo:
+        a = np.nextafter(a, np.float32(np.inf))
+    if np.float64(b) > hi:
+        b = np.nextafter(b, np.float32(-np.inf))
+    return a, b
+
+
 def crop_mask(
     points: np.ndarray, point_cloud_range: Sequence[float], crop_z: bool = False) -> np.ndarray:
     """(N,) bool: x and y inside the range, inclusive (and z too if `crop_z`)."""
-    # float64 limits, compared as the official code does (float32 points vs a float64 array): a
-    # point at float32(70.4) = 70.40000153 lies outside 70.4
+    # Compared as the official code does (float32 points vs a float64 array): a point at
+    # float32(70.4) = 70.40000153 lies outside 70.4. For float32 points the float64 limits are
+    # replaced by the float32 bounds that decide every value the same way, which spares the
+    # float64 casts of the columns (a third of preprocess on a 120 k-point scan).
     r = [np.float64(v) for v in point_cloud_range]
-    x, y = points[:, 0], points[:, 1]
-    m = (x >= r[0]) & (x <= r[3]) & (y >= r[1]) & (y <= r[4])
-    if crop_z:
-        z = points[:, 2]
-        m &= (z >= r[2]) & (z <= r[5])
+    axes = [(0, r[0], r[3]), (1, r[1], r[4])] + ([(2, r[2], r[5])] if crop_z else [])
+    m = None
+    for col, lo, hi in axes:
+        v = points[:, col]
+        if v.dtype == np.float32:
+            lo, hi = _f32_bounds(lo, hi)
+        inside = v >= lo
+        inside &= v <= hi
+        m = inside if m is None else (m & inside)
     return m
 
 
@@ -176,7 +194,8 @@ def preprocess(
         in_range &= keep
     n_outside_range = int(np.count_nonzero(keep)) - int(np.count_nonzero(in_range))
     src = np.flatnonzero(in_range)
-    cropped = pts[src]
+    # np.take on axis 0 copies whole rows; pts[src] on a 2-D array is ~8x slower here
+    cropped = np.take(pts, src, axis=0)
 
     if indices is not None:
         idx = np.asarray(indices)
@@ -192,8 +211,8 @@ def preprocess(
     else:
         idx, n_far = sample_indices(cropped, num_points, seed)
     return Preprocessed(
-        points=np.ascontiguousarray(cropped[idx]),
-        source_index=src[idx],
+        points=np.take(cropped, idx, axis=0),
+        source_index=np.take(src, idx),
         n_input=n_input,
         n_nonfinite=n_nonfinite,
         n_outside_fov=n_outside_fov,
