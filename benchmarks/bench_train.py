@@ -231,7 +231,7 @@ def vm_hwm_mb() -> float:
 def rss_child(args) -> None:
     """Child mode: 2 steps of one configuration, then print the process's peak RSS as json."""
     if args.malloc == "retain":
-        from det6d_rt.train._process import retain_malloc
+        from det6d_rt._process import retain_malloc
 
         retain_malloc()
     cfg, _ = _setup(args)
@@ -294,7 +294,7 @@ def main() -> None:
         rss_child(args)
         return
 
-    from det6d_rt.train._process import retain_malloc
+    from det6d_rt._process import retain_malloc
 
     malloc = retain_malloc() if args.malloc == "retain" else "default glibc malloc settings"
 

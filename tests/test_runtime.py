@@ -317,6 +317,41 @@ print('ok', len(r))
     assert r.stdout.startswith("ok")
 
 
+def test_retain_malloc_keeps_frames_from_faulting_pages_in():
+    """Detector(retain_malloc=True) (the default) sets glibc to keep freed memory: after warm-up a
+    frame faults almost no page in; with False the frame's MB-sized arrays fault theirs in again
+    (glibc's dynamic thresholds trim and regrow the heap). The shipped model (fused-only: its
+    dense stages return numpy arrays; a test artifact's graphs allocate in onnxruntime's arena).
+    Child processes: the setting is process-wide."""
+    code = f"""
+import ctypes, resource, sys
+import numpy as np
+from det6d_rt import Detector
+try:
+    ctypes.CDLL('libc.so.6').mallopt
+except (OSError, AttributeError):
+    print('noglibc'); sys.exit(0)
+det = Detector('det6d_car_sim', num_threads=2, retain_malloc=sys.argv[1] == '1')
+rng = np.random.default_rng(0)
+pts = rng.uniform([0, -40, -2, 0], [70, 40, 1, 1], (60000, 4)).astype(np.float32)
+for _ in range(3):
+    det.run(pts)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    det.run(pts)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 5)
+"""
+    faults = {}
+    for flag in ("0", "1"):
+        r = subprocess.run([sys.executable, "-c", code, flag], env=ENV, capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        if r.stdout.startswith("noglibc"):
+            pytest.skip("not glibc")
+        faults[flag] = float(r.stdout.split()[-1])
+    assert faults["1"] < 200 and faults["1"] * 4 < faults["0"], faults
+
+
 def test_demo_on_bundled_scene(artifact, detector, capsys):
     """The demo prints the random-weights note, the counts of the bundled 60000-point scene and its
     top 10 detections: those of Detector.run on that scene, at the printed precision."""

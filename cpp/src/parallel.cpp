@@ -2,8 +2,10 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <condition_variable>
 #include <cstdint>
+#include <cstdlib>
 #include <exception>
 #include <mutex>
 #include <thread>
@@ -64,11 +66,51 @@ class ErrorSlot {
   std::exception_ptr error_;
 };
 
-// Threads started once and kept, waiting on a condition variable (never spinning: they must not
-// take the cores from onnxruntime between ops). Why not a thread per call: starting two threads
-// cost ~100 us per call on the 2-core Xeon (creation, and each new thread's first AMX use traps
-// to the kernel for its tile state) — more than the work of the small post layers — and a frame
-// makes ~40 parallel calls.
+// Spin budget: how long a pool worker (and a caller waiting for its chunks) polls before it sleeps
+// on the condition variable. A frame makes ~40 parallel calls separated by tens of microseconds of
+// Python, and a futex sleep + wake costs ~50 us per call on the 2-core Xeon (a 0.13 MFLOP dense
+// layer: 11 us on one thread, 60 us on two), so a short poll catches the next call awake; it is
+// short enough that a worker left polling does not take its core from onnxruntime or torch for
+// long. DET6D_SPIN_US (microseconds, 0 = never poll) overrides it.
+std::chrono::nanoseconds spin_budget() {
+  static const std::chrono::nanoseconds budget = [] {
+    long us = 100;
+    if (const char* env = std::getenv("DET6D_SPIN_US")) {
+      char* end = nullptr;
+      const long v = std::strtol(env, &end, 10);
+      if (end != env && *end == '\0' && v >= 0 && v <= 1000000) us = v;
+    }
+    return std::chrono::nanoseconds(us * 1000);
+  }();
+  return budget;
+}
+
+inline void cpu_relax() {
+#if defined(__x86_64__) || defined(__i386__)
+  __builtin_ia32_pause();
+#endif
+}
+
+// Polls `ready()` for up to the spin budget; true when it became true.
+template <class Ready>
+bool spin_until(Ready ready) {
+  const auto budget = spin_budget();
+  if (budget.count() == 0) return ready();
+  const auto start = std::chrono::steady_clock::now();
+  for (;;) {
+    for (int i = 0; i < 64; ++i) {
+      if (ready()) return true;
+      cpu_relax();
+    }
+    if (std::chrono::steady_clock::now() - start > budget) return ready();
+  }
+}
+
+// Threads started once and kept; between calls they poll briefly (spin_budget) and then wait on a
+// condition variable, so they never hold a core for long between ops (onnxruntime's and torch's
+// threads need it). Why not a thread per call: starting two threads cost ~100 us per call on the
+// 2-core Xeon (creation, and each new thread's first AMX use traps to the kernel for its tile
+// state) — more than the work of the small post layers — and a frame makes ~40 parallel calls.
 class Pool {
  public:
   // Runs the split on the pool; false (nothing run) when another caller holds it.
@@ -85,14 +127,18 @@ class Pool {
       split_ = split;
       fn_ = &fn;
       errors_ = &errors;
-      pending_ = split.chunks - 1;
-      ++generation_;
+      // workers of this job that must report; a polling worker beyond the split skips the job
+      pending_.store(split.chunks - 1, std::memory_order_relaxed);
+      generation_.fetch_add(1, std::memory_order_release);
     }
     wake_.notify_all();
     errors.run(fn, split.chunk(0));
-    {
+    if (!spin_until([this] { return pending_.load(std::memory_order_acquire) == 0; })) {
       std::unique_lock<std::mutex> lock(mutex_);
-      done_.wait(lock, [this] { return pending_ == 0; });
+      done_.wait(lock, [this] { return pending_.load(std::memory_order_acquire) == 0; });
+    }
+    {
+      std::lock_guard<std::mutex> lock(mutex_);
       fn_ = nullptr;
     }
     errors.rethrow();
@@ -104,9 +150,10 @@ class Pool {
     in_pool_worker = true;
     std::uint64_t seen = 0;
     for (;;) {
+      spin_until([&] { return generation_.load(std::memory_order_acquire) != seen; });
       std::unique_lock<std::mutex> lock(mutex_);
-      wake_.wait(lock, [&] { return generation_ != seen; });
-      seen = generation_;
+      wake_.wait(lock, [&] { return generation_.load(std::memory_order_relaxed) != seen; });
+      seen = generation_.load(std::memory_order_relaxed);
       const Index c = id + 1;
       if (c >= split_.chunks) continue;  // this job needs fewer threads
       const Split split = split_;
@@ -115,19 +162,20 @@ class Pool {
       lock.unlock();
       errors->run(*fn, split.chunk(c));
       lock.lock();
-      if (--pending_ == 0) done_.notify_one();
+      // under the mutex, so a caller that checked pending_ and is about to wait cannot miss it
+      if (pending_.fetch_sub(1, std::memory_order_acq_rel) == 1) done_.notify_one();
     }
   }
 
   std::mutex busy_;   // one caller at a time
-  std::mutex mutex_;  // guards the job fields below
+  std::mutex mutex_;  // guards the job fields below (the atomics are also polled without it)
   std::condition_variable wake_, done_;
   std::vector<std::thread> threads_;
   Split split_{0, 1};
   const std::function<void(Index, Index)>* fn_ = nullptr;
   ErrorSlot* errors_ = nullptr;
-  Index pending_ = 0;
-  std::uint64_t generation_ = 0;
+  std::atomic<Index> pending_{0};
+  std::atomic<std::uint64_t> generation_{0};
 
  public:
   static thread_local bool in_pool_worker;

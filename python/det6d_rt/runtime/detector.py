@@ -188,6 +188,10 @@ class Detector:
         network's point count after the crop
     allow_spinning : let onnxruntime's idle workers spin (off by default; see the module docstring)
     shared_arena : let all sessions share one process-wide onnxruntime CPU arena (halves peak RSS)
+    retain_malloc : set glibc to keep freed memory for reuse, process-wide
+        (:func:`det6d_rt._process.retain_malloc`, as ``det6d-train`` does): a frame's 0.1-4 MB
+        arrays otherwise fault their pages in again on every frame (~2 800 faults, ~6 ms of
+        system time per KITTI frame); ``False`` leaves the allocator as it is
     verify_checksums : check the sha256 of every graph file against the manifest
     fused_mlp : which per-neighbour MLP graphs run in the fused C++ op
         (:func:`det6d_rt.ops.mlp_max_hoisted`: grouping, all layers and the max pool in cache)
@@ -230,6 +234,7 @@ class Detector:
         seed: int = 0,
         allow_spinning: bool = False,
         shared_arena: bool = True,
+        retain_malloc: bool = True,
         verify_checksums: bool = True,
         fused_mlp="auto",
         precision: str = "fp32",
@@ -278,6 +283,10 @@ class Detector:
         self.seed = V.check_int(seed, "seed", low=0)
         self.class_names = list(pipeline.class_names)
 
+        if retain_malloc:
+            from .._process import retain_malloc as _retain
+
+            _retain()
         ops.set_num_threads(self.num_threads)
         so = ort.SessionOptions()
         so.intra_op_num_threads = self.num_threads

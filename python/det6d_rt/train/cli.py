@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     p = build_parser()
     a = p.parse_args(argv)
-    from ._process import passive_openmp, retain_malloc
+    from .._process import passive_openmp, retain_malloc
 
     passive_openmp()  # before torch loads (a user's OMP_WAIT_POLICY wins)
     retain_malloc()

@@ -1,6 +1,8 @@
-"""Process settings that decide a CPU training step's speed on a small machine (no torch import).
+"""Process-wide settings that decide the speed of the CPU work on a small machine (no torch import).
 
-Both are applied by ``det6d-train`` before torch loads, and by ``benchmarks/bench_train.py``.
+``det6d-train`` applies both before torch loads (and ``benchmarks/bench_train.py`` by choice); the
+runtime's ``Detector`` applies :func:`retain_malloc` when it is made (``retain_malloc=False`` to
+leave the allocator alone).
 """
 
 from __future__ import annotations
@@ -21,12 +23,25 @@ def passive_openmp() -> str:
     return os.environ.get("OMP_WAIT_POLICY", "unset (torch was already imported)")
 
 
+_RETAINED = None  # what retain_malloc did, once per process
+
+
 def retain_malloc() -> str:
     """glibc: keep freed memory for reuse (mmap threshold at its 32 MiB maximum, trim threshold
-    1 GiB, top pad 256 MiB). A training step allocates and frees hundreds of MB of temporaries;
-    with the defaults each large one is a fresh mmap and every page faults in again (a tenth to a
-    quarter of a step: benchmarks/README.md, "Design measurements"). Returns what was done, for
-    the printout."""
+    1 GiB, top pad 256 MiB), once per process. A training step allocates and frees hundreds of MB
+    of temporaries, a detector frame ~10 MB of 0.1-4 MB arrays; with the defaults each large one is
+    a fresh mmap (or the heap top trimmed and grown again) and every page faults in again: a tenth
+    to a quarter of a training step, ~2 800 faults and ~6 ms of system time per KITTI frame in the
+    bf16 runtime (benchmarks/README.md, "Design measurements"). Memory is only kept for reuse,
+    up to what the process once held: the peak RSS does not grow. Returns what was done, for the
+    printout."""
+    global _RETAINED
+    if _RETAINED is None:
+        _RETAINED = _apply_mallopt()
+    return _RETAINED
+
+
+def _apply_mallopt() -> str:
     import ctypes
 
     try:
