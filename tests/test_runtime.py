@@ -67,6 +67,37 @@ def test_result_fields(scene_result, detector):
     assert "boxes" in repr(det)
 
 
+@pytest.mark.parametrize("n_points", [2000, 20000])
+def test_copies_computed_once_equal_copies_computed_each(detector, monkeypatch, n_points):
+    """A scan with fewer points than the network's 16384 is padded with copies of its rows: each
+    SA layer computes a centre that is a copy once and copies its pooled features back. Forcing
+    the other branch at every layer (every copy computed, or np.unique on distinct centres) gives
+    the same bits."""
+    from det6d_rt.data.synthetic import synthetic_scene
+    from det6d_rt.runtime import detector as D
+
+    pts = synthetic_scene(n_points, seed=4)
+    seen, real = [], D._all_distinct
+    monkeypatch.setattr(D, "_all_distinct", lambda ids: seen.append(real(ids)) or seen[-1])
+    want = detector.run(pts)
+    # 2000 points: the 4096 centres of SA layer 0 repeat some; 20000: they do not (later layers'
+    # sampler pairs may pick one point twice)
+    assert seen[0] == (n_points >= 4096), seen
+    monkeypatch.setattr(D, "_all_distinct", lambda ids: not real(ids))  # the other branch
+    got = detector.run(pts)
+    assert len(want) > 0
+    np.testing.assert_array_equal(got.boxes, want.boxes)
+    np.testing.assert_array_equal(got.scores, want.scores)
+
+
+def test_all_distinct():
+    from det6d_rt.runtime.detector import _all_distinct
+
+    assert _all_distinct(np.array([5, 0, 9, 1])) and _all_distinct(np.array([], np.int64))
+    assert not _all_distinct(np.array([5, 0, 9, 5]))
+    assert _all_distinct(np.array([7]))
+
+
 def test_deterministic_and_order_of_threads(artifact, detector, scene, scene_result):
     from det6d_rt import Detector
 
