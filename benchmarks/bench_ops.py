@@ -3,7 +3,7 @@
 Every section checks that our results equal the reference before timing, times the peers in the
 same run on the same input, and returns table rows (median ms, ratios). Run:
 
-    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping mlp dense] [--quick]
+    PYTHONPATH=python taskset -c 1 python benchmarks/bench_ops.py [--sections fps ball_query grouping mlp dense crop] [--quick]
 
 (`taskset` pins the single-thread rows to one core; multi-thread rows are skipped when only one
 core is available; `DET6D_ISA=avx2` or `=portable` times the AVX2 / portable kernels (8 / 4 FPS
@@ -538,7 +538,42 @@ def section_dense(ctx) -> List[Dict]:
     return rows
 
 
-SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp, section_dense]
+def section_crop(ctx) -> List[Dict]:
+    """The scan crop of preprocessing (``ops.crop_rows``: x, y inside the default range, one C++
+    pass) against numpy's float64 comparisons + np.flatnonzero (the crop before the op) and numpy
+    in float32 with the same bounds, on the raw KITTI 000000 scan; all three checked equal first."""
+    from det6d_rt.preprocess import DEFAULT_RANGE, _f32_bounds
+
+    pts = kitti_frame("000000")
+    reps = 5 if ctx["quick"] else 101
+    r = [np.float64(v) for v in DEFAULT_RANGE]
+    (lx, hx), (ly, hy) = _f32_bounds(r[0], r[3]), _f32_bounds(r[1], r[4])
+
+    def numpy64():
+        x, y = pts[:, 0], pts[:, 1]
+        return np.flatnonzero((x >= r[0]) & (x <= r[3]) & (y >= r[1]) & (y <= r[4]))
+
+    def numpy32():
+        x, y = pts[:, 0], pts[:, 1]
+        return np.flatnonzero((x >= lx) & (x <= hx) & (y >= ly) & (y <= hy))
+
+    def op():
+        return ops.crop_rows(pts, [lx, ly], [hx, hy])
+
+    want = numpy64()
+    for fn in (numpy32, op):
+        if not np.array_equal(fn(), want):
+            raise SystemExit(f"crop: {fn.__name__} differs from the float64 crop; not timing it")
+    t = {name: timeit(fn, repeats=reps)["median_ms"]
+         for name, fn in (("numpy float64 + flatnonzero", numpy64),
+                          ("numpy float32 bounds + flatnonzero", numpy32), ("ops.crop_rows", op))}
+    base = t["numpy float64 + flatnonzero"]
+    return [dict(section="crop", case=f"KITTI 000000 raw, {pts.shape[0]} points, {want.size} inside",
+                 impl=name, threads=1, ms=ms, vs_numpy64=ms / base) for name, ms in t.items()]
+
+
+SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp, section_dense,
+            section_crop]
 
 
 def _columns(rows: List[Dict]) -> List[str]:

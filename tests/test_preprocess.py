@@ -184,3 +184,40 @@ def test_no_torch_import():
     code = "import sys, det6d_rt.preprocess; assert 'torch' not in sys.modules; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "ok"
+
+
+def test_crop_rows_matches_a_row_loop(rng):
+    """ops.crop_rows against a plain loop over rows and columns, on values that sit on, just
+    inside and just outside the bounds, NaN and ±inf, with 1, 2 and 3 tested columns and extra
+    untested ones."""
+    from det6d_rt.ops import crop_rows
+
+    f32 = np.float32
+    lo, hi = np.array([0, -40, -3], f32), np.array([70.4, 40, 1], f32)
+    edge = np.concatenate([lo, hi, np.nextafter(lo, f32(-np.inf)), np.nextafter(hi, f32(np.inf)),
+                           np.nextafter(lo, f32(np.inf)), [np.nan, np.inf, -np.inf, 0.5]])
+    pts = rng.uniform(-50, 80, (5000, 5)).astype(f32)
+    pts[:, :3] = np.where(rng.random((5000, 3)) < 0.3, rng.choice(edge, (5000, 3)), pts[:, :3])
+    for axes in (1, 2, 3):
+        want = [r for r in range(pts.shape[0])
+                if all(lo[a] <= pts[r, a] <= hi[a] for a in range(axes))]
+        got = crop_rows(pts, lo[:axes], hi[:axes])
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, np.array(want, dtype=np.int64))
+    assert crop_rows(np.zeros((0, 4), f32), [0], [1]).shape == (0,)
+    assert crop_rows(pts, [np.nan], [1]).shape == (0,)  # a NaN bound admits nothing
+
+
+def test_crop_rows_bad_input():
+    from det6d_rt.ops import crop_rows
+
+    pts = np.zeros((10, 2), np.float32)
+    with pytest.raises(ValueError, match=r"lo: expected shape \(A,\) with 1 <= A <= 2 \(points has "
+                                         r"2 columns\), got \(3,\)"):
+        crop_rows(pts, [0, 0, 0], [1, 1, 1])
+    with pytest.raises(ValueError, match=r"hi: expected shape \(2,\) matching lo, got \(1,\)"):
+        crop_rows(pts, [0, 0], [1])
+    with pytest.raises(ValueError, match=r"points: expected shape \(N, C\), got \(10,\)"):
+        crop_rows(np.zeros(10, np.float32), [0], [1])
+    with pytest.raises(TypeError, match="points: expected a real numeric array"):
+        crop_rows(np.zeros((3, 3), np.complex64), [0], [1])

@@ -354,7 +354,7 @@ def test_retain_malloc_keeps_frames_from_faulting_pages_in():
     (glibc's dynamic thresholds trim and regrow the heap). The shipped model (fused-only: its
     dense stages return numpy arrays; a test artifact's graphs allocate in onnxruntime's arena).
     Child processes: the setting is process-wide."""
-    code = f"""
+    code = """
 import ctypes, resource, sys
 import numpy as np
 from det6d_rt import Detector

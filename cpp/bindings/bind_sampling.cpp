@@ -1,8 +1,13 @@
-// bind_sampling.cpp — numpy bindings of the sampling ops (see checks.h for the argument contract).
+// bind_sampling.cpp — numpy bindings of the sampling ops and the scan crop (see checks.h for the
+// argument contract).
 //
 // All ops take batched arrays (the Python wrappers add the batch axis for one cloud) and a slice
 // [start, end) of each cloud; the returned (B, M) int64 indices index the full cloud.
+#include <cstring>
+#include <memory>
+
 #include "checks.h"
+#include "det6d/crop.h"
 #include "det6d/sampling.h"
 
 namespace det6d_py {
@@ -54,6 +59,24 @@ CArray<Index> ffps(const CArray<float>& xyz, const CArray<float>& features, Inde
   return out;
 }
 
+CArray<Index> crop_rows(const CArray<float>& points, const CArray<float>& lo,
+                        const CArray<float>& hi) {
+  require_shape(points, "points", {-1, -1}, "(N, C)");
+  require_shape(lo, "lo", {-1}, "(A,)");
+  require_shape(hi, "hi", {lo.shape(0)}, "(A,) matching lo");
+  const Index n = points.shape(0);
+  std::unique_ptr<Index[]> rows(new Index[static_cast<size_t>(n > 0 ? n : 1)]);
+  Index count = 0;
+  {
+    py::gil_scoped_release release;
+    count = det6d::crop_rows(points.data(), n, points.shape(1), lo.data(), hi.data(),
+                             static_cast<int>(lo.shape(0)), rows.get());
+  }
+  auto out = empty<Index>({count});
+  if (count > 0) std::memcpy(out.mutable_data(), rows.get(), static_cast<size_t>(count) * sizeof(Index));
+  return out;
+}
+
 }  // namespace
 
 void bind_sampling(py::module_& m) {
@@ -67,6 +90,10 @@ void bind_sampling(py::module_& m) {
         py::arg("features").noconvert(), py::arg("num_samples"), py::arg("gamma"),
         py::arg("start"), py::arg("end"),
         "F-FPS: (B, N, 3) float32, (B, N, C) float32 features -> (B, M) int64.");
+  m.def("crop_rows", &crop_rows, py::arg("points").noconvert(), py::arg("lo").noconvert(),
+        py::arg("hi").noconvert(),
+        "Rows r of (N, C) float32 points with lo <= points[r, :A] <= hi (float32, A <= 3) -> "
+        "(count,) int64, increasing.");
   // Private diagnostic (not in the stub): the kernel width in use, for tests and benchmarks.
   m.def("_fps_vector_width", &det6d::fps_vector_width,
         "Float lanes of the FPS kernels on this CPU (16 AVX-512, 8 AVX2, 4 SSE2/NEON, 1 scalar).");

@@ -1,4 +1,5 @@
-"""Test-time preprocessing of a LiDAR scan (DESIGN §6), made deterministic; numpy only.
+"""Test-time preprocessing of a LiDAR scan (DESIGN §6), made deterministic; numpy and one C++ op
+(the crop, ``det6d_rt.ops.crop_rows``).
 
 Steps, in this order (every step keeps the scan order of the rows it keeps):
 
@@ -89,6 +90,20 @@ def crop_mask(
     return m
 
 
+def _crop_rows(points: np.ndarray, point_cloud_range: Sequence[float], crop_z: bool) -> np.ndarray:
+    """Indices of the rows :func:`crop_mask` keeps, increasing: float32 points in one C++ pass
+    (``det6d_rt.ops.crop_rows``, with the float32 bounds of the float64 limits), others by the
+    mask."""
+    if points.dtype != np.float32:
+        with np.errstate(invalid="ignore"):
+            return np.flatnonzero(crop_mask(points, point_cloud_range, crop_z))
+    from .ops import crop_rows
+
+    r = [np.float64(v) for v in point_cloud_range]
+    bounds = [_f32_bounds(r[a], r[a + 3]) for a in range(3 if crop_z else 2)]
+    return crop_rows(points, [b[0] for b in bounds], [b[1] for b in bounds])
+
+
 def fov_mask(points: np.ndarray, calib, image_shape: Tuple[int, int]) -> np.ndarray:
     """(N,) bool: projects inside an image of `image_shape` (height, width), depth >= 0."""
     uv, depth = calib.lidar_to_img(points[:, :3])
@@ -119,15 +134,17 @@ def sample_indices(xyz: np.ndarray, num_points: int, seed: int = 0) -> Tuple[np.
     if n == num_points:
         return np.arange(n, dtype=np.int64), n_far
     if n > num_points:
+        # The draws are distinct rows: marking them and reading the marks back in order sorts
+        # them in one pass (np.sort of the 16384 indices took 3x as long).
         if num_points > n_far:
             near_idx = np.flatnonzero(~far)
-            far_idx = np.flatnonzero(far)
             chosen = rng.choice(near_idx, num_points - n_far, replace=False)
-            choice = np.concatenate([chosen, far_idx]) if n_far else chosen
+            mark = far.copy()
+            mark[chosen] = True
         else:
-            choice = rng.choice(n, num_points, replace=False)
-        choice = np.sort(choice).astype(np.int64, copy=False)
-        return choice, n_far
+            mark = np.zeros(n, dtype=bool)
+            mark[rng.choice(n, num_points, replace=False)] = True
+        return np.flatnonzero(mark).astype(np.int64, copy=False), n_far
     if n == 0:
         raise ValueError(
             f"points: no point left after the crops; cannot sample {num_points} points")
@@ -188,12 +205,12 @@ def preprocess(
         fov = fov_mask(np.where(keep[:, None], pts, 0), calib, image_shape) & keep
         n_outside_fov = int(np.count_nonzero(keep)) - int(np.count_nonzero(fov))
         keep = fov
-    with np.errstate(invalid="ignore"):
-        in_range = crop_mask(pts, point_cloud_range, crop_z)
+    src = _crop_rows(pts, point_cloud_range, crop_z)
+    n_kept = n_input
     if n_nonfinite or calib is not None:
-        in_range &= keep
-    n_outside_range = int(np.count_nonzero(keep)) - int(np.count_nonzero(in_range))
-    src = np.flatnonzero(in_range)
+        src = src[keep[src]]
+        n_kept = int(np.count_nonzero(keep))
+    n_outside_range = n_kept - int(src.shape[0])
     # np.take on axis 0 copies whole rows; pts[src] on a 2-D array is ~8x slower here
     cropped = np.take(pts, src, axis=0)
 

@@ -13,6 +13,7 @@ from types import FunctionType as _FunctionType
 from .. import _ext
 from ._validate import check_int as _check_int
 from .sampling import (  # noqa: F401
+    crop_rows,
     feature_furthest_point_sample,
     furthest_point_sample,
     weighted_furthest_point_sample,

@@ -25,6 +25,7 @@ from .. import _ext
 from ._validate import as_array, check_float, check_int, shape_str
 
 __all__ = [
+    "crop_rows",
     "furthest_point_sample",
     "weighted_furthest_point_sample",
     "feature_furthest_point_sample",
@@ -171,3 +172,28 @@ def feature_furthest_point_sample(
         _batched(xyz, single), _batched(f, single), m, float(np.float32(g)), a, b
     )
     return out[0] if single else out
+
+
+def crop_rows(points, lo, hi) -> np.ndarray:
+    """Rows of ``points`` (N, C) inside the range: ``lo[a] <= points[r, a] <= hi[a]`` for the first
+    ``A = len(lo)`` columns (1 <= A <= min(C, 3)), compared in float32 (points and bounds are
+    converted to it). Returns their (count,) int64 indices, increasing. A NaN value is never
+    inside; values need not be finite (the scan crop runs before any finiteness check is needed).
+
+    One pass in C++ (``det6d/crop.h``); ``det6d_rt.preprocess.crop_mask`` gives it the float32
+    bounds that decide every value as the official float64 comparison does.
+    """
+    pts = as_array(points, "points", np.float32, ndims=(2,), expected="(N, C)", finite=False)
+    c = pts.shape[1]
+    top = min(c, 3)
+    lo_a = as_array(lo, "lo", np.float32, ndims=(1,), expected=f"(A,) with 1 <= A <= {top}",
+                    finite=False)
+    hi_a = as_array(hi, "hi", np.float32, ndims=(1,), expected=f"({lo_a.shape[0]},) matching lo",
+                    finite=False)
+    if not 1 <= lo_a.shape[0] <= top:
+        raise ValueError(f"lo: expected shape (A,) with 1 <= A <= {top} (points has {c} columns), "
+                         f"got {shape_str(lo_a.shape)}")
+    if hi_a.shape != lo_a.shape:
+        raise ValueError(f"hi: expected shape {shape_str(lo_a.shape)} matching lo, got "
+                         f"{shape_str(hi_a.shape)}")
+    return _ext.crop_rows(pts, lo_a, hi_a)
