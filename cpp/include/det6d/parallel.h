@@ -2,9 +2,10 @@
 //
 // parallel_for(n, grain, fn) splits [0, n) into at most num_threads() contiguous chunks of at least
 // `grain` items and calls fn(begin, end) on each; the calling thread runs the first chunk, the others
-// run on a pool of threads started once and kept (waiting, not spinning, between calls; a caller
-// that finds the pool in use by another thread gets threads of its own for that call; a
-// parallel_for inside a chunk runs inline). With one thread nothing is started at all. Chunks are
+// run on a pool of threads started once and kept (between calls they poll for ~100 us, then sleep
+// on a condition variable: DET6D_SPIN_US sets the poll, 0 = none; a caller that finds the pool in
+// use by another thread gets threads of its own for that call; a parallel_for inside a chunk runs
+// inline). With one thread nothing is started at all. Chunks are
 // contiguous and their results are written to disjoint output slices, so results never depend on
 // the thread count.
 //
