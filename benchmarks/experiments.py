@@ -184,6 +184,14 @@ def export_row(ckpt: Path, run: Path, verify: bool = True) -> Path:
     return art
 
 
+def eval_key(run: Path, argv: List[str]) -> str:
+    """What a row's results.json is of: the checkpoint its artifact came from and eval_zoo's
+    command line, less the thread count (results do not depend on it)."""
+    i = argv.index("--threads")
+    return json.dumps({"from": (run / "artifact.from").read_text(),
+                       "argv": argv[:i] + argv[i + 2:]})
+
+
 def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
     sys.path.insert(0, str(HERE))
     import eval_zoo
@@ -198,8 +206,15 @@ def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
         argv += ["--max-frames", str(a.eval_frames)]
     if a.angles is not None:
         argv += [f"--angles={','.join(f'{v:g}' for v in a.angles)}"]
+    # An evaluation is kept with the checkpoint it scored and its command line: rerunning the
+    # command (e.g. to write the document once the last row is trained) reuses it (~6 min a row).
+    key = eval_key(run, argv)
+    stamp = run / "results.from"
+    if not a.re_eval and res_path.is_file() and stamp.is_file() and stamp.read_text() == key:
+        return json.loads(res_path.read_text())
     if eval_zoo.main(argv) != 0:
         raise SystemExit(f"{art}: eval_zoo failed")
+    stamp.write_text(key)
     return json.loads(res_path.read_text())
 
 
@@ -397,6 +412,8 @@ def main(argv=None) -> int:
     ap.add_argument("--angles", type=lambda t: [float(v) for v in t.split(",") if v.strip()],
                     default=None, help="AP-vs-slope angles (default eval_zoo's -10 … 30)")
     ap.add_argument("--no-train", action="store_true", help="evaluate finished rows only")
+    ap.add_argument("--re-eval", action="store_true",
+                    help="evaluate again even where a row's results are of its final checkpoint")
     ap.add_argument("--out", type=Path, default=HERE / "EXPERIMENTS.md")
     a = ap.parse_args(argv)
     bad = [r for r in a.rows if r not in ROWS]
@@ -417,7 +434,10 @@ def main(argv=None) -> int:
             continue
         art = export_row(final, run, verify=not a.max_iters)
         res = evaluate_row(art, run, a.data, a.runs, a)
-        res["tilt"] = tilt_errors(art, a.data / "sim_slopes", a.eval_frames)
+        tilt = run / "tilt.json"
+        if a.re_eval or not tilt.is_file() or tilt.stat().st_mtime < (run / "results.from").stat().st_mtime:
+            tilt.write_text(json.dumps(tilt_errors(art, a.data / "sim_slopes", a.eval_frames)))
+        res["tilt"] = json.loads(tilt.read_text())
         timing = run / "timing.json"
         res["train_h"] = json.loads(timing.read_text())["train_s"] / 3600 if timing.is_file() \
             else None
