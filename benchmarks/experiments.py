@@ -192,12 +192,9 @@ def eval_key(run: Path, argv: List[str]) -> str:
                        "argv": argv[:i] + argv[i + 2:]})
 
 
-def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
-    sys.path.insert(0, str(HERE))
-    import eval_zoo
-
-    res_path = run / "results.json"
-    argv = [str(art), "--data", str(data), "--sets", *TEST_SETS, "--json", str(res_path),
+def eval_argv(art: Path, run: Path, data: Path, runs: Path, a) -> List[str]:
+    """eval_zoo's command line for a row (the test sets, the AP-vs-slope angles, the KITTI frames)."""
+    argv = [str(art), "--data", str(data), "--sets", *TEST_SETS, "--json", str(run / "results.json"),
             "--cache", str(runs / "angles"), "--curve", str(run / "ap_vs_slope.png"),
             "--threads", str(a.threads), "--out", str(run / "results.md")]
     if a.kitti:
@@ -206,6 +203,15 @@ def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
         argv += ["--max-frames", str(a.eval_frames)]
     if a.angles is not None:
         argv += [f"--angles={','.join(f'{v:g}' for v in a.angles)}"]
+    return argv
+
+
+def evaluate_row(art: Path, run: Path, data: Path, runs: Path, a) -> dict:
+    sys.path.insert(0, str(HERE))
+    import eval_zoo
+
+    res_path = run / "results.json"
+    argv = eval_argv(art, run, data, runs, a)
     # An evaluation is kept with the checkpoint it scored and its command line: rerunning the
     # command (e.g. to write the document once the last row is trained) reuses it (~6 min a row).
     key = eval_key(run, argv)
