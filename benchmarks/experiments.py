@@ -168,6 +168,21 @@ def train_row(row: int, data_flat: Path, runs: Path, a) -> Path:
     return final
 
 
+def step_hours(run: Path) -> Optional[float]:
+    """Hours of training steps of a row: the log's step + load time of each iteration (its last
+    record: a resumed run repeats the iterations after its checkpoint). Unlike a wall clock around
+    det6d-train it survives a run stopped and resumed, and leaves out evaluation and pauses."""
+    log = run / "log.jsonl"
+    if not log.is_file():
+        return None
+    last = {}
+    for line in log.read_text().splitlines():
+        rec = json.loads(line)
+        if "it" in rec and "step_s" in rec:
+            last[rec["it"]] = rec["step_s"] + rec.get("load_s", 0.0)
+    return sum(last.values()) / 3600 if last else None
+
+
 def export_row(ckpt: Path, run: Path, verify: bool = True) -> Path:
     """det6d-export of a row's final checkpoint (verified against the torch model unless `verify`
     is False: a smoke run of a few iterations scores many boxes within 1e-7 of each other, and the
@@ -292,7 +307,8 @@ def write_document(results: Dict[int, dict], runs: Path, out: Path, a) -> None:
              f"({len((runs / 'data_flat' / 'ImageSets' / 'train.txt').read_text().split())} frames), "
              f"the same schedule for every row: {a.epochs} epochs, batch {a.batch_size}"
              + (f", stopped at {a.max_iters} iterations" if a.max_iters else "")
-             + (f", LR {a.lr}" if a.lr else ", the config's LR") + ", seed 0. "
+             + (f", LR {a.lr}" if a.lr else ", the config's LR") + ", seed 0 "
+             "(\"step h\": hours of training steps, from the run's log). "
              "Paper figures: SlopedKITTI (3D AP R40 moderate, AOS and RODS at the 1 m centre "
              "threshold, yaw and pitch & roll errors in rad).", ""]
     missing = sorted(set(ROWS) - set(results))
@@ -302,7 +318,7 @@ def write_document(results: Dict[int, dict], runs: Path, out: Path, a) -> None:
                   "them).", ""]
     for s in results[next(iter(results))]["sets"]:
         lines += [f"## {s}", "",
-                  "| row | model | train h | 3D easy | 3D mod | 3D hard | BEV mod | AP_cd | ATS | "
+                  "| row | model | step h | 3D easy | 3D mod | 3D hard | BEV mod | AP_cd | ATS | "
                   "ASS | AOS | RODS | yaw err | pitch err | roll err | paper 3D mod / AOS / RODS |",
                   "|" + "---|" * 16]
         for row, res in results.items():
@@ -444,9 +460,7 @@ def main(argv=None) -> int:
         if a.re_eval or not tilt.is_file() or tilt.stat().st_mtime < (run / "results.from").stat().st_mtime:
             tilt.write_text(json.dumps(tilt_errors(art, a.data / "sim_slopes", a.eval_frames)))
         res["tilt"] = json.loads(tilt.read_text())
-        timing = run / "timing.json"
-        res["train_h"] = json.loads(timing.read_text())["train_s"] / 3600 if timing.is_file() \
-            else None
+        res["train_h"] = step_hours(run)
         results[row] = res
     if results:
         write_document(results, a.runs, a.out, a)

@@ -70,3 +70,14 @@ def test_flat_training_folder_keeps_flat_frames_only(tmp_path):
     (src / "scenes" / "000001.json").write_text(json.dumps({"terrain_kind": "flat"}))
     experiments.flat_training_folder(tmp_path / "data", tmp_path / "runs")
     assert (out / "ImageSets" / "train.txt").read_text().split() == ["000000", "000002"]
+
+
+def test_step_hours_counts_each_iteration_once(tmp_path):
+    """A resumed run logs again the iterations after its checkpoint: the last record of each
+    counts, records without a step time (evaluations) do not."""
+    recs = [{"it": 1, "step_s": 1000.0, "load_s": 100.0}, {"it": 2, "step_s": 2000.0},
+            {"it": 2, "step_s": 1800.0, "load_s": 0.0},  # resumed: iteration 2 again
+            {"epoch": 0, "eval": {"ap": 1.0}}]
+    (tmp_path / "log.jsonl").write_text("\n".join(json.dumps(r) for r in recs) + "\n")
+    assert experiments.step_hours(tmp_path) == pytest.approx((1100.0 + 1800.0) / 3600)
+    assert experiments.step_hours(tmp_path / "missing") is None
