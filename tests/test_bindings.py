@@ -126,3 +126,36 @@ def test_compiled_out_buffer_errors_say_what_was_given():
     with pytest.raises(ValueError, match=r"out indices: expected a list with one array per ball "
                                          r"\(1\), got a list of 2 items"):
         _ext.ball_query_multi(xyz, xyz, [1.0], [0.0], [4], [None, None], None)
+
+
+@pytest.mark.parametrize("spin_us", ["0", "50", "1000000", "not-a-number"])
+def test_thread_pool_poll_setting_keeps_results(spin_us):
+    """DET6D_SPIN_US only sets how long the pool's threads poll before they sleep: with none (0),
+    a long poll, the default's order and an unparsable value (ignored), calls on 2 threads with
+    pauses between them (so that sleeping workers are woken) equal the 1-thread results."""
+    import subprocess
+    import sys
+
+    from helpers import child_env
+
+    code = """
+import hashlib, time
+import numpy as np
+from det6d_rt import ops
+rng = np.random.default_rng(3)
+xyz = rng.uniform(-20, 20, (20000, 3)).astype(np.float32)
+digest = []
+for threads in (1, 2):
+    ops.set_num_threads(threads)
+    h = hashlib.sha256()
+    for i in range(12):
+        idx, cnt = ops.ball_query(xyz, xyz[i::7], 1.5, 32)
+        h.update(idx.tobytes()); h.update(cnt.tobytes())
+        time.sleep(0.002 * (i % 3))
+    digest.append(h.hexdigest())
+print(digest[0] == digest[1])
+"""
+    r = subprocess.run([sys.executable, "-c", code], env=child_env(DET6D_SPIN_US=spin_us),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[-1] == "True"
