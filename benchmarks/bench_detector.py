@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import SHARED, kitti_frame, print_table, timeit, write_json  # noqa: E402
+from harness import SHARED, cpu_name, kitti_frame, print_table, timeit, write_json  # noqa: E402
 
 CASE_A = SHARED / "reference" / "official_de6d" / "case_a"
 
@@ -215,12 +215,7 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
 
     dets = {m: Detector(artifact, num_threads=threads, precision=m) for m in modes}
     ran = {m: d.precision for m, d in dets.items()}
-    cpu = platform.processor() or "?"
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
-    except OSError:
-        pass
+    cpu = cpu_name() or platform.processor() or "?"
     print(f"\nprecision modes on {cpu}: CPU path {_ext.cpu_isa()}, int8 kernel "
           f"{ops.mlp_int8_path()}, bf16 kernel {ops.mlp_bf16_path()}; ran {ran}")
     walls = {m: [] for m in dets}

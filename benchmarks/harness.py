@@ -47,6 +47,16 @@ def timeit(fn: Callable[[], object], *, repeats: int = 20, warmup: int = 2, min_
     }
 
 
+def cpu_name() -> Optional[str]:
+    """The CPU's model name from /proc/cpuinfo (None where there is none)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")),
+                        None)
+    except OSError:
+        return None
+
+
 def environment() -> Dict:
     info = {
         "python": sys.version.split()[0],
@@ -56,14 +66,9 @@ def environment() -> Dict:
         "numpy": np.__version__,
         "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    info["cpu"] = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    cpu = cpu_name()
+    if cpu is not None:
+        info["cpu"] = cpu
     try:
         import det6d_rt
 

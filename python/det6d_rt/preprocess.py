@@ -70,20 +70,24 @@ def _f32_bounds(lo: float, hi: float) -> Tuple[np.float32, np.float32]:
     return a, b
 
 
+def _limits(points: np.ndarray, point_cloud_range: Sequence[float], crop_z: bool):
+    """[(column, lo, hi)] of the crop, compared as the official code does (float32 points vs a
+    float64 array: a point at float32(70.4) = 70.40000153 lies outside 70.4). For float32 points
+    the float64 limits become the float32 bounds that decide every value the same way, which
+    spares the float64 casts of the columns (a third of preprocess on a 120 k-point scan)."""
+    r = [np.float64(v) for v in point_cloud_range]
+    cols = [(a, r[a], r[a + 3]) for a in range(3 if crop_z else 2)]
+    if points.dtype == np.float32:
+        cols = [(a, *_f32_bounds(lo, hi)) for a, lo, hi in cols]
+    return cols
+
+
 def crop_mask(
     points: np.ndarray, point_cloud_range: Sequence[float], crop_z: bool = False) -> np.ndarray:
     """(N,) bool: x and y inside the range, inclusive (and z too if `crop_z`)."""
-    # Compared as the official code does (float32 points vs a float64 array): a point at
-    # float32(70.4) = 70.40000153 lies outside 70.4. For float32 points the float64 limits are
-    # replaced by the float32 bounds that decide every value the same way, which spares the
-    # float64 casts of the columns (a third of preprocess on a 120 k-point scan).
-    r = [np.float64(v) for v in point_cloud_range]
-    axes = [(0, r[0], r[3]), (1, r[1], r[4])] + ([(2, r[2], r[5])] if crop_z else [])
     m = None
-    for col, lo, hi in axes:
+    for col, lo, hi in _limits(points, point_cloud_range, crop_z):
         v = points[:, col]
-        if v.dtype == np.float32:
-            lo, hi = _f32_bounds(lo, hi)
         inside = v >= lo
         inside &= v <= hi
         m = inside if m is None else (m & inside)
@@ -92,16 +96,14 @@ def crop_mask(
 
 def _crop_rows(points: np.ndarray, point_cloud_range: Sequence[float], crop_z: bool) -> np.ndarray:
     """Indices of the rows :func:`crop_mask` keeps, increasing: float32 points in one C++ pass
-    (``det6d_rt.ops.crop_rows``, with the float32 bounds of the float64 limits), others by the
-    mask."""
+    (``det6d_rt.ops.crop_rows``), others by the mask."""
     if points.dtype != np.float32:
         with np.errstate(invalid="ignore"):
             return np.flatnonzero(crop_mask(points, point_cloud_range, crop_z))
     from .ops import crop_rows
 
-    r = [np.float64(v) for v in point_cloud_range]
-    bounds = [_f32_bounds(r[a], r[a + 3]) for a in range(3 if crop_z else 2)]
-    return crop_rows(points, [b[0] for b in bounds], [b[1] for b in bounds])
+    cols = _limits(points, point_cloud_range, crop_z)
+    return crop_rows(points, [lo for _, lo, _ in cols], [hi for _, _, hi in cols])
 
 
 def fov_mask(points: np.ndarray, calib, image_shape: Tuple[int, int]) -> np.ndarray:
