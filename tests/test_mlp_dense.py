@@ -55,7 +55,10 @@ def ref_dense(x, ws, bs, relu_last, bf16=False, prefix=0):
     "m,widths",
     # rows below / at / past the 32-row AMX blocks and the 96-row worker blocks; widths that are
     # not multiples of the 16-lane panels or 32-channel k blocks; one layer and several
-    [(1, (3, 5)), (31, (67, 64)), (97, (13, 40, 1)), (130, (128, 64, 32, 1)), (64, (259, 3))],
+    [(1, (3, 5)), (31, (67, 64)), (97, (13, 40, 1)), (130, (128, 64, 32, 1)), (64, (259, 3)),
+     # one layer on <= 8 inputs (SA layer 0's terms) takes a direct row path: two panels and a
+     # 16-lane tail, rows on both threads
+     (5000, (4, 83)), (7, (8, 16))],
 )
 def test_matches_the_numpy_loop(m, widths, bf16):
     rng = np.random.default_rng(m + sum(widths))
@@ -127,24 +130,32 @@ def test_an_fp32_prefix_keeps_its_channels_exact(m, widths, prefix):
         ops.mlp_max_hoisted(x, np.zeros_like(x), idx, np.ones(m, np.int64), packed)
 
 
-def _isa_case():
+ISA_CASES = {"blocks": (300, (67, 40, 33)), "direct": (4100, (4, 83))}
+
+
+def _isa_case(name):
+    m, widths = ISA_CASES[name]
     rng = np.random.default_rng(3)
-    ws, bs = make_layers(rng, (67, 40, 33))
-    x = (rng.normal(size=(300, 67)) * 5).astype(F)
+    ws, bs = make_layers(rng, widths)
+    x = (rng.normal(size=(m, widths[0])) * 5).astype(F)
     return [np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(x[:, 3:])], ws, bs
 
 
-def test_fp32_form_gives_the_same_bits_on_every_isa_path():
-    """FMAs in k order on every path (as the fused op): AVX2 and portable give AVX-512's bits."""
-    parts, ws, bs = _isa_case()
-    here = _ext.mlp_dense(parts, _ext.PackedMlp(67, ws, bs), False)
+@pytest.mark.parametrize("case", sorted(ISA_CASES))
+def test_fp32_form_gives_the_same_bits_on_every_isa_path(case):
+    """FMAs in k order on every path (as the fused op): AVX2 and portable give AVX-512's bits —
+    for the direct row path of one layer on a few inputs (SA layer 0's terms) too, which the
+    portable path runs through the blocks."""
+    parts, ws, bs = _isa_case(case)
+    c0 = ws[0].shape[0]
+    here = _ext.mlp_dense(parts, _ext.PackedMlp(c0, ws, bs), False)
     code = ("import sys, numpy as np; sys.path.insert(0, 'tests')\n"
             "from test_mlp_dense import _isa_case\n"
             "from det6d_rt import _ext\n"
-            "parts, ws, bs = _isa_case()\n"
-            "np.save(sys.argv[1], _ext.mlp_dense(parts, _ext.PackedMlp(67, ws, bs), False))\n")
+            f"parts, ws, bs = _isa_case({case!r})\n"
+            f"np.save(sys.argv[1], _ext.mlp_dense(parts, _ext.PackedMlp({c0}, ws, bs), False))\n")
     for isa in ("avx2", "portable"):
-        out = Path(os.environ.get("TMPDIR", "/tmp")) / f"dense_{isa}_{os.getpid()}.npy"
+        out = Path(os.environ.get("TMPDIR", "/tmp")) / f"dense_{isa}_{case}_{os.getpid()}.npy"
         subprocess.run([sys.executable, "-c", code, str(out)], cwd=REPO,
                        env=child_env(DET6D_ISA=isa), check=True)
         try:

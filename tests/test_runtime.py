@@ -77,25 +77,46 @@ def test_copies_computed_once_equal_copies_computed_each(detector, monkeypatch, 
     from det6d_rt.runtime import detector as D
 
     pts = synthetic_scene(n_points, seed=4)
-    seen, real = [], D._all_distinct
-    monkeypatch.setattr(D, "_all_distinct", lambda ids: seen.append(real(ids)) or seen[-1])
+    seen, real = [], D._copies
+    monkeypatch.setattr(D, "_copies", lambda ids: seen.append(real(ids)) or seen[-1])
     want = detector.run(pts)
     # 2000 points: the 4096 centres of SA layer 0 repeat some; 20000: they do not (later layers'
     # sampler pairs may pick one point twice)
-    assert seen[0] == (n_points >= 4096), seen
-    monkeypatch.setattr(D, "_all_distinct", lambda ids: not real(ids))  # the other branch
+    assert (seen[0] is None) == (n_points >= 4096), seen
+
+    def other_branch(ids):  # every copy computed, or distinct centres put through the mapping
+        if real(ids) is not None:
+            return None
+        n = ids.size
+        return np.arange(n)[::-1].copy(), np.arange(n)[::-1].copy()
+
+    monkeypatch.setattr(D, "_copies", other_branch)
     got = detector.run(pts)
     assert len(want) > 0
     np.testing.assert_array_equal(got.boxes, want.boxes)
     np.testing.assert_array_equal(got.scores, want.scores)
 
 
-def test_all_distinct():
-    from det6d_rt.runtime.detector import _all_distinct
+def _copies_by_sort(ids):
+    """The plain reference: ids grouped by sorting (np.unique)."""
+    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)
+    return first, inverse
 
-    assert _all_distinct(np.array([5, 0, 9, 1])) and _all_distinct(np.array([], np.int64))
-    assert not _all_distinct(np.array([5, 0, 9, 5]))
-    assert _all_distinct(np.array([7]))
+
+@pytest.mark.parametrize("ids", [[5, 0, 9, 1], [], [7], [5, 0, 9, 5], [3, 3, 3], [0, 2, 0, 2, 1, 7, 7]])
+def test_copies(ids):
+    from det6d_rt.runtime.detector import _copies
+
+    ids = np.asarray(ids, np.int64)
+    got = _copies(ids)
+    first, _ = _copies_by_sort(ids)
+    if first.size == ids.size:
+        assert got is None
+        return
+    reps, inverse = got
+    # one representative per distinct id, and every position maps to one holding its id
+    assert sorted(ids[reps].tolist()) == sorted(set(ids.tolist()))
+    np.testing.assert_array_equal(ids[reps][inverse], ids)
 
 
 def test_deterministic_and_order_of_threads(artifact, detector, scene, scene_result):

@@ -540,8 +540,129 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
   detail::run_blocks(m, kTargetRows, plan, workers);
 }
 
+namespace {
+
+// The dense form of one layer on rows of at most kDirectMaxIn inputs (SA layer 0's hoisted terms:
+// xyz + intensity -> 16..64 columns, 16 384 rows): each row straight from its parts to its output
+// row, the row's few inputs in registers. The block path copies every row into a block and every
+// result row out again, which made these 4-input layers cost ~14 ns per row, several times their
+// memory traffic. The arithmetic is the tiles': bias + Σ_k x_k w_k, one FMA per k in k order, so
+// the bits are those of every other path.
+constexpr Index kDirectMaxIn = 8;
+
+inline void load_row(const DenseInput& x, Index i, float* xr) {
+  for (int q = 0; q < x.nparts; ++q) {
+    const Index w = x.widths[q];
+    const float* src = x.parts[q] + i * w;
+    for (Index k = 0; k < w; ++k) *xr++ = src[k];
+  }
+}
+
+#ifdef DET6D_MLP_X86
+#pragma GCC push_options
+#pragma GCC target("avx512f,fma")
+// R rows at a time, so that R independent FMA chains hide the FMA latency.
+template <int R>
+void direct_block_avx512(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+                         Index i) {
+  float xr[R][kDirectMaxIn];
+  for (int r = 0; r < R; ++r) load_row(x, i + r, xr[r]);
+  const __m512 zero = _mm512_setzero_ps();
+  for (size_t q = 0; q < p.groups.size(); ++q) {
+    const Index pw = p.groups[q] * kLanes;
+    const float* w = p.w.data() + p.w_off[q];
+    const float* b = p.b.data() + p.b_off[q];
+    for (int v = 0; v < p.groups[q]; ++v) {
+      __m512 acc[R];
+      for (int r = 0; r < R; ++r) acc[r] = _mm512_loadu_ps(b + v * kLanes);
+      for (Index k = 0; k < p.cin; ++k) {
+        const __m512 wv = _mm512_loadu_ps(w + k * pw + v * kLanes);
+        for (int r = 0; r < R; ++r) acc[r] = _mm512_fmadd_ps(_mm512_set1_ps(xr[r][k]), wv, acc[r]);
+      }
+      const Index c = p.col0[q] + v * kLanes, left = p.cout - c;
+      const __mmask16 mk = left >= kLanes ? static_cast<__mmask16>(0xFFFF)
+                                          : static_cast<__mmask16>((1u << left) - 1u);
+      for (int r = 0; r < R; ++r) {
+        _mm512_mask_storeu_ps(out + (i + r) * p.cout + c, mk,
+                              relu ? _mm512_max_ps(acc[r], zero) : acc[r]);
+      }
+    }
+  }
+}
+
+void direct_rows_avx512(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+                        Index i0, Index i1) {
+  Index i = i0;
+  for (; i + 8 <= i1; i += 8) direct_block_avx512<8>(x, p, relu, out, i);
+  for (; i < i1; ++i) direct_block_avx512<1>(x, p, relu, out, i);
+}
+#pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+template <int R>
+void direct_block_avx2(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+                       Index i) {
+  float xr[R][kDirectMaxIn];
+  for (int r = 0; r < R; ++r) load_row(x, i + r, xr[r]);
+  const __m256 zero = _mm256_setzero_ps();
+  for (size_t q = 0; q < p.groups.size(); ++q) {
+    const Index pw = p.groups[q] * kLanes;
+    const float* w = p.w.data() + p.w_off[q];
+    const float* b = p.b.data() + p.b_off[q];
+    for (Index v = 0; v < pw; v += 8) {
+      const Index c = p.col0[q] + v;
+      if (c >= p.cout) break;
+      __m256 acc[R];
+      for (int r = 0; r < R; ++r) acc[r] = _mm256_loadu_ps(b + v);
+      for (Index k = 0; k < p.cin; ++k) {
+        const __m256 wv = _mm256_loadu_ps(w + k * pw + v);
+        for (int r = 0; r < R; ++r) acc[r] = _mm256_fmadd_ps(_mm256_set1_ps(xr[r][k]), wv, acc[r]);
+      }
+      for (int r = 0; r < R; ++r) {
+        const __m256 y = relu ? _mm256_max_ps(acc[r], zero) : acc[r];
+        float* o = out + (i + r) * p.cout + c;
+        if (p.cout - c >= 8) {
+          _mm256_storeu_ps(o, y);
+        } else {
+          float tail[8];
+          _mm256_storeu_ps(tail, y);
+          std::copy(tail, tail + (p.cout - c), o);
+        }
+      }
+    }
+  }
+}
+
+void direct_rows_avx2(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+                      Index i0, Index i1) {
+  Index i = i0;
+  for (; i + 8 <= i1; i += 8) direct_block_avx2<8>(x, p, relu, out, i);
+  for (; i < i1; ++i) direct_block_avx2<1>(x, p, relu, out, i);
+}
+#pragma GCC pop_options
+#endif  // DET6D_MLP_X86
+
+}  // namespace
+
 void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out) {
   DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
+#ifdef DET6D_MLP_X86
+  const int isa = kernel_isa();
+  if (mlp.num_layers() == 1 && mlp.in_width() <= kDirectMaxIn && isa >= 1) {
+    detail::check_dense(x, mlp.in_width());
+    const PackedLayer& p = mlp.impl_->layers[0];
+    // ~1-2 ns per row: chunks of >= 2048 rows, so a call of a few hundred rows stays on one thread
+    parallel_for(x.m, 2048, [&](Index i0, Index i1) {
+      if (isa == 2) {
+        direct_rows_avx512(x, p, relu_last, out, i0, i1);
+      } else {
+        direct_rows_avx2(x, p, relu_last, out, i0, i1);
+      }
+    });
+    return;
+  }
+#endif
   detail::run_dense_form(x, mlp.in_width(), kTargetRows, relu_last, out,
                          [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
                            return make_fp32_workers(*mlp.impl_, plan, in);

@@ -148,7 +148,10 @@ class DenseStage:
     def run(self, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         b = self.blocks
         if self.pre:
-            x = [feeds["xyz"]] + ([feeds["features"]] if "features" in feeds else [])
+            # "points": the network input, xyz and features side by side in one array (one part
+            # reads faster than two in the op's direct row path of these 4-input layers)
+            x = ([feeds["points"]] if "points" in feeds else
+                 [feeds["xyz"]] + ([feeds["features"]] if "features" in feeds else []))
             return {scale_tensor("point_terms", s): p for s, p in enumerate(b["pre"].parts(*x))}
         pooled = [feeds[scale_tensor("pooled", s)] for s in range(self.n_scales)]
         if self.head:

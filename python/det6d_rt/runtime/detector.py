@@ -50,7 +50,7 @@ import threading
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Dict, List, NamedTuple, Optional
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -87,15 +87,28 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
         return (_F32(1) / (_F32(1) + np.exp(-x))).astype(_F32)
 
 
-def _all_distinct(ids: np.ndarray) -> bool:
-    """True when the (small, non-negative) ids are pairwise distinct: one mark per id in a bitmap
-    (~20 us for 4 096 ids of a 120 k-point scan, where np.unique's sort took ~0.3 ms; the usual
-    case, so the sort is left for the scans that have copies)."""
-    if ids.size <= 1:
-        return True
-    seen = np.zeros(int(ids.max()) + 1, dtype=bool)
-    seen[ids] = True
-    return int(np.count_nonzero(seen)) == ids.size
+def _copies(ids: np.ndarray) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """None when the (small, non-negative) ids are pairwise distinct (the usual case); else
+    (reps, inverse): the positions of one occurrence of each distinct id, and for every position
+    the index into `reps` of its id's occurrence (so ``x[reps][inverse]`` equals ``x`` for rows
+    that are equal per id).
+
+    One slot per id in a table: every position writes its index to its id's slot and one write
+    wins; which one is immaterial, since copies of one point give bit-identical rows. ~40 us for
+    4 096 ids of a 120 k-point scan, where np.unique's sort took ~0.1-0.3 ms."""
+    n = int(ids.size)
+    if n <= 1:
+        return None
+    slot = np.empty(int(ids.max()) + 1, dtype=np.int64)
+    pos = np.arange(n, dtype=np.int64)
+    slot[ids] = pos
+    owner = slot[ids]  # a position holding the same id (the one whose write won)
+    is_rep = owner == pos
+    k = int(np.count_nonzero(is_rep))
+    if k == n:
+        return None
+    rank = np.cumsum(is_rep) - 1  # at a representative: its index among the representatives
+    return np.flatnonzero(is_rep), rank[owner]
 
 
 def _sanitize(arr: np.ndarray):
@@ -346,8 +359,9 @@ class Detector:
     AUTO_FUSED = ("sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp")
 
     def _load_center_weights(self) -> Dict[str, List[np.ndarray]]:
-        """{SA mlp graph: per scale W_xᵀ (3, C1)}, the first layers' xyz weights from which the
-        per-centre terms are formed (load_manifest checked that every SA graph is listed)."""
+        """{SA mlp graph (and the head's, below): per scale W_xᵀ (3, C1)}, the first layers' xyz
+        weights from which the per-centre terms are formed (load_manifest checked that every SA
+        graph is listed)."""
         file = self.path / self.manifest["mlp_weights"]["file"]
         out = {}
         for layer in self.pipeline.layers:
@@ -360,6 +374,18 @@ class Detector:
                     raise ArtifactError(f"{file}: array '{key}' (3, C1) is missing or malformed")
                 ws.append(np.ascontiguousarray(w, _F32))
             out[g] = ws
+        # The head's centre terms vote_xyz · W_xᵀ (the head_pre graph) from the same weights: the
+        # xyz rows of the hoisted head terms that the last SA layer's dense stage computes (the
+        # graph's Gemm holds the same values). One C++ call instead of an onnxruntime run (~0.3 ms
+        # of a frame); artifacts without that dense block run the graph.
+        post = self.pipeline.layers[-1].graphs.post
+        spec = self.manifest["mlp_weights"].get("dense", {}).get(post, {}).get("head_pt")
+        wt = self._arrays.get(f"{post}.head_pt.l0.wt")
+        if spec is not None and int(spec["layers"]) == 1 and wt is not None and wt.ndim == 2:
+            edges = np.cumsum([0] + list(spec.get("split") or [wt.shape[1]]))
+            if wt.shape[0] > 3 and edges[-1] == wt.shape[1]:
+                out[self.pipeline.head.graphs.mlp] = [
+                    np.ascontiguousarray(wt[:3, a:b], _F32) for a, b in zip(edges[:-1], edges[1:])]
         return out
 
     def _load_fused(self, choice) -> Dict[str, List[Any]]:
@@ -757,11 +783,15 @@ class Detector:
         plan = self.pipeline
         pts = pre.points
         xyz = np.ascontiguousarray(pts[:, :3])
-        feeds = {"xyz": xyz}
-        if plan.feature_channels:
-            feeds["features"] = np.ascontiguousarray(pts[:, 3:])
         first = plan.layers[0]
-        terms = self._run_dense(first.graphs.pre, feeds)
+        stage = self._dense.get(first.graphs.pre)
+        if stage is not None:
+            terms = stage.run({"points": pts})  # xyz + features as they lie (one part)
+        else:
+            feeds = {"xyz": xyz}
+            if plan.feature_channels:
+                feeds["features"] = np.ascontiguousarray(pts[:, 3:])
+            terms = self._ort(first.graphs.pre, feeds)
         point_terms = [terms[scale_tensor("point_terms", s)] for s in range(len(first.scales))]
         clock.lap("sa0.pre")
         # origin: the raw input row each point of the current layer is a copy of
@@ -775,25 +805,26 @@ class Detector:
         idx = self._sample(layer, src, tag, tap)
         # the sampler still ran (and was recorded) on this stage's inputs
         idx = tap.replace(f"{tag}_sample_idx", idx, np.int64, flat=True)
-        new_xyz = np.ascontiguousarray(src.xyz[idx])
+        new_xyz = np.take(src.xyz, idx, axis=0)
         # Centres that are the same input point (a sampler pair picking the same index, or
         # copies of one point carried down from the layer before) have bit-identical xyz and
         # features, so their groups and pooled features are identical: compute each once
         # (exact), copy back.
         new_origin = src.origin[idx]
-        dedup = not _all_distinct(new_origin)
+        copies = _copies(new_origin)
+        dedup = copies is not None
         if dedup:
-            _, first, inverse = np.unique(new_origin, return_index=True, return_inverse=True)
-            uidx = idx[first]
+            reps, inverse = copies
         clock.lap(f"{tag}.sample")
-        centres = np.ascontiguousarray(src.xyz[uidx]) if dedup else new_xyz
+        centres = np.take(new_xyz, reps, axis=0) if dedup else new_xyz
         mlp = layer.graphs.mlp
         centre_terms = [K.center_terms(centres, w) for w in self._wx[mlp]]
         pooled, balls, rows = self._group_pool(
             layer.scales, mlp, src.xyz, centres, src.point_terms, centre_terms, tag, clock
         )
         if dedup:
-            pooled = [np.ascontiguousarray(p[inverse]) for p in pooled]
+            # np.take copies whole rows; p[inverse] on a 2-D array is several times slower
+            pooled = [np.take(p, inverse, axis=0) for p in pooled]
         tap.put_balls(tag, balls, inverse if dedup else None)
         pooled = tap.replace_scales(f"{tag}_features_pre_agg", pooled)
         feeds = {scale_tensor("pooled", s): p for s, p in enumerate(pooled)}
@@ -822,14 +853,19 @@ class Detector:
         tap.put(vote_xyz=vote_xyz)
         vote_xyz = tap.replace("vote_xyz", vote_xyz, _F32)
         n = len(head.scales)
-        centre = self._ort(head.graphs.pre, {"vote_xyz": vote_xyz})
+        wx = self._wx.get(head.graphs.mlp)
+        if wx is not None:
+            centre_terms = [K.center_terms(vote_xyz, w) for w in wx]
+        else:
+            centre = self._ort(head.graphs.pre, {"vote_xyz": vote_xyz})
+            centre_terms = [centre[scale_tensor("center_terms", s)] for s in range(n)]
         pooled, balls, rows = self._group_pool(
             head.scales,
             head.graphs.mlp,
             src.xyz,
             vote_xyz,
             [post[scale_tensor("head_point_terms", s)] for s in range(n)],
-            [centre[scale_tensor("center_terms", s)] for s in range(n)],
+            centre_terms,
             "head_sa",
             clock,
         )
