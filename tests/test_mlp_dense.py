@@ -105,6 +105,37 @@ def test_parts_threads_and_the_fused_op_agree(bf16):
     np.testing.assert_array_equal(pooled, whole)
 
 
+@pytest.mark.parametrize("bf16", [False, True])
+@pytest.mark.parametrize("m,widths,split", [
+    (300, (67, 192), [64, 64, 64]),        # a layer's next terms (block path)
+    (5000, (4, 64), [16, 16, 32]),         # SA layer 0's terms (the direct row path)
+    (50, (4, 40), [13, 27]),               # runs that start inside a 16-lane group
+    (97, (70, 48, 33), [1, 30, 2]),        # a chain with hidden layers
+])
+def test_split_outputs_equal_one_pack_per_run(m, widths, split, bf16):
+    """split=[w_0, ...]: the output columns as one array per run, bit for bit the output of a pack
+    of each run's columns alone (what the runtime did before: one call per scale)."""
+    rng = np.random.default_rng(m)
+    ws, bs = make_layers(rng, widths)
+    x = (rng.normal(size=(m, widths[0])) * 5).astype(F)
+    parts = [np.ascontiguousarray(x[:, :3]), np.ascontiguousarray(x[:, 3:])]
+    Pack = _ext.PackedMlpBf16 if bf16 else _ext.PackedMlp
+    kw = {"fp32_prefix": 3} if bf16 and widths[0] > 3 else {}
+    got = _ext.mlp_dense(parts, Pack(widths[0], ws, bs, **kw), False, split)
+    assert isinstance(got, list) and len(got) == len(split)
+    edges = np.cumsum([0] + split)
+    for g, lo, hi in zip(got, edges[:-1], edges[1:]):
+        one = Pack(widths[0], ws[:-1] + [np.ascontiguousarray(ws[-1][:, lo:hi])],
+                   bs[:-1] + [np.ascontiguousarray(bs[-1][lo:hi])], **kw)
+        assert g.shape == (m, hi - lo) and g.flags.c_contiguous
+        np.testing.assert_array_equal(g, _ext.mlp_dense(parts, one, False))
+    whole = _ext.mlp_dense(parts, Pack(widths[0], ws, bs, **kw), False)
+    np.testing.assert_array_equal(np.concatenate(got, axis=1), whole)
+    for bad in ([widths[-1] + 1], [0, widths[-1]], []):
+        with pytest.raises(ValueError, match="split"):
+            _ext.mlp_dense(parts, Pack(widths[0], ws, bs, **kw), False, bad)
+
+
 @pytest.mark.parametrize("m,widths,prefix", [(40, (67, 64), 3), (97, (259, 512), 3),
                                              (33, (20, 40, 5), 7)])
 def test_an_fp32_prefix_keeps_its_channels_exact(m, widths, prefix):

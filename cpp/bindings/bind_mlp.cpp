@@ -99,8 +99,11 @@ CArray<float> run_mlp_max(CArray<float> point_terms, CArray<float> center_terms,
   return res;
 }
 
+// The dense form on the rows `xs`; split: None (one (M, C_L) array) or the widths of the output
+// runs (a list of (M, w) arrays).
 template <class Packed>
-CArray<float> run_dense(const py::list& xs, const Packed& mlp, bool relu_last) {
+py::object run_dense(const py::list& xs, const Packed& mlp, bool relu_last,
+                     const py::object& split) {
   DET6D_CHECK(py::len(xs) >= 1, "x: expected at least one array");
   std::vector<CArray<float>> parts;
   std::vector<const float*> ptrs;
@@ -121,13 +124,37 @@ CArray<float> run_dense(const py::list& xs, const Packed& mlp, bool relu_last) {
   const py::ssize_t c0 = mlp.in_width();
   DET6D_CHECK(total == c0, "x: expected ", c0, " columns in all (the MLP's input), got ", total);
   DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
-  auto out = empty<float>({mm, static_cast<py::ssize_t>(mlp.out_width())});
+  const std::int64_t c_last = mlp.out_width();
+  std::vector<std::int64_t> runs;
+  if (split.is_none()) {
+    runs.push_back(c_last);
+  } else {
+    std::int64_t sum = 0;
+    for (const auto& w : split) {
+      runs.push_back(w.cast<std::int64_t>());
+      DET6D_CHECK(runs.back() >= 1, "split[", runs.size() - 1, "]: expected >= 1 column, got ",
+                  runs.back());
+      sum += runs.back();
+    }
+    DET6D_CHECK(!runs.empty() && sum == c_last, "split: expected widths summing to the MLP's ",
+                c_last, " output columns, got ", sum, " in ", runs.size(), " runs");
+  }
+  std::vector<CArray<float>> outs;
+  std::vector<float*> optr;
+  for (const std::int64_t w : runs) {
+    outs.push_back(empty<float>({mm, static_cast<py::ssize_t>(w)}));
+    optr.push_back(outs.back().mutable_data());
+  }
   const det6d::DenseInput in{ptrs.data(), widths.data(), static_cast<int>(ptrs.size()), mm};
+  const det6d::DenseOutput out{optr.data(), runs.data(), static_cast<int>(runs.size())};
   {
     py::gil_scoped_release release;
-    det6d::mlp_dense(in, mlp, relu_last, out.mutable_data());
+    det6d::mlp_dense(in, mlp, relu_last, out);
   }
-  return out;
+  if (split.is_none()) return outs[0];
+  py::list result;
+  for (auto& o : outs) result.append(o);
+  return result;
 }
 
 }  // namespace
@@ -203,7 +230,7 @@ void bind_mlp(py::module_& m) {
       " (det6d/mlp.h).");
   m.def(
       "mlp_dense",
-      [](const py::object& x, const py::object& mlp, bool relu_last) {
+      [](const py::object& x, const py::object& mlp, bool relu_last, const py::object& split) {
         // one array, or a list of arrays side by side (read in place, never concatenated)
         py::list xs;
         if (py::isinstance<py::list>(x) || py::isinstance<py::tuple>(x)) {
@@ -212,17 +239,17 @@ void bind_mlp(py::module_& m) {
           xs.append(x);
         }
         if (py::isinstance<det6d::PackedMlp>(mlp)) {
-          return run_dense(xs, mlp.cast<const det6d::PackedMlp&>(), relu_last);
+          return run_dense(xs, mlp.cast<const det6d::PackedMlp&>(), relu_last, split);
         }
         if (py::isinstance<det6d::PackedMlpBf16>(mlp)) {
-          return run_dense(xs, mlp.cast<const det6d::PackedMlpBf16&>(), relu_last);
+          return run_dense(xs, mlp.cast<const det6d::PackedMlpBf16&>(), relu_last, split);
         }
         throw py::type_error("mlp: expected a PackedMlp or PackedMlpBf16, got " +
                              std::string(py::str(py::type::of(mlp).attr("__name__"))));
       },
-      py::arg("x"), py::arg("mlp"), py::arg("relu_last"),
+      py::arg("x"), py::arg("mlp"), py::arg("relu_last"), py::arg("split") = py::none(),
       "Dense layers on rows: x (M, C0), or a list of (M, C_i) parts side by side, -> (M, C_L) float32, hidden layers ReLU'd, the last when "
-      "relu_last; a PackedMlpBf16 runs the bf16 mode (det6d/mlp.h, mlp_dense).");
+      "relu_last; split: widths of consecutive output column runs -> a list of (M, w) arrays; a PackedMlpBf16 runs the bf16 mode (det6d/mlp.h, mlp_dense).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {

@@ -420,9 +420,19 @@ struct Fp32Worker {
   AlignedBuffer<float> hbuf[2];
   std::vector<float*> orow;
   // the dense form (mlp_dense): one row of `dense_x` per "centre"; the last layer is computed as a
-  // hidden one (ReLU'd when relu_last) and its rows copied out, not pooled
+  // hidden one (ReLU'd when relu_last) and its rows copied out to the runs of `dense_out` (row i
+  // of the input for block row r: dense_row[r]), not pooled
   const DenseInput* dense_x = nullptr;
+  const DenseOutput* dense_out = nullptr;
   bool relu_last = true;
+  std::vector<Index> dense_row;
+
+  void set_dense(const DenseInput* x, const DenseOutput* out, bool relu) {
+    dense_x = x;
+    dense_out = out;
+    relu_last = relu;
+    dense_row.resize(orow.size());
+  }
 
   Index add(Index i, Index rows) {
     if (dense_x != nullptr) {
@@ -432,7 +442,7 @@ struct Fp32Worker {
         std::copy(dense_x->parts[q] + i * w, dense_x->parts[q] + (i + 1) * w, x);
         x += w;
       }
-      orow[static_cast<size_t>(rows)] = in.out + i * c_last;
+      dense_row[static_cast<size_t>(rows)] = i;
       return 1;
     }
     float* o = in.out + i * c_last;
@@ -497,7 +507,7 @@ struct Fp32Worker {
     }
     if (dense_x != nullptr) {
       for (Index r = 0; r < rows; ++r) {
-        std::copy(x + r * ldx, x + r * ldx + c_last, orow[static_cast<size_t>(r)]);
+        detail::store_dense_row(*dense_out, dense_row[static_cast<size_t>(r)], x + r * ldx);
       }
     }
   }
@@ -550,6 +560,12 @@ namespace {
 // the bits are those of every other path.
 constexpr Index kDirectMaxIn = 8;
 
+// Where the direct path stores 16-column group g: output run `out` (row stride ld) at column col.
+struct RunCol {
+  float* out;
+  Index ld, col;
+};
+
 inline void load_row(const DenseInput& x, Index i, float* xr) {
   for (int q = 0; q < x.nparts; ++q) {
     const Index w = x.widths[q];
@@ -563,7 +579,8 @@ inline void load_row(const DenseInput& x, Index i, float* xr) {
 #pragma GCC target("avx512f,fma")
 // R rows at a time, so that R independent FMA chains hide the FMA latency.
 template <int R>
-void direct_block_avx512(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+void direct_block_avx512(const DenseInput& x, const PackedLayer& p, bool relu,
+                         const std::vector<RunCol>& cols,
                          Index i) {
   float xr[R][kDirectMaxIn];
   for (int r = 0; r < R; ++r) load_row(x, i + r, xr[r]);
@@ -582,26 +599,29 @@ void direct_block_avx512(const DenseInput& x, const PackedLayer& p, bool relu, f
       const Index c = p.col0[q] + v * kLanes, left = p.cout - c;
       const __mmask16 mk = left >= kLanes ? static_cast<__mmask16>(0xFFFF)
                                           : static_cast<__mmask16>((1u << left) - 1u);
+      const RunCol& rc = cols[static_cast<size_t>(c / kLanes)];
       for (int r = 0; r < R; ++r) {
-        _mm512_mask_storeu_ps(out + (i + r) * p.cout + c, mk,
+        _mm512_mask_storeu_ps(rc.out + (i + r) * rc.ld + rc.col, mk,
                               relu ? _mm512_max_ps(acc[r], zero) : acc[r]);
       }
     }
   }
 }
 
-void direct_rows_avx512(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+void direct_rows_avx512(const DenseInput& x, const PackedLayer& p, bool relu,
+                         const std::vector<RunCol>& cols,
                         Index i0, Index i1) {
   Index i = i0;
-  for (; i + 8 <= i1; i += 8) direct_block_avx512<8>(x, p, relu, out, i);
-  for (; i < i1; ++i) direct_block_avx512<1>(x, p, relu, out, i);
+  for (; i + 8 <= i1; i += 8) direct_block_avx512<8>(x, p, relu, cols, i);
+  for (; i < i1; ++i) direct_block_avx512<1>(x, p, relu, cols, i);
 }
 #pragma GCC pop_options
 
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 template <int R>
-void direct_block_avx2(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+void direct_block_avx2(const DenseInput& x, const PackedLayer& p, bool relu,
+                         const std::vector<RunCol>& cols,
                        Index i) {
   float xr[R][kDirectMaxIn];
   for (int r = 0; r < R; ++r) load_row(x, i + r, xr[r]);
@@ -619,9 +639,10 @@ void direct_block_avx2(const DenseInput& x, const PackedLayer& p, bool relu, flo
         const __m256 wv = _mm256_loadu_ps(w + k * pw + v);
         for (int r = 0; r < R; ++r) acc[r] = _mm256_fmadd_ps(_mm256_set1_ps(xr[r][k]), wv, acc[r]);
       }
+      const RunCol& rc = cols[static_cast<size_t>(c / kLanes)];
       for (int r = 0; r < R; ++r) {
         const __m256 y = relu ? _mm256_max_ps(acc[r], zero) : acc[r];
-        float* o = out + (i + r) * p.cout + c;
+        float* o = rc.out + (i + r) * rc.ld + rc.col + (c % kLanes);
         if (p.cout - c >= 8) {
           _mm256_storeu_ps(o, y);
         } else {
@@ -634,36 +655,54 @@ void direct_block_avx2(const DenseInput& x, const PackedLayer& p, bool relu, flo
   }
 }
 
-void direct_rows_avx2(const DenseInput& x, const PackedLayer& p, bool relu, float* out,
+void direct_rows_avx2(const DenseInput& x, const PackedLayer& p, bool relu,
+                         const std::vector<RunCol>& cols,
                       Index i0, Index i1) {
   Index i = i0;
-  for (; i + 8 <= i1; i += 8) direct_block_avx2<8>(x, p, relu, out, i);
-  for (; i < i1; ++i) direct_block_avx2<1>(x, p, relu, out, i);
+  for (; i + 8 <= i1; i += 8) direct_block_avx2<8>(x, p, relu, cols, i);
+  for (; i < i1; ++i) direct_block_avx2<1>(x, p, relu, cols, i);
 }
 #pragma GCC pop_options
 #endif  // DET6D_MLP_X86
 
+// The direct path's store targets, one per 16-column group; empty when a run starts inside a
+// group (its width not a multiple of 16: then the block path runs).
+std::vector<RunCol> run_cols(const DenseOutput& out) {
+  std::vector<RunCol> cols;
+  for (int s = 0; s < out.nouts; ++s) {
+    const Index w = out.widths[s];
+    if (s + 1 < out.nouts && w % kLanes != 0) return {};
+    for (Index c = 0; c < w; c += kLanes) cols.push_back({out.outs[s], w, c});
+  }
+  return cols;
+}
+
 }  // namespace
 
-void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out) {
+void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, const DenseOutput& out) {
   DET6D_CHECK(mlp.num_layers() >= 1, "mlp: the dense form expects >= 1 layer, got 0");
 #ifdef DET6D_MLP_X86
   const int isa = kernel_isa();
   if (mlp.num_layers() == 1 && mlp.in_width() <= kDirectMaxIn && isa >= 1) {
     detail::check_dense(x, mlp.in_width());
-    const PackedLayer& p = mlp.impl_->layers[0];
-    // ~1-2 ns per row: chunks of >= 2048 rows, so a call of a few hundred rows stays on one thread
-    parallel_for(x.m, 2048, [&](Index i0, Index i1) {
-      if (isa == 2) {
-        direct_rows_avx512(x, p, relu_last, out, i0, i1);
-      } else {
-        direct_rows_avx2(x, p, relu_last, out, i0, i1);
-      }
-    });
-    return;
+    detail::check_dense_out(out, mlp.out_width());
+    const std::vector<RunCol> cols = run_cols(out);
+    if (!cols.empty()) {
+      const PackedLayer& p = mlp.impl_->layers[0];
+      // ~1-2 ns per row: chunks of >= 2048 rows, so a call of a few hundred rows stays on one
+      // thread
+      parallel_for(x.m, 2048, [&](Index i0, Index i1) {
+        if (isa == 2) {
+          direct_rows_avx512(x, p, relu_last, cols, i0, i1);
+        } else {
+          direct_rows_avx2(x, p, relu_last, cols, i0, i1);
+        }
+      });
+      return;
+    }
   }
 #endif
-  detail::run_dense_form(x, mlp.in_width(), kTargetRows, relu_last, out,
+  detail::run_dense_form(x, mlp.in_width(), mlp.out_width(), kTargetRows, relu_last, out,
                          [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
                            return make_fp32_workers(*mlp.impl_, plan, in);
                          });

@@ -334,9 +334,31 @@ struct Bf16Worker {
   Index k32 = 0;                // the fp32 prefix (dense form only): its rows' values, its weights
   const float* wf = nullptr;
   AlignedBuffer<float> xf;      // (block rows, k32)
-  // the dense form (mlp_dense): one row of `dense_x` per "centre", the last layer stored, not pooled
+  // the dense form (mlp_dense): one row of `dense_x` per "centre", the last layer stored, not
+  // pooled: straight into the output row for one output run, else into the block's row of
+  // `stage`, copied to the runs after the block (input row of block row r: dense_row[r])
   const DenseInput* dense_x = nullptr;
+  const DenseOutput* dense_out = nullptr;
   bool relu_last = true;
+  std::vector<Index> dense_row;
+  AlignedBuffer<float> stage;
+
+  void set_dense(const DenseInput* x, const DenseOutput* out, bool relu) {
+    dense_x = x;
+    dense_out = out;
+    relu_last = relu;
+    dense_row.resize(orow.size());
+    if (out->nouts > 1) stage.reset(static_cast<Index>(orow.size()) * c_last);
+  }
+
+  // After a dense block: its staged rows to the output runs.
+  void store_staged(Index rows) {
+    if (dense_x == nullptr || dense_out->nouts == 1) return;
+    for (Index r = 0; r < rows; ++r) {
+      detail::store_dense_row(*dense_out, dense_row[static_cast<size_t>(r)],
+                              stage.data() + r * c_last);
+    }
+  }
   AlignedBuffer<std::uint16_t> xbuf, hbuf[2];
   AlignedBuffer<float> scratch;
   std::vector<float*> orow;
@@ -386,7 +408,9 @@ struct Bf16Worker {
       }
       x += w;
     }
-    orow[static_cast<size_t>(rows)] = in.out + i * c_last;
+    dense_row[static_cast<size_t>(rows)] = i;
+    orow[static_cast<size_t>(rows)] = dense_out->nouts == 1 ? dense_out->outs[0] + i * c_last
+                                                            : stage.data() + rows * c_last;
     return 1;
   }
 
@@ -394,10 +418,12 @@ struct Bf16Worker {
 #ifdef DET6D_MLP16_AMX
     if (amx) {
       flush_amx(rows);
-      return;
-    }
+    } else
 #endif
-    flush_portable(rows);
+    {
+      flush_portable(rows);
+    }
+    store_staged(rows);
   }
 
 #ifdef DET6D_MLP16_AMX
@@ -521,8 +547,9 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
   detail::run_blocks(m, kTargetRows, plan, workers);
 }
 
-void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last, float* out) {
-  detail::run_dense_form(x, mlp.in_width(), kTargetRows, relu_last, out,
+void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last,
+               const DenseOutput& out) {
+  detail::run_dense_form(x, mlp.in_width(), mlp.out_width(), kTargetRows, relu_last, out,
                          [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
                            return make_workers(*mlp.impl_, plan, in);
                          });

@@ -134,20 +134,39 @@ inline CentreBlocks dense_blocks(Index m, Index target) {
   return b;
 }
 
-// The dense forms' entry (either packed form): checks the rows, gives each worker of
-// `make(plan, inputs)` the rows and the last layer's ReLU flag, and runs them (one row per
-// "centre").
+// The dense forms' output runs: >= 1, widths >= 1 summing to the last layer's c_last columns.
+inline void check_dense_out(const DenseOutput& out, Index c_last) {
+  DET6D_CHECK(out.nouts >= 1, "mlp_dense: expected >= 1 output, got ", out.nouts);
+  Index sum = 0;
+  for (int s = 0; s < out.nouts; ++s) {
+    DET6D_CHECK(out.widths[s] >= 1, "split[", s, "]: expected >= 1 column, got ", out.widths[s]);
+    sum += out.widths[s];
+  }
+  DET6D_CHECK(sum == c_last, "split: expected widths summing to the MLP's ", c_last,
+              " output columns, got ", sum);
+}
+
+// Copies one output row (c_last values at `src`) to row i of every output run.
+inline void store_dense_row(const DenseOutput& out, Index i, const float* src) {
+  for (int s = 0; s < out.nouts; ++s) {
+    const Index w = out.widths[s];
+    std::copy(src, src + w, out.outs[s] + i * w);
+    src += w;
+  }
+}
+
+// The dense forms' entry (either packed form): checks the rows and the outputs, gives each worker
+// of `make(plan, inputs)` the rows, the outputs and the last layer's ReLU flag (set_dense), and
+// runs them (one row per "centre").
 template <class Make>
-void run_dense_form(const DenseInput& x, Index c0, Index target, bool relu_last, float* out,
-                    Make make) {
+void run_dense_form(const DenseInput& x, Index c0, Index c_last, Index target, bool relu_last,
+                    const DenseOutput& out, Make make) {
   check_dense(x, c0);
+  check_dense_out(out, c_last);
   if (x.m == 0) return;
   const CentreBlocks plan = dense_blocks(x.m, target);
-  auto workers = make(plan, GroupInputs{nullptr, nullptr, nullptr, nullptr, 1, out});
-  for (auto& w : workers) {
-    w.dense_x = &x;
-    w.relu_last = relu_last;
-  }
+  auto workers = make(plan, GroupInputs{nullptr, nullptr, nullptr, nullptr, 1, nullptr});
+  for (auto& w : workers) w.set_dense(&x, &out, relu_last);
   run_blocks(x.m, target, plan, workers);
 }
 

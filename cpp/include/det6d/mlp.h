@@ -51,6 +51,16 @@ struct DenseInput {
   Index m;
 };
 
+// The outputs of the dense form: the last layer's C_L columns as consecutive runs of widths[s]
+// columns (>= 1 each, summing to C_L), run s written to outs[s] as (M, widths[s]) row-major. One
+// run is the plain (M, C_L) output; several give the hoisted terms of every scale of a layer from
+// one call, each scale's its own array (one call reads the rows once and starts the threads once).
+struct DenseOutput {
+  float* const* outs;
+  const Index* widths;
+  int nouts;
+};
+
 struct DenseLayer {
   const float* wt;    // (cin, cout) row-major
   const float* bias;  // (cout,)
@@ -79,7 +89,7 @@ class PackedMlp {
   friend void mlp_max_hoisted(const float*, Index, const float*, Index,
                               const Index*, const Index*, Index,
                               const PackedMlp&, float*);
-  friend void mlp_dense(const DenseInput&, const PackedMlp&, bool, float*);
+  friend void mlp_dense(const DenseInput&, const PackedMlp&, bool, const DenseOutput&);
 };
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
@@ -87,13 +97,15 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
                      Index k, const PackedMlp& mlp, float* out);
 
 // The dense form, for the per-centre layers after the pool (aggregation, confidence, vote, the
-// next layer's hoisted terms, the head's shared / cls / reg layers): out (M, C_L) = the packed
+// next layer's hoisted terms, the head's shared / cls / reg layers): out (M, C_L, split into the
+// runs of `out`) = the packed
 // layers applied to the rows x (M, c0) = [part_0 | part_1 | ...] (the parts side by side, read in
 // place: the pooled scales, or xyz and the features, need no concatenated copy) as they are (no gather, no input ReLU: these inputs may be
 // negative, e.g. xyz), every hidden layer ReLU'd, the last one only when relu_last; no pooling.
 // The same kernels and summation order as the fused op (the fp32 form: bit-identical across ISA
 // paths and thread counts); threads take blocks of rows. Requires >= 1 layer.
-void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last, float* out);
+void mlp_dense(const DenseInput& x, const PackedMlp& mlp, bool relu_last,
+               const DenseOutput& out);
 
 // Convenience form: packs `layers` for this one call.
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
@@ -193,7 +205,7 @@ class PackedMlpBf16 {
   friend void mlp_max_hoisted(const float*, Index, const float*, Index,
                               const Index*, const Index*, Index,
                               const PackedMlpBf16&, float*);
-  friend void mlp_dense(const DenseInput&, const PackedMlpBf16&, bool, float*);
+  friend void mlp_dense(const DenseInput&, const PackedMlpBf16&, bool, const DenseOutput&);
 };
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
@@ -207,7 +219,8 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 const char* mlp_bf16_path();
 
 // The dense form (above) with bf16 operands, the arithmetic of the bf16 mode.
-void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last, float* out);
+void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last,
+               const DenseOutput& out);
 
 // Per-centre hoisted terms of a first layer: out (M, C)[m, c] = (x_m * wx[0, c] + y_m * wx[1, c])
 // + z_m * wx[2, c], each product and sum rounded to float32 in that order (the build uses

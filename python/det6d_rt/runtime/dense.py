@@ -32,30 +32,23 @@ _F32 = np.float32
 class DenseBlock:
     """A chain of dense layers: ``y = relu(x · wt_l + b_l)`` for every layer, the ReLU of the last
     one only when `relu_last` — the dense form of the fused MLP op (``_ext.mlp_dense``: fp32, or
-    bf16 when `bf16`). A block with a ``split`` (the hoisted terms of several scales) is packed as
-    one chain per scale, its last layer's columns sliced, so each scale's output is its own
-    contiguous array (the graphs' Gemm + Split, without the copies)."""
+    bf16 when `bf16`). A block with a ``split`` (the hoisted terms of several scales) is one chain
+    whose last layer's columns the op writes as one contiguous array per scale (the graphs' Gemm
+    + Split, without the copies; one call instead of one per scale, which cost ~0.2 ms more per
+    frame in small calls)."""
 
     def __init__(self, layers, relu_last: bool, split: Optional[List[int]], bf16: bool,
                  fp32_prefix: int = 0):
         self.relu_last = relu_last
-        self.split = split
+        self.split = list(split) if split else None
         self.in_width = int(layers[0][0].shape[0])
         self.out_width = int(layers[-1][0].shape[1])
         self.bf16 = bf16
-        edges = np.cumsum([0] + list(split or [self.out_width]))
-        *hidden, (wt, b) = layers
-
-        def pack(ws, bs):
-            if bf16:
-                return _ext.PackedMlpBf16(self.in_width, ws, bs, fp32_prefix=fp32_prefix)
-            return _ext.PackedMlp(self.in_width, ws, bs)
-
-        self.packed = [
-            pack([w for w, _ in hidden] + [np.ascontiguousarray(wt[:, lo:hi])],
-                 [c for _, c in hidden] + [np.ascontiguousarray(b[lo:hi])])
-            for lo, hi in zip(edges[:-1], edges[1:])
-        ]
+        ws, bs = [w for w, _ in layers], [b for _, b in layers]
+        if bf16:
+            self.packed = _ext.PackedMlpBf16(self.in_width, ws, bs, fp32_prefix=fp32_prefix)
+        else:
+            self.packed = _ext.PackedMlp(self.in_width, ws, bs)
 
     def __call__(self, *x: np.ndarray) -> np.ndarray:
         """Rows x (M, C_in), or parts of them side by side (read in place, not concatenated) →
@@ -65,7 +58,9 @@ class DenseBlock:
     def parts(self, *x: np.ndarray) -> List[np.ndarray]:
         """→ one (M, C_s) array per scale of the split (one array without)."""
         xs = [np.ascontiguousarray(a, _F32) for a in x]
-        return [_ext.mlp_dense(xs, p, self.relu_last) for p in self.packed]
+        if self.split is None:
+            return [_ext.mlp_dense(xs, self.packed, self.relu_last)]
+        return _ext.mlp_dense(xs, self.packed, self.relu_last, self.split)
 
 
 class DenseStage:
