@@ -567,3 +567,27 @@ def test_issue_13_reproductions_on_kitti(detector, kitti_dir, case):
         assert det.num_dropped == n_rows and det.num_clamped == 0
     else:
         assert det.num_dropped == 0 and det.num_clamped == len(p)
+
+
+def test_head_centre_terms_from_the_head_term_weights_equal_the_graph(artifact, scene):
+    """The head's per-centre terms come from the xyz rows of the last SA layer's hoisted head
+    terms (one C++ call), not from the head_pre graph (an onnxruntime run): the same weights, so
+    the same boxes up to float32 rounding of the 3-term sums; without that dense block (older
+    artifacts) the graph runs."""
+    from det6d_rt import Detector
+
+    a = Detector(artifact, num_threads=2)
+    b = Detector(artifact, num_threads=2)
+    head = a.pipeline.head.graphs.mlp
+    assert head in a._wx and [w.shape[0] for w in a._wx[head]] == [3] * len(a.pipeline.head.scales)
+    del b._wx[head]
+    ran = {"a": [], "b": []}
+    for key, d in (("a", a), ("b", b)):
+        d._ort = (lambda real, log: lambda name, feeds: log.append(name) or real(name, feeds))(
+            d._ort, ran[key])
+    want, got = b.run(scene), a.run(scene)
+    pre = a.pipeline.head.graphs.pre
+    assert pre in ran["b"] and pre not in ran["a"], ran
+    assert len(want) > 0 and len(got) == len(want)
+    np.testing.assert_allclose(got.boxes, want.boxes, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(got.scores, want.scores, rtol=0, atol=1e-5)

@@ -165,6 +165,7 @@ def preprocess(
     calib=None,
     image_shape: Optional[Tuple[int, int]] = None,
     indices=None,
+    checked_finite: bool = False,
 ) -> Preprocessed:
     """Crop and sample a raw scan into the network input (see the module docstring for the rules).
 
@@ -174,7 +175,9 @@ def preprocess(
     sampling rng (a fresh ``np.random.default_rng(seed)`` per call) crop_z : also crop z to the
     range (the official test pipeline does not) calib, image_shape : a
     ``det6d_rt.data.calib.Calibration`` and the image (height, width) for the FOV crop indices :
-    (num_points,) rows of the cropped cloud to use instead of sampling
+    (num_points,) rows of the cropped cloud to use instead of sampling checked_finite : the caller
+    has checked that every value of `points` is finite (the Detector's input check does): step 1's
+    check (~0.1 ms on a 120 k-point scan) is skipped
 
     Returns
     -------
@@ -199,7 +202,7 @@ def preprocess(
     # fast path: one flat sum is finite unless some value is not (or the sum overflows: then check
     # rows)
     with np.errstate(over="ignore", invalid="ignore"):
-        all_finite = bool(np.isfinite(pts.sum()))
+        all_finite = checked_finite or bool(np.isfinite(pts.sum()))
     keep = np.ones(n_input, dtype=bool) if all_finite else np.isfinite(pts).all(axis=1)
     n_nonfinite = n_input - int(np.count_nonzero(keep))
     n_outside_fov = 0

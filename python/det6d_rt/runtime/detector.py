@@ -767,6 +767,7 @@ class Detector:
                 seed=self.seed,
                 calib=calib,
                 image_shape=image_shape,
+                checked_finite=True,  # _sanitize dropped every row with a non-finite value
             )
         except ValueError:
             # Arguments were validated and _sanitize left finite rows only: anything but an empty
