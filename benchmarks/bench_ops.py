@@ -476,6 +476,8 @@ def section_mlp(ctx) -> List[Dict]:
 # The post layers of the default Det6D model on a KITTI frame (rows, widths, last ReLU'd): the
 # dense form of the fused op (runtime/dense.py runs them so).
 _DENSE_CASES = [
+    # layer 0's hoisted terms (xyz + intensity): the op's direct row path (one layer, <= 8 inputs)
+    ("sa0 hoisted terms 16384x4->64", 16384, (4, 64), False),
     ("sa0 aggregation 4096x128->64", 4096, (128, 64), True),
     ("sa0 next terms 4096x67->192", 4096, (67, 192), False),
     ("sa1 aggregation 1024x384->128", 1024, (384, 128), True),

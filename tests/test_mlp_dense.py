@@ -195,6 +195,31 @@ def test_fp32_form_gives_the_same_bits_on_every_isa_path(case):
             out.unlink()
 
 
+@pytest.mark.parametrize("m,widths,split", [
+    (7, (13, 20, 37), None), (300, (128, 64), None), (97, (40, 33, 48), [16, 32]),
+    (260, (70, 8), [3, 5])])
+def test_int8_form_is_the_emulated_quantised_arithmetic(m, widths, split):
+    """PackedMlpInt8: each row quantised as the fused op quantises its rows (a negative value
+    counts as 0), every layer ReLU'd — bit for bit the numpy emulation of the int8 mode on one-row
+    groups against zero centres (test_mlp_int8.ref_mlp_int8), whatever the parts and the split."""
+    from test_mlp_int8 import ref_mlp_int8
+
+    rng = np.random.default_rng(m + len(widths))
+    ws, bs = make_layers(rng, widths)
+    x = rng.normal(size=(m, widths[0])).astype(F)  # about half negative: they count as 0
+    scales = np.array([0.01 + 0.005 * l for l in range(len(ws))], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    parts = [np.ascontiguousarray(x[:, :5]), np.ascontiguousarray(x[:, 5:])]
+    got = _ext.mlp_dense(parts, packed, True, split)
+    got = np.concatenate(got, axis=1) if split else got
+    idx = np.arange(m)[:, None]
+    want = ref_mlp_int8(x, np.zeros_like(x), idx, np.ones(m, np.int64), ws, bs, scales)
+    np.testing.assert_array_equal(got, want)
+    assert (got > 0).any()
+    with pytest.raises(ValueError, match="relu_last must be true"):
+        _ext.mlp_dense(parts, packed, False)
+
+
 def test_no_rows_and_bad_arguments():
     rng = np.random.default_rng(2)
     ws, bs = make_layers(rng, (8, 4))
@@ -214,5 +239,8 @@ def test_no_rows_and_bad_arguments():
         _ext.PackedMlpBf16(8, ws, bs, fp32_prefix=8)
     with pytest.raises(ValueError, match="the dense form expects >= 1 layer"):
         _ext.mlp_dense(np.zeros((2, 8), F), _ext.PackedMlp(8, [], []), True)
-    with pytest.raises(TypeError, match="mlp: expected a PackedMlp or PackedMlpBf16"):
-        _ext.mlp_dense(np.zeros((2, 8), F), ops.pack_mlp_int8(ws, bs, np.ones(1, F)), True)
+    with pytest.raises(ValueError, match="relu_last must be true"):
+        _ext.mlp_dense(np.zeros((2, 8), F), ops.pack_mlp_int8(ws, bs, np.ones(1, F)), False)
+    with pytest.raises(TypeError, match="mlp: expected a PackedMlp, PackedMlpBf16 or "
+                                        "PackedMlpInt8, got list"):
+        _ext.mlp_dense(np.zeros((2, 8), F), [ws, bs], True)

@@ -149,7 +149,20 @@ def test_refusals_name_the_argument_or_the_file(tmp_path):
     cal.write_text(json.dumps(bad))
     with pytest.raises(ArtifactError, match=r"scales.sa2_mlp\[1\]"):
         Detector(bare, precision="auto")
+    # the optional dense stages' scales (det6d-rt calibrate --dense-stages)
+    bad = dict(json.loads(json.dumps(rec)), dense={"head_post": {"shared": [0.1]}})
+    cal.write_text(json.dumps(bad))
+    with pytest.raises(ArtifactError, match=r"dense.head_post.shared': expected 2"):
+        Detector(bare, precision="int8")
+    bad["dense"]["head_post"] = {"cls": [0.1]}
+    cal.write_text(json.dumps(bad))
+    with pytest.raises(ArtifactError, match=r"dense.head_post.cls': not an int8 block"):
+        Detector(bare, precision="int8")
+    assert "dense" not in rec  # the shipped record: the dense stages run in fp32
     cal.write_text(json.dumps(rec))
+    if FAST:
+        det = Detector(bare, precision="int8")
+        assert det.backends["head_post"] == "c++ dense" and det.precision == "int8"
     if FAST:
         with pytest.raises(ValueError, match="fused_mlp"):
             with warnings.catch_warnings():
@@ -163,15 +176,24 @@ def test_calibrate_writes_a_file_the_detector_reads(tmp_path, scene):
 
     art = tmp_path / "art"
     shutil.copytree(zoo.path(NAME), art, ignore=shutil.ignore_patterns("training"))
-    rec = calibrate(art, [(scene.points, scene.calib)], percentile=100.0, threads=2)
+    rec = calibrate(art, [(scene.points, scene.calib)], percentile=100.0, threads=2,
+                    dense_stages=True)
     assert rec["scans"] == 1 and rec["act_max"] == 127
     assert set(rec["scales"]) == {"sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp"}
     flat = [v for per in rec["scales"].values() for s in per for v in s]
     assert all(v > 0 for v in flat)
+    # the dense stages' int8 blocks: the aggregations and the head's shared layers, per layer
+    assert {g: {b: len(v) for b, v in blocks.items()} for g, blocks in rec["dense"].items()} == {
+        "sa0_post": {"agg": 1}, "sa1_post": {"agg": 1}, "sa2_post": {"agg": 1},
+        "head_post": {"shared": 2}}
     write_calibration(art, rec)
     assert json.loads((art / CALIBRATION_FILE).read_text()) == rec
     det = _detector(art, precision="int8")
     assert len(_run(det, scene)) > 0
+    assert {det.backends[g] for g in rec["dense"]} == {"c++ dense int8"}
+    # without dense_stages: the same scales of the fused MLPs, no dense field (fp32 there)
+    plain = calibrate(art, [(scene.points, scene.calib)], percentile=100.0, threads=2)
+    assert plain["scales"] == rec["scales"] and "dense" not in plain
     with pytest.raises(ValueError, match="percentile"):
         calibrate(art, [(scene.points, scene.calib)], percentile=20)
     with pytest.raises(ValueError, match="at least one scan"):
@@ -191,5 +213,9 @@ def test_calibrate_cli(tmp_path, capsys):
     shutil.copytree(zoo.path(NAME), art, ignore=shutil.ignore_patterns("training"))
     assert main(["calibrate", str(art), str(data), "--frames", "1", "--threads", "2"]) == 0
     assert "22 activation scales of 4 graphs from 1 scans" in capsys.readouterr().out
+    assert main(["calibrate", str(art), str(data), "--frames", "1", "--threads", "2",
+                 "--dense-stages"]) == 0
+    assert "22 activation scales of 4 graphs and 5 of 4 dense stages from 1 scans" in (
+        capsys.readouterr().out)
     assert main(["calibrate", str(art), str(tmp_path / "none")]) == 1
     assert "no velodyne/*.bin" in capsys.readouterr().err

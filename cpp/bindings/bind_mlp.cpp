@@ -244,12 +244,15 @@ void bind_mlp(py::module_& m) {
         if (py::isinstance<det6d::PackedMlpBf16>(mlp)) {
           return run_dense(xs, mlp.cast<const det6d::PackedMlpBf16&>(), relu_last, split);
         }
-        throw py::type_error("mlp: expected a PackedMlp or PackedMlpBf16, got " +
+        if (py::isinstance<det6d::PackedMlpInt8>(mlp)) {
+          return run_dense(xs, mlp.cast<const det6d::PackedMlpInt8&>(), relu_last, split);
+        }
+        throw py::type_error("mlp: expected a PackedMlp, PackedMlpBf16 or PackedMlpInt8, got " +
                              std::string(py::str(py::type::of(mlp).attr("__name__"))));
       },
       py::arg("x"), py::arg("mlp"), py::arg("relu_last"), py::arg("split") = py::none(),
       "Dense layers on rows: x (M, C0), or a list of (M, C_i) parts side by side, -> (M, C_L) float32, hidden layers ReLU'd, the last when "
-      "relu_last; split: widths of consecutive output column runs -> a list of (M, w) arrays; a PackedMlpBf16 runs the bf16 mode (det6d/mlp.h, mlp_dense).");
+      "relu_last; split: widths of consecutive output column runs -> a list of (M, w) arrays; a PackedMlpBf16 runs the bf16 mode, a PackedMlpInt8 the int8 mode (non-negative rows, relu_last true) (det6d/mlp.h, mlp_dense).");
   m.def(
       "center_terms",
       [](CArray<float> xyz, CArray<float> wx) {

@@ -456,8 +456,65 @@ struct Int8Worker {
   bool avx2, vnni;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
+  // the dense form (mlp_dense): one row of `dense_x` per "centre" (a one-row group, quantised part
+  // by part against a zero centre), pooled into its zeroed output row — straight into the output
+  // for one output run, else into the block's row of `stage`, copied to the runs after the block
+  const DenseInput* dense_x = nullptr;
+  const DenseOutput* dense_out = nullptr;
+  std::vector<Index> dense_row;
+  std::vector<float> zero;
+  AlignedBuffer<float> stage;
+
+  void set_dense(const DenseInput* x, const DenseOutput* out, bool relu) {
+    DET6D_CHECK(relu, "mlp_dense: the int8 form ReLUs its last layer (relu_last must be true); "
+                "run a final linear layer in the fp32 form");
+    dense_x = x;
+    dense_out = out;
+    dense_row.resize(orow.size());
+    Index widest = 0;
+    for (int q = 0; q < x->nparts; ++q) widest = std::max(widest, x->widths[q]);
+    zero.assign(static_cast<size_t>(widest), 0.f);
+    if (out->nouts > 1) stage.reset(static_cast<Index>(orow.size()) * c_last);
+  }
+
+  void quantise(const float* part, Index w, Index i, float inv, std::uint8_t* dst) {
+    const Index one = i;  // row i of a (m, w) part: the one-row "group" {i}
+#ifdef DET6D_MLP8_X86
+    if (avx2) {
+      gather8_avx2(part, zero.data(), w, w, &one, 1, inv, dst);
+      return;
+    }
+#endif
+    gather8_scalar(part, zero.data(), w, w, &one, 1, inv, dst);
+  }
+
+  Index add_dense(Index i, Index rows) {
+    float* o = dense_out->nouts == 1 ? dense_out->outs[0] + i * c_last
+                                     : stage.data() + rows * c_last;
+    std::fill(o, o + c_last, 0.f);
+    std::uint8_t* x = xbuf.data() + rows * ld0;
+    const float inv = (*this->inv)[0];
+    Index col = 0;
+    for (int q = 0; q < dense_x->nparts; ++q) {
+      quantise(dense_x->parts[q], dense_x->widths[q], i, inv, x + col);
+      col += dense_x->widths[q];
+    }
+    std::fill(x + col, x + ld0, std::uint8_t{0});
+    dense_row[static_cast<size_t>(rows)] = i;
+    orow[static_cast<size_t>(rows)] = o;
+    return 1;
+  }
+
+  void store_staged(Index rows) {
+    if (dense_x == nullptr || dense_out->nouts == 1) return;
+    for (Index r = 0; r < rows; ++r) {
+      detail::store_dense_row(*dense_out, dense_row[static_cast<size_t>(r)],
+                              stage.data() + r * c_last);
+    }
+  }
 
   Index add(Index i, Index rows) {
+    if (dense_x != nullptr) return add_dense(i, rows);
     float* o = in.out + i * c_last;
     std::fill(o, o + c_last, 0.f);
     const Index c = in.counts[i];
@@ -529,22 +586,18 @@ struct Int8Worker {
       x = hout;
       ldx = p.ld;
     }
+    store_staged(rows);
   }
 };
 
-}  // namespace
-
-void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
-                     Index m, const Index* indices, const Index* counts,
-                     Index k, const PackedMlpInt8& mlp, float* out) {
-  detail::check_groups(n, m, indices, counts, k);
-  if (m == 0) return;
-  const PackedMlpInt8::Impl& im = *mlp.impl_;
-  const Index cap = kTargetRows + k;
-  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+// A template so that the private PackedMlpInt8::Impl is never named outside its friends.
+template <class PackedImpl>
+std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::CentreBlocks& plan,
+                                          const detail::GroupInputs& in) {
+  const Index cap = kTargetRows + in.k;
   std::vector<Int8Worker> workers(static_cast<size_t>(plan.workers));
   for (auto& w : workers) {
-    w.in = {point_terms, center_terms, indices, counts, k, out};
+    w.in = in;
     w.c0 = im.c0;
     w.ld0 = im.ld0;
     w.c_last = im.c_last;
@@ -558,7 +611,30 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
     w.hbuf[1].reset(cap * im.max_ld);
     w.orow.resize(static_cast<size_t>(cap));
   }
+  return workers;
+}
+
+}  // namespace
+
+void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
+                     Index m, const Index* indices, const Index* counts,
+                     Index k, const PackedMlpInt8& mlp, float* out) {
+  detail::check_groups(n, m, indices, counts, k);
+  if (m == 0) return;
+  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
+  std::vector<Int8Worker> workers =
+      make_int8_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
   detail::run_blocks(m, kTargetRows, plan, workers);
+}
+
+void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,
+               const DenseOutput& out) {
+  DET6D_CHECK(relu_last, "mlp_dense: the int8 form ReLUs its last layer (relu_last must be "
+              "true); run a final linear layer in the fp32 form");
+  detail::run_dense_form(x, mlp.in_width(), mlp.out_width(), kTargetRows, relu_last, out,
+                         [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                           return make_int8_workers(*mlp.impl_, plan, in);
+                         });
 }
 
 }  // namespace det6d

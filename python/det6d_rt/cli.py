@@ -143,13 +143,18 @@ def calibrate_cli(args, parser) -> int:
         if folder.is_file():
             folder = folder.parent
         scans = read_scans(args.data, args.frames)
-        rec = calibrate(folder, scans, percentile=args.percentile, threads=args.threads)
+        rec = calibrate(folder, scans, percentile=args.percentile, threads=args.threads,
+                        dense_stages=args.dense_stages)
     except (ArtifactError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     path = write_calibration(folder, rec)
     n = sum(len(v) for per in rec["scales"].values() for v in per)
-    print(f"wrote {path}: {n} activation scales of {len(rec['scales'])} graphs from "
+    dense = ""
+    if "dense" in rec:
+        nd = sum(len(v) for per in rec["dense"].values() for v in per.values())
+        dense = f" and {nd} of {len(rec['dense'])} dense stages"
+    print(f"wrote {path}: {n} activation scales of {len(rec['scales'])} graphs{dense} from "
           f"{rec['scans']} scans of {args.data} (percentile {rec['percentile']:g})")
     return 0
 
@@ -192,6 +197,10 @@ def _main(argv: Optional[List[str]] = None) -> int:
     p_cal.add_argument("--percentile", type=float, default=99.99,
                        help="of each layer input's positive values (default 99.99; 100 = max)")
     p_cal.add_argument("--threads", type=int, default=None, help="thread budget")
+    p_cal.add_argument("--dense-stages", action="store_true",
+                       help="also calibrate the wide dense layers after the pools (the int8 mode "
+                            "then runs them quantised too: faster, less close to fp32; "
+                            "benchmarks/README.md, 'Reduced precision')")
     sub.add_parser(
         "info", help="print versions (numpy, onnxruntime), CPU model, SIMD paths and threads")
     args = parser.parse_args(argv)

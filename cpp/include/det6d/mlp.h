@@ -161,11 +161,20 @@ class PackedMlpInt8 {
   friend void mlp_max_hoisted(const float*, Index, const float*, Index,
                               const Index*, const Index*, Index,
                               const PackedMlpInt8&, float*);
+  friend void mlp_dense(const DenseInput&, const PackedMlpInt8&, bool, const DenseOutput&);
 };
 
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlpInt8& mlp, float* out);
+
+// The dense form (above) in the int8 mode, for layers on non-negative rows (pooled features and
+// the ReLU'd layers after them): each row is quantised as the fused op quantises its rows, so a
+// negative input counts as 0 (the fused op's relu(p - c)), and the last layer is ReLU'd — it is
+// the fused op on one-row groups, which pools into zeroed rows; relu_last must be true (a final
+// linear layer, e.g. logits, runs in the fp32 form after it).
+void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,
+               const DenseOutput& out);
 
 // "avx512-vnni", "avx2" or "portable": the int8 kernel this process runs (cpu_isa() and the
 // CPU's AVX512-VNNI / BW / VL, capped by DET6D_ISA).

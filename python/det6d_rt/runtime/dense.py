@@ -38,14 +38,18 @@ class DenseBlock:
     frame in small calls)."""
 
     def __init__(self, layers, relu_last: bool, split: Optional[List[int]], bf16: bool,
-                 fp32_prefix: int = 0):
+                 fp32_prefix: int = 0, int8_scales=None):
         self.relu_last = relu_last
         self.split = list(split) if split else None
         self.in_width = int(layers[0][0].shape[0])
         self.out_width = int(layers[-1][0].shape[1])
         self.bf16 = bf16
         ws, bs = [w for w, _ in layers], [b for _, b in layers]
-        if bf16:
+        # int8 (int8_scales: the calibrated input scale of each layer): the layers on quantised
+        # rows (the int8 dense form ReLUs every layer: blocks with relu_last only)
+        if int8_scales is not None:
+            self.packed = _ext.PackedMlpInt8(self.in_width, ws, bs, np.asarray(int8_scales, _F32))
+        elif bf16:
             self.packed = _ext.PackedMlpBf16(self.in_width, ws, bs, fp32_prefix=fp32_prefix)
         else:
             self.packed = _ext.PackedMlp(self.in_width, ws, bs)
@@ -67,12 +71,19 @@ class DenseStage:
     """One graph's layers; ``run(feeds)`` → ``{output name: array}`` as the graph gives."""
 
     SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
+    # the blocks the int8 mode runs on quantised rows: the wide layers on pooled features (the
+    # aggregations, the head's shared layers: ~95 % of the dense stages' FLOPs). The hoisted terms
+    # (next, head_pt) carry xyz and stay fp32, and so do the narrow confidence, vote, cls and reg
+    # layers: all on non-negative rows too, but little time, and in int8 they moved the boxes
+    # (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
+    INT8_BLOCKS = ("agg", "shared")
     HEAD_BLOCKS = ("shared", "cls", "reg")
     PRE_BLOCKS = ("pre",)
     HOISTED = ("next", "head_pt")  # on [xyz, features]
 
     def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
-                 n_scales: int, plan, bf16: bool, manifest_path: str):
+                 n_scales: int, plan, bf16: bool, manifest_path: str,
+                 int8: Optional[Dict[str, np.ndarray]] = None):
         self.graph = graph
         self.n_scales = n_scales
         self.head = "shared" in entry
@@ -111,9 +122,13 @@ class DenseStage:
             # prefix) and only the feature channels are bf16; layer 0's terms (xyz + intensity:
             # nothing to gain) stay all fp32.
             hoisted = block in self.HOISTED
+            sc = (int8 or {}).get(block)
+            if sc is not None and (len(sc) != len(layers) or not spec["relu_last"]):
+                raise ArtifactError(f"{where}: {len(sc)} int8 scales for its {len(layers)} "
+                                    "layers (one per layer, and the last one ReLU'd)")
             self.blocks[block] = DenseBlock(
                 layers, bool(spec["relu_last"]), split, bf16 and block != "pre",
-                fp32_prefix=3 if bf16 and hoisted else 0)
+                fp32_prefix=3 if bf16 and hoisted else 0, int8_scales=sc)
         need = self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre else (
             ("vote", "head_pt") if "vote" in self.blocks else ("next",))
         missing = [b for b in need if b not in self.blocks]
@@ -176,8 +191,10 @@ class DenseStage:
 
 
 def load_dense_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], graphs,
-                     bf16: bool) -> Dict[str, DenseStage]:
-    """{graph: DenseStage} for the graphs in `graphs` that ``mlp_weights.dense`` describes."""
+                     bf16: bool, int8: Optional[Dict[str, Dict[str, np.ndarray]]] = None
+                     ) -> Dict[str, DenseStage]:
+    """{graph: DenseStage} for the graphs in `graphs` that ``mlp_weights.dense`` describes;
+    `int8`: {graph: {block: the int8 layers' input scales}} of the blocks the int8 mode runs so."""
     plan = manifest["_plan"]
     entries = manifest["mlp_weights"].get("dense", {})
     scales = {layer.graphs.post: len(layer.scales) for layer in plan.layers}
@@ -189,5 +206,6 @@ def load_dense_stages(manifest: Dict[str, Any], arrays: Dict[str, np.ndarray], g
             raise ArtifactError(f"{manifest['_path']}: field 'mlp_weights.dense.{g}': not a graph "
                                 f"this runtime runs from weights (expected one of {sorted(scales)})")
         if g in entries:
-            out[g] = DenseStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"])
+            out[g] = DenseStage(g, entries[g], arrays, scales[g], plan, bf16, manifest["_path"],
+                                int8=(int8 or {}).get(g))
     return out

@@ -348,6 +348,7 @@ class Detector:
         for g in self._fused:
             self.backends[g] = "c++ fused"
         self._observer = None  # calibration hook (runtime.quantize): sees each fused op's inputs
+        self._dense_int8 = None  # the int8 scales of the dense stages (_load_precision)
         self.precision = self._load_precision(precision, fused_mlp)
         self._dense = self._load_dense()
         head = self._dense.get(pipeline.head.graphs.post)
@@ -476,7 +477,7 @@ class Detector:
     def _load_precision(self, precision, fused_mlp) -> str:
         """Swap the fused graphs' packed layers for int8 or bf16 ones when `precision` asks for it;
         returns the precision that runs."""
-        from .quantize import CALIBRATION_FILE, load_calibration
+        from .quantize import CALIBRATION_FILE, load_calibration, load_dense_calibration
 
         if precision not in self.PRECISIONS:
             raise ValueError(f"precision: expected one of {list(self.PRECISIONS)}, got {precision!r}")
@@ -521,6 +522,7 @@ class Detector:
                 if ws:  # no layers: nothing to quantise, the op pools the hoisted rows
                     packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
             self.backends[g] = "c++ fused int8"
+        self._dense_int8 = load_dense_calibration(self.manifest)
         return "int8"
 
     def _load_bf16(self, fused_mlp) -> str:
@@ -545,13 +547,16 @@ class Detector:
     def _load_dense(self) -> Dict[str, Any]:
         """The dense stages that run from ``mlp_weights.dense`` (runtime/dense.py) rather than
         onnxruntime: the dense-only graphs in every mode; in the bf16 mode every one described
-        there (in the dense form of the bf16 op)."""
+        there (in the dense form of the bf16 op), and so in the int8 mode when the calibration
+        has the dense stages' scales (their ReLU'd layers on quantised rows)."""
         mw = self.manifest["mlp_weights"]
         bf16 = self.precision == "bf16"
-        graphs = list(mw.get("dense", {})) if bf16 else list(mw.get("dense_only", []))
-        stages = load_dense_stages(self.manifest, self._arrays, graphs, bf16)
+        int8 = self._dense_int8 if self.precision == "int8" else None
+        graphs = list(mw.get("dense", {})) if bf16 or int8 else list(mw.get("dense_only", []))
+        stages = load_dense_stages(self.manifest, self._arrays, graphs, bf16, int8)
         for g in stages:
-            self.backends[g] = "c++ dense bf16" if bf16 else "c++ dense"
+            self.backends[g] = ("c++ dense bf16" if bf16 else
+                                "c++ dense int8" if int8 and g in int8 else "c++ dense")
         return stages
 
     # ---- construction helpers -------------------------------------------------------------------

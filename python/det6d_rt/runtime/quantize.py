@@ -10,6 +10,14 @@ chosen over per-row ones by measurement: on the shipped model, 20 sim-slopes fra
 < 0.5 for the percentiles 99.9 / 99.99 / 100 alike (benchmarks/README.md, "Design measurements"),
 and a per-row scale would cost a max-reduction pass over every row block.
 
+With ``dense_stages=True`` (``det6d-rt calibrate --dense-stages``) the record also holds a scale
+per layer of the wide dense layers after the pools (``dense[graph][block]``: the aggregations and
+the head's shared layers, on pooled features), from the same scans run through their fp32 dense
+form; the int8 mode then runs those on quantised rows too. It is an option, not the default, by
+measurement: on the shipped model it takes the AVX2 path from 0.635x to 0.59x of fp32, but moved
+some evaluation sets by more than the 0.5 AP budget of the int8 mode (benchmarks/README.md,
+"Reduced precision"). Without the field the dense stages run in fp32.
+
 The result is the artifact's ``int8_calibration.json`` (written by :func:`write_calibration` or
 ``det6d-rt calibrate ARTIFACT DATA``), tied to the MLP weights by their sha256: a re-exported
 artifact needs a new calibration.
@@ -34,7 +42,8 @@ _SAMPLES = 1 << 20
 
 
 def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: float = 99.99,
-              threads: Optional[int] = None, seed: int = 0) -> Dict[str, Any]:
+              threads: Optional[int] = None, seed: int = 0,
+              dense_stages: bool = False) -> Dict[str, Any]:
     """The calibration record of `artifact` from `scans`.
 
     Parameters
@@ -43,6 +52,7 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     scans : iterable of ``(points (N, 4), calib or None)``; calib as in :meth:`Detector.run`
         (the camera crop of FOV models; the KITTI image size is assumed)
     percentile : of the positive values of each layer input, pooled over the scans (100 = max)
+    dense_stages : also calibrate the dense stages' int8 blocks (``DenseStage.INT8_BLOCKS``)
 
     Returns
     -------
@@ -77,6 +87,36 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
             pool[l].append(v.astype(np.float32))
             x = np.maximum(x @ wt + b, 0)
 
+    # The dense stages in their fp32 dense form (an artifact with ONNX graphs runs them in
+    # onnxruntime otherwise: the same layers), each int8 block's input rows observed on the way.
+    from .dense import DenseStage, load_dense_stages
+
+    dpools: Dict[Tuple[str, str], List[List[np.ndarray]]] = {}
+    if dense_stages:
+        det._dense = load_dense_stages(det.manifest, det._arrays, list(mw.get("dense", {})), False)
+    drng = np.random.default_rng(seed + 1)  # its own stream: the fused scales stay as without
+    for g, stage in (det._dense.items() if dense_stages else ()):
+        for name, block in stage.blocks.items():
+            spec = mw["dense"][g][name]
+            if name not in DenseStage.INT8_BLOCKS or not spec["relu_last"]:
+                continue
+            layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32),
+                       det._arrays[f"{g}.{name}.l{k}.b"].astype(np.float32))
+                      for k in range(int(spec["layers"]))]
+            pool = dpools.setdefault((g, name), [[] for _ in layers])
+
+            def watch(*x, _real=block.parts, _layers=layers, _pool=pool):
+                h = np.maximum(np.concatenate([np.asarray(a, np.float32) for a in x], axis=1), 0)
+                for l, (wt, b) in enumerate(_layers):
+                    v = h[h > 0]
+                    if v.size > _SAMPLES:
+                        v = drng.choice(v, _SAMPLES, replace=False)
+                    _pool[l].append(v.astype(np.float32))
+                    h = np.maximum(h @ wt + b, 0)
+                return _real(*x)
+
+            block.parts = watch
+
     fov = bool(det.manifest["config"].get("DATA_CONFIG", {}).get("FOV_POINTS_ONLY", False))
     det._observer = observe
     n = 0
@@ -102,7 +142,16 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
                 out.append(top / ACT_MAX if top > 0 else 1.0)
             rows.append(out)
         scales[g] = rows
-    return {
+    def to_scales(pool_layers):
+        out = []
+        for v in pool_layers:
+            v = np.concatenate(v) if v else np.zeros(0, np.float32)
+            top = float(np.percentile(v, percentile)) if v.size else 0.0
+            # a layer input that never fired gets the unit scale (its codes stay 0 anyway)
+            out.append(top / ACT_MAX if top > 0 else 1.0)
+        return out
+
+    rec = {
         "schema": CALIBRATION_SCHEMA,
         "weights_sha256": mw["sha256"],
         "act_max": ACT_MAX,
@@ -110,6 +159,12 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
         "scans": n,
         "scales": scales,
     }
+    if dense_stages:
+        dense: Dict[str, Dict[str, List[float]]] = {}
+        for (g, name), pool in dpools.items():
+            dense.setdefault(g, {})[name] = to_scales(pool)
+        rec["dense"] = dense
+    return rec
 
 
 def write_calibration(artifact_dir, record: Dict[str, Any]) -> Path:
@@ -160,6 +215,49 @@ def load_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, List[np.nda
                                     f"finite numbers, got {vals!r:.80}")
             rows.append(np.asarray(vals, np.float32))
         out[g] = rows
+    return out
+
+
+def load_dense_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, Dict[str, np.ndarray]]]:
+    """``{graph: {block: (L,) float32 scales}}``: the int8 scales of the dense stages in the
+    artifact's calibration; None without a calibration or without that field (an older record:
+    the dense stages then run in fp32). ArtifactError naming the file and the field when it is
+    malformed (the record's other fields: :func:`load_calibration`)."""
+    from .dense import DenseStage
+
+    path = Path(manifest["_dir"]) / CALIBRATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ArtifactError(f"{path}: cannot read the int8 calibration ({e})") from e
+    dense = rec.get("dense") if isinstance(rec, dict) else None
+    if dense is None:
+        return None
+    entries = (manifest.get("mlp_weights") or {}).get("dense", {})
+    if not isinstance(dense, dict):
+        raise ArtifactError(f"{path}: field 'dense': expected an object of graphs")
+    out: Dict[str, Dict[str, np.ndarray]] = {}
+    for g, blocks in dense.items():
+        if g not in entries or not isinstance(blocks, dict):
+            raise ArtifactError(f"{path}: field 'dense.{g}': not a dense stage of the artifact "
+                                f"(expected one of {sorted(entries)}) or not an object of blocks")
+        for b, vals in blocks.items():
+            spec = entries[g].get(b)
+            if spec is None or b not in DenseStage.INT8_BLOCKS:
+                raise ArtifactError(f"{path}: field 'dense.{g}.{b}': not an int8 block of that "
+                                    f"stage (expected one of {sorted(set(entries[g]) & set(DenseStage.INT8_BLOCKS))})")
+            if not spec["relu_last"]:
+                raise ArtifactError(f"{path}: field 'dense.{g}.{b}': that block's last layer is "
+                                    "not ReLU'd (the int8 dense form ReLUs every layer)")
+            n8 = int(spec["layers"])
+            ok = (isinstance(vals, list) and len(vals) == n8
+                  and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in vals))
+            if not ok:
+                raise ArtifactError(f"{path}: field 'dense.{g}.{b}': expected {n8} positive "
+                                    f"finite numbers, got {vals!r:.80}")
+            out.setdefault(g, {})[b] = np.asarray(vals, np.float32)
     return out
 
 
