@@ -1,9 +1,11 @@
 """The bf16 mode of the fused MLP op (ops.pack_mlp_bf16 + ops.mlp_max_hoisted) against a plain
 numpy emulation of the arithmetic written in det6d/mlp.h ("bf16 mode"): operands rounded to
 bfloat16 by hand, the exact products summed in float64. Both kernels sum the same products in
-float32 in their own order (AMX tiles, or the portable loop: .ci/run reruns this file with
-DET6D_ISA=avx2 and portable), so the bound is float32 rounding of the sums, plus one bf16 step of a
+float32 in their own order (AMX tiles, VDPBF16PS on AVX512-BF16 CPUs without tiles, or the
+portable loop: .ci/run reruns this file with DET6D_ISA=avx2 and portable), so the bound is float32 rounding of the sums, plus one bf16 step of a
 hidden value where a sum lands next to a rounding boundary."""
+
+import os
 
 import numpy as np
 import pytest
@@ -118,5 +120,28 @@ def test_bad_arguments_name_themselves():
         ops.mlp_max_hoisted(pt, ct, bad, cnt, packed)
 
 
+def _cpu_flags():
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return None
+
+
 def test_path_is_reported():
-    assert ops.mlp_bf16_path() in ("amx-bf16", "portable")
+    """The kernel named is the one the CPU's flags and DET6D_ISA allow (on Linux x86; the tile
+    unit also needs the kernel's permission, which a flag cannot show)."""
+    path = ops.mlp_bf16_path()
+    assert path in ("amx-bf16", "avx512-bf16", "portable")
+    flags = _cpu_flags()
+    if flags is None or "avx512f" not in flags or os.environ.get("DET6D_ISA") in ("avx2",
+                                                                                   "portable"):
+        assert path == "portable" or flags is None
+        return
+    if "avx512_bf16" in flags and "amx_bf16" not in flags:
+        assert path == "avx512-bf16"
+    if "avx512_bf16" not in flags:
+        assert path == "portable"

@@ -74,7 +74,7 @@ def test_matches_the_numpy_loop(m, widths, bf16):
         np.testing.assert_allclose(got, want, rtol=0, atol=tol * scale)
         if not relu_last:
             assert (got < 0).any()  # the last layer is not ReLU'd
-    if bf16 and ops.mlp_bf16_path() == "amx-bf16":
+    if bf16 and ops.mlp_bf16_path() != "portable":
         # it is the bf16 arithmetic, not fp32's
         f32 = _ext.mlp_dense(x, _ext.PackedMlp(widths[0], ws, bs), False)
         assert np.abs(_ext.mlp_dense(x, packed, False) - f32).max() > 2.0 ** -20 * scale

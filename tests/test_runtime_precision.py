@@ -21,7 +21,8 @@ pytestmark = pytest.mark.skipif(
 FAST = ops.mlp_int8_path() != "portable"
 # auto: int8 where it was measured faster (VNNI kernel, or AVX2 int8 against AVX2 fp32)
 AUTO_INT8 = ops.mlp_int8_path() == "avx512-vnni" or (FAST and _ext.cpu_isa() == "avx2")
-AMX = ops.mlp_bf16_path() == "amx-bf16"  # bf16 runs (and auto picks it) only on the AMX kernel
+BF16 = ops.mlp_bf16_path() != "portable"  # bf16 runs on the AMX or the AVX512-BF16 kernel
+AMX = ops.mlp_bf16_path() == "amx-bf16"  # auto picks bf16 on the AMX kernel
 # The calibration runs the fp32 Detector (no ISA-specific code of its own): the DET6D_ISA=portable
 # rerun of the suite, where every run is several times slower, leaves it to the default run.
 needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the int8 kernel runs")
@@ -30,7 +31,7 @@ needs_fast = pytest.mark.skipif(not FAST, reason="ISA-independent; run where the
 def _detector(artifact=NAME, precision="fp32", **kw):
     from det6d_rt import Detector
 
-    if (precision == "int8" and not FAST) or (precision == "bf16" and not AMX):
+    if (precision == "int8" and not FAST) or (precision == "bf16" and not BF16):
         with pytest.warns(RuntimeWarning, match="running fp32"):
             return Detector(artifact, num_threads=2, precision=precision, **kw)
     return Detector(artifact, num_threads=2, precision=precision, **kw)
@@ -93,8 +94,8 @@ def test_bf16_finds_the_same_cars_as_fp32_with_nearly_the_same_boxes(scene):
     ref = _run(_detector(), scene)
     det = _detector(precision="bf16")
     got = _run(det, scene)
-    assert det.precision == got.precision == ("bf16" if AMX else "fp32")
-    if not AMX:
+    assert det.precision == got.precision == ("bf16" if BF16 else "fp32")
+    if not BF16:
         return  # the fp32 fallback: the fp32 tests cover it
     assert det.backends["head_mlp"] == "c++ fused bf16"
     exp = json.loads((zoo.path(NAME) / "expected.json").read_text())["demo_scene"]

@@ -30,7 +30,7 @@ Isa probe() {
 }
 
 struct Extensions {
-  bool vnni = false, amx_bf16 = false;
+  bool vnni = false, avx512_bf16 = false, amx_bf16 = false;
 };
 
 Extensions probe_extensions() {
@@ -45,6 +45,7 @@ Extensions probe_extensions() {
   __cpuid_count(7, 1, a, b, c, d);
   const bool avx512_bf16 = (a >> 5) & 1u;
   e.vnni = bw_vl && vnni;
+  e.avx512_bf16 = bw_vl && avx512_bf16;
   e.amx_bf16 = bw_vl && tile && amx_bf16 && avx512_bf16;
 #endif
   return e;
@@ -58,6 +59,7 @@ const Extensions& extensions() {
 }  // namespace
 
 bool cpu_has_avx512_vnni() { return cpu_isa() == Isa::kAvx512 && extensions().vnni; }
+bool cpu_has_avx512_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().avx512_bf16; }
 bool cpu_has_amx_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().amx_bf16; }
 
 Isa cpu_isa() {

@@ -10,6 +10,12 @@
 // runs 32 x 32 output blocks: 2 A tiles x 2 B tiles into 4 float32 accumulator tiles over the k
 // blocks, stored to a scratch block, then the epilogue (bias, ReLU, bf16 or the max pool) in
 // AVX-512.
+//
+// AVX512-BF16 path (CPUs with the vector instruction but no tile unit: AMD Zen 4 / 5, Cooper
+// Lake): the same packed rows and weights and the same 32 x 32 blocks, each computed by
+// VDPBF16PS — a B panel's row kp is exactly the 16 column pairs one instruction reads, the row's
+// channel pair (2 kp, 2 kp + 1) is broadcast — 8 rows x 2 panels in registers at a time; then the
+// same epilogues.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -148,6 +154,39 @@ __attribute__((target("amx-tile,amx-bf16"))) void block_amx(const std::uint16_t*
   _tile_stored(3, scratch + 16 * 32 + 16, 128);
 }
 
+// The same 32 x 32 block with VDPBF16PS, rows [0, round_up(rows, 8)) only (the rows past a block's
+// end are read, as by the tiles, and never used). Each float32 sum runs over the channel pairs in
+// k order, each pair's two products added by the instruction (its own rounding, not AMX's).
+__attribute__((target("avx512f,avx512bw,avx512vl,avx512bf16"))) void block_avx512(
+    const std::uint16_t* x, Index ldx, const std::uint16_t* w0, const std::uint16_t* w1,
+    Index kblocks, int rows, float* scratch) {
+  for (int r0 = 0; r0 < rows; r0 += 8) {
+    __m512 acc0[8], acc1[8];
+    for (int r = 0; r < 8; ++r) acc0[r] = acc1[r] = _mm512_setzero_ps();
+    const std::uint16_t* xr = x + r0 * ldx;
+    for (Index kb = 0; kb < kblocks; ++kb) {
+      const std::uint16_t* b0 = w0 + kb * 512;
+      const std::uint16_t* b1 = w1 + kb * 512;
+      const std::uint16_t* xk = xr + kb * kBlock;
+      for (int kp = 0; kp < 16; ++kp) {
+        const __m512bh v0 = (__m512bh)_mm512_loadu_si512(b0 + kp * 32);
+        const __m512bh v1 = (__m512bh)_mm512_loadu_si512(b1 + kp * 32);
+        for (int r = 0; r < 8; ++r) {
+          std::int32_t pair;
+          std::memcpy(&pair, xk + r * ldx + 2 * kp, 4);
+          const __m512bh a = (__m512bh)_mm512_set1_epi32(pair);
+          acc0[r] = _mm512_dpbf16_ps(acc0[r], a, v0);
+          acc1[r] = _mm512_dpbf16_ps(acc1[r], a, v1);
+        }
+      }
+    }
+    for (int r = 0; r < 8; ++r) {
+      _mm512_storeu_ps(scratch + (r0 + r) * 32, acc0[r]);
+      _mm512_storeu_ps(scratch + (r0 + r) * 32 + 16, acc1[r]);
+    }
+  }
+}
+
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512bw,avx512vl,avx512bf16,avx2,fma")
 
@@ -270,17 +309,30 @@ void gather16_avx512(const float* pt, const float* ct, Index c0, Index ld, const
 #pragma GCC pop_options
 #endif  // DET6D_MLP16_AMX
 
-bool use_amx() {
+// The kernel of this process: the tile unit where the kernel lets us use it, else AVX512-BF16,
+// else the portable loop (DET6D_ISA below AVX-512 rules out both vector ones).
+enum class Path { kPortable, kAvx512, kAmx };
+
+Path bf16_path() {
 #ifdef DET6D_MLP16_AMX
-  return amx_permitted();
-#else
-  return false;
+  if (amx_permitted()) return Path::kAmx;
+  if (cpu_has_avx512_bf16()) return Path::kAvx512;
 #endif
+  return Path::kPortable;
 }
 
 }  // namespace
 
-const char* mlp_bf16_path() { return use_amx() ? "amx-bf16" : "portable"; }
+const char* mlp_bf16_path() {
+  switch (bf16_path()) {
+    case Path::kAmx:
+      return "amx-bf16";
+    case Path::kAvx512:
+      return "avx512-bf16";
+    default:
+      return "portable";
+  }
+}
 
 struct PackedMlpBf16::Impl {
   Index c0 = 0, kpad0 = 0, c_last = 0, max_npad = kBlock;
@@ -330,7 +382,7 @@ struct Bf16Worker {
   detail::GroupInputs in;
   Index c0, kpad0, c_last;
   const std::vector<PackedLayer16>* layers;
-  bool amx;
+  Path path = Path::kPortable;
   Index k32 = 0;                // the fp32 prefix (dense form only): its rows' values, its weights
   const float* wf = nullptr;
   AlignedBuffer<float> xf;      // (block rows, k32)
@@ -372,7 +424,7 @@ struct Bf16Worker {
     const Index* idx = in.indices + i * in.k;
     std::uint16_t* x = xbuf.data() + rows * kpad0;
 #ifdef DET6D_MLP16_AMX
-    if (amx) {
+    if (path != Path::kPortable) {
       gather16_avx512(in.point_terms, ct, c0, kpad0, idx, c, x);
     } else
 #endif
@@ -399,7 +451,7 @@ struct Bf16Worker {
       for (; col < k32 && w > 0; ++col, --w) *xp++ = *xi++;  // the fp32 prefix, as it is
       col += w;
 #ifdef DET6D_MLP16_AMX
-      if (amx) {
+      if (path != Path::kPortable) {
         convert16_avx512(xi, w, x);
       } else
 #endif
@@ -416,8 +468,8 @@ struct Bf16Worker {
 
   void flush(Index rows) {
 #ifdef DET6D_MLP16_AMX
-    if (amx) {
-      flush_amx(rows);
+    if (path != Path::kPortable) {
+      flush_blocks(rows);
     } else
 #endif
     {
@@ -427,9 +479,11 @@ struct Bf16Worker {
   }
 
 #ifdef DET6D_MLP16_AMX
-  void flush_amx(Index rows) {
+  // Every layer in 32 x 32 blocks, on the tile unit or by VDPBF16PS, with the AVX-512 epilogues.
+  void flush_blocks(Index rows) {
     const std::vector<PackedLayer16>& layers = *this->layers;
-    load_tile_config();
+    const bool amx = path == Path::kAmx;
+    if (amx) load_tile_config();
     const std::uint16_t* x = xbuf.data();
     Index ldx = kpad0;
     const Index blocks = round_up(rows, kBlock);
@@ -442,7 +496,11 @@ struct Bf16Worker {
         const int rt = static_cast<int>(std::min<Index>(kBlock, rows - r0));
         for (Index n0 = 0; n0 < p.npad; n0 += kBlock) {
           const std::uint16_t* w0 = p.w.data() + (n0 / 16) * kblocks * 512;
-          block_amx(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, scratch.data());
+          if (amx) {
+            block_amx(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, scratch.data());
+          } else {
+            block_avx512(x + r0 * ldx, ldx, w0, w0 + kblocks * 512, kblocks, rt, scratch.data());
+          }
           if (l == 0 && k32 > 0) prefix_add(scratch.data(), rt, xf.data() + r0 * k32, k32,
                                             wf + n0, p.npad);
           if (last) {
@@ -462,7 +520,7 @@ struct Bf16Worker {
       x = hout;
       ldx = p.npad;
     }
-    release_tiles();
+    if (amx) release_tiles();
   }
 #endif
 
@@ -517,7 +575,7 @@ std::vector<Bf16Worker> make_workers(const PackedImpl& im, const detail::CentreB
     w.kpad0 = im.kpad0;
     w.c_last = im.c_last;
     w.layers = &im.layers;
-    w.amx = use_amx();
+    w.path = bf16_path();
     // zeroed: the channel padding and the rows past a block's end are read by the tiles (their
     // results are never used, but they must not be NaN-producing garbage either)
     w.xbuf.reset(cap * im.kpad0, true);

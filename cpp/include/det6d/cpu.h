@@ -19,8 +19,10 @@ const char* isa_name(Isa isa);  // "avx512", "avx2", "portable"
 
 // Extensions of the AVX-512 level that single kernels use on top of it (the answer already capped:
 // false unless cpu_isa() is kAvx512): AVX512-VNNI (+ BW, VL) for the int8 MLP kernel; AMX-TILE +
-// AMX-BF16 + AVX512-BF16 (+ BW, VL) for the bf16 one (its OS permission is the kernel's to ask).
+// AMX-BF16 + AVX512-BF16 (+ BW, VL) for the bf16 one (its OS permission is the kernel's to ask),
+// AVX512-BF16 (+ BW, VL) alone for its vector path (AMD Zen 4 / 5, Cooper Lake: no tile unit).
 bool cpu_has_avx512_vnni();
+bool cpu_has_avx512_bf16();
 bool cpu_has_amx_bf16();
 
 }  // namespace det6d

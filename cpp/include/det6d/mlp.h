@@ -188,8 +188,9 @@ const char* mlp_int8_path();
 // bias[c] in float32; the last layer max-pools max(y, 0) in float32 as the fp32 op does. No
 // calibration: bf16 keeps float32's range. On CPUs with AMX-BF16 (and AVX512-BF16 for the
 // epilogue's conversions; DET6D_ISA allowing AVX-512) the products run on the tile unit
-// (TDPBF16PS, 32 rows x 32 columns per step); elsewhere a portable loop sums the same products in
-// k order. The two paths round the float32 sums in different orders (not bit-identical; each is
+// (TDPBF16PS, 32 rows x 32 columns per step); on CPUs with AVX512-BF16 but no tile unit (AMD Zen
+// 4 / 5) on VDPBF16PS over the same blocks; elsewhere a portable loop sums the same products in
+// k order. The paths round the float32 sums in different orders (not bit-identical; each is
 // deterministic for a given CPU kind), tests bound them against a float64 emulation.
 class PackedMlpBf16 {
  public:
@@ -222,9 +223,9 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
                      Index k, const PackedMlpBf16& mlp, float* out);
 
 
-// "amx-bf16" or "portable": the bf16 kernel this process runs (AMX-TILE + AMX-BF16 +
-// AVX512-BF16 / BW / VL, the kernel's permission to use the tile registers granted, and
-// cpu_isa() AVX-512, which DET6D_ISA caps).
+// "amx-bf16", "avx512-bf16" or "portable": the bf16 kernel this process runs (AMX-TILE + AMX-BF16
+// + AVX512-BF16 / BW / VL with the kernel's permission to use the tile registers granted; else
+// AVX512-BF16 / BW / VL; both need cpu_isa() AVX-512, which DET6D_ISA caps).
 const char* mlp_bf16_path();
 
 // The dense form (above) with bf16 operands, the arithmetic of the bf16 mode.

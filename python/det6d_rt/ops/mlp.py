@@ -255,7 +255,8 @@ def center_terms(xyz, wx) -> np.ndarray:
 
 
 def mlp_bf16_path() -> str:
-    """``"amx-bf16"`` or ``"portable"``: the bf16 kernel on this CPU (``DET6D_ISA`` caps it)."""
+    """``"amx-bf16"``, ``"avx512-bf16"`` or ``"portable"``: the bf16 kernel on this CPU
+    (``DET6D_ISA`` caps it)."""
     return str(_ext.mlp_bf16_path())
 
 

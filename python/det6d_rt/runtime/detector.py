@@ -225,9 +225,11 @@ class Detector:
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
         int32 sums; ``det6d/mlp.h``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
-        float32 sums on the AMX tile unit, and so the per-centre layers after each pool, from
+        float32 sums on the AMX tile unit, or by AVX512-BF16 instructions on CPUs without one
+        (AMD Zen 4 / 5), and so the per-centre layers after each pool, from
         ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of hoisted terms stay fp32); no
-        calibration; fp32 with a RuntimeWarning on a CPU without AMX-BF16) or ``"auto"`` (the fastest mode measured: bf16 where the AMX kernel
+        calibration; fp32 with a RuntimeWarning on a CPU with neither) or ``"auto"`` (the
+        fastest mode measured: bf16 where the AMX kernel
         runs; else int8 where the artifact has a calibration and the int8 kernel is AVX512-VNNI,
         or AVX2 on a CPU whose fp32 kernels are AVX2 too; else fp32).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
@@ -487,6 +489,7 @@ class Detector:
             return self._load_bf16(fused_mlp)
         fast = ops.mlp_int8_path() != "portable"
         cal = load_calibration(self.manifest)
+        dense = load_dense_calibration(self.manifest)  # checked here, whichever mode then runs
         if precision == "auto" and self._fused and ops.mlp_bf16_path() == "amx-bf16":
             # the fastest mode measured where it runs (2-core Xeon: bf16 0.30-0.47x fp32, int8
             # 0.48-0.60x), and the closest to fp32; needs no calibration
@@ -522,20 +525,20 @@ class Detector:
                 if ws:  # no layers: nothing to quantise, the op pools the hoisted rows
                     packed[s] = ops.pack_mlp_int8(ws, bs, sc[s])
             self.backends[g] = "c++ fused int8"
-        self._dense_int8 = load_dense_calibration(self.manifest)
+        self._dense_int8 = dense
         return "int8"
 
     def _load_bf16(self, fused_mlp) -> str:
         """Swap the fused graphs' packed layers for bf16 ones (no calibration); fp32 with a
-        RuntimeWarning where the CPU has no AMX-BF16 kernel."""
+        RuntimeWarning where the CPU has neither AMX-BF16 nor AVX512-BF16."""
         if not self._fused:
             raise ValueError(
                 f"precision: 'bf16' runs in the fused C++ MLP op, but fused_mlp={fused_mlp!r} "
                 "runs no graph there")
-        if ops.mlp_bf16_path() != "amx-bf16":
+        if ops.mlp_bf16_path() == "portable":
             warnings.warn(
-                "precision: 'bf16' needs AMX-BF16 + AVX512-BF16 for its fast kernel and this CPU "
-                "(or DET6D_ISA) offers none; running fp32", RuntimeWarning, stacklevel=4)
+                "precision: 'bf16' needs AVX512-BF16 (with AMX-BF16 for the fastest kernel) and "
+                "this CPU (or DET6D_ISA) offers none; running fp32", RuntimeWarning, stacklevel=4)
             return "fp32"
         for g, packed in self._fused.items():
             for s, (ws, bs) in enumerate(self._fused_layers[g]):
