@@ -404,9 +404,9 @@ def test_linear_bn_max_gradients_against_float64_autograd():
     assert out is not None
     up = torch.from_numpy(rng.normal(size=tuple(out.shape)).astype(np.float32))
     grads = torch.autograd.grad(out, (x, conv.weight, bn.weight, bn.bias), up)
-    # forward: the same bits as the plain kernels (matmul, BN rows, segment max)
-    plain = ragged.segment_max(ragged.batch_norm_rows(bn_plain, x0 @ conv.weight.flatten(1).t()),
-                               g)
+    # forward: the same bits as the plain kernels (row product, BN rows, segment max)
+    plain = ragged.segment_max(
+        ragged.batch_norm_rows(bn_plain, ragged.rows_matmul(x0, conv.weight.flatten(1))), g)
     assert torch.equal(out.detach(), plain)
     for a, e in ((bn.running_mean, bn_plain.running_mean), (bn.running_var, bn_plain.running_var),
                  (bn.num_batches_tracked, bn_plain.num_batches_tracked)):
@@ -493,6 +493,44 @@ def test_kernels_are_deterministic_whatever_the_thread_count():
     ops.set_num_threads(2)
     for a, e in zip(run(), first):
         assert a.tobytes() == e.tobytes()
+
+
+@pytest.mark.parametrize("r,c_in,c_out", [(0, 5, 7), (1, 3, 4), (517, 40, 33), (3000, 130, 96)])
+def test_rows_matmul_against_float64_autograd(r, c_in, c_out):
+    """The training step's row product (C++ dense op forward and input gradient, torch's weight
+    gradient) against float64 autograd; the same bits at 1 and 2 threads; torch's own matmul
+    without gradients (inference) and with the torch kernels."""
+    rng = np.random.default_rng(r + c_in)
+    x0 = torch.from_numpy(rng.normal(size=(r, c_in)).astype(np.float32))
+    w0 = torch.from_numpy(rng.normal(size=(c_out, c_in)).astype(np.float32))
+    up = torch.from_numpy(rng.normal(size=(r, c_out)).astype(np.float32))
+
+    def run():
+        x, w = x0.clone().requires_grad_(True), w0.clone().requires_grad_(True)
+        out = ragged.rows_matmul(x, w)
+        assert out.grad_fn is not None and type(out.grad_fn).__name__ == "RowsMatmulBackward"
+        return [out.detach(), *torch.autograd.grad(out, (x, w), up)]
+
+    got = run()
+    x64, w64 = x0.double().requires_grad_(True), w0.double().requires_grad_(True)
+    ref = x64 @ w64.t()
+    want = [ref.detach(), *torch.autograd.grad(ref, (x64, w64), up.double())]
+    for a, e in zip(got, want):
+        assert a.dtype == torch.float32 and a.shape == e.shape
+        if e.numel():
+            assert float((a.double() - e).abs().max()) <= 1e-5 * max(float(e.abs().max()), 1.0)
+    ops.set_num_threads(1)
+    try:
+        again = run()
+    finally:
+        ops.set_num_threads(2)
+    for a, e in zip(again[:2], got[:2]):  # the dense op's bits do not depend on the threads
+        assert a.numpy().tobytes() == e.numpy().tobytes()
+    with torch.no_grad():
+        assert torch.equal(ragged.rows_matmul(x0, w0), x0 @ w0.t())
+    with ragged.use_kernels("torch"):
+        x = x0.clone().requires_grad_(True)
+        assert type(ragged.rows_matmul(x, w0).grad_fn).__name__ != "RowsMatmulBackward"
 
 
 def test_rows_forward_fused_matches_torch():

@@ -64,6 +64,8 @@ __all__ = [
     "HoistedGather",
     "BatchNormRows",
     "LinearBatchNormMax",
+    "RowsMatmul",
+    "rows_matmul",
     "segment_max",
     "hoisted_gather",
     "batch_norm_rows",
@@ -341,10 +343,54 @@ class BatchNormRows(torch.autograd.Function):
         return torch.from_numpy(gy), torch.from_numpy(gw), torch.from_numpy(gb), None, None
 
 
+def _dense_rows(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``x @ w`` for rows x (R, K) and a weight (K, N), float32, by the C++ dense op (one layer,
+    zero bias; det6d/mlp.h, ``mlp_dense``): each row's sums in k order (the same bits on every
+    SIMD path and thread count). Packing the weight is ~1 ms for 512 × 1024."""
+    k, n = w.shape
+    return _cext.mlp_dense(x, _cext.PackedMlp(k, [w], [np.zeros(n, np.float32)]), False)
+
+
+class RowsMatmul(torch.autograd.Function):
+    """``x @ wᵀ`` for channels-last rows (R, C_in) and a weight (C_out, C_in) in a training step
+    (fused kernels, CPU float32): the product and the input gradient ``g @ w`` are row products,
+    which the C++ dense op (the runtime's) runs 2.3-2.9× faster than torch's matmul on the
+    2-core AMD EPYC (Zen 5; MKL there: 40-150 GFLOP/s on these shapes, the dense op 150-350 —
+    benchmarks/README.md, "Training step"); the weight gradient ``gᵀ @ x`` (a sum over the rows)
+    stays torch's. Float32 sums in another order than torch's: values agree to float32 rounding,
+    not bit for bit (eval mode and no-grad runs keep torch's matmul, so the inference parity
+    tests see no change)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        return torch.from_numpy(_dense_rows(_np(x), _np(w.t())))
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):
+        x, w = ctx.saved_tensors
+        gx = gw = None
+        if ctx.needs_input_grad[0]:
+            gx = torch.from_numpy(_dense_rows(_np(grad), _np(w)))
+        if ctx.needs_input_grad[1]:
+            gw = grad.t() @ x
+        return gx, gw
+
+
+def rows_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``x @ wᵀ`` (x: (R, C_in) rows, w: (C_out, C_in)): :class:`RowsMatmul` when gradients are
+    wanted with the fused kernels on CPU float32 tensors and no autocast, else torch's matmul."""
+    if (torch.is_grad_enabled() and x.ndim == 2 and _fused(x, w)
+            and not torch.is_autocast_enabled("cpu")):
+        return RowsMatmul.apply(x, w)
+    return x @ w.t()
+
+
 class LinearBatchNormMax(torch.autograd.Function):
     """``segment_max(BN(x @ wᵀ))`` for the last block of a shared MLP (train-mode BatchNorm
     without ReLU; the ReLU comes after the max): the forward is the three kernels of the plain path
-    (torch's matmul, ``_ext.batch_norm_rows_train``, ``_ext.segment_max`` with arg-max rows), the
+    (the C++ dense op's product as in :class:`RowsMatmul`, ``_ext.batch_norm_rows_train``, ``_ext.segment_max`` with arg-max rows), the
     same bits. Why a Function of its own: only the S · C arg-max entries of the BN output receive
     a gradient (g), so with a = γ/σ, x̂ = (z − μ)/σ and the per-channel means m1 = Σg / T,
     m2 = Σ g·x̂ / T (both over the arg-max entries only), BatchNorm's backward is
@@ -364,7 +410,7 @@ class LinearBatchNormMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, w: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
                 eps: float, offsets: torch.Tensor):
-        z = x @ w.t()
+        z = torch.from_numpy(_dense_rows(_np(x), _np(w.t())))  # RowsMatmul's product
         y, mean, var = _cext.batch_norm_rows_train(_np(z), _np(gamma), _np(beta), float(eps),
                                                    False)
         out, arg = _cext.segment_max(y, offsets.numpy(), None, True)
@@ -393,7 +439,8 @@ class LinearBatchNormMax(torch.autograd.Function):
         gx, gw = _cext.pooled_rows_backward(_np(coef), arg.numpy(), offsets.numpy(), _np(x),
                                             _np(w))
         gx, gw = torch.from_numpy(gx), torch.from_numpy(gw)
-        gx.addmm_(x, (w.t() * d2) @ w).add_(v @ w)         # + x·(wᵀ diag(d2) w) + 1·(v·w)ᵀ
+        # + x·(wᵀ diag(d2) w) + 1·(v·w)ᵀ (the row product by the dense op, as RowsMatmul)
+        gx.add_(torch.from_numpy(_dense_rows(_np(x), _np((w.t() * d2) @ w)))).add_(v @ w)
         gw.add_(d2[:, None] * (w @ (x.t() @ x))).add_(v[:, None] * x.sum(0))
         return gx, gw, sgx.float(), sg.float(), None, None
 
@@ -491,7 +538,7 @@ def rows_forward(seq: Sequence[nn.Module], x: torch.Tensor) -> torch.Tensor:
     while i < len(mods):
         mod = mods[i]
         if isinstance(mod, (nn.Conv1d, nn.Conv2d)):
-            x = x @ _weight(mod).t()
+            x = rows_matmul(x, _weight(mod))
             if mod.bias is not None:
                 x = x + mod.bias
         elif isinstance(mod, nn.modules.batchnorm._BatchNorm):
@@ -528,7 +575,7 @@ def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tenso
     """
     mods = _check_mlp(seq)
     w1 = _weight(mods[0])
-    p = x_src @ w1.t()                      # per source point: W_x p + W_f f
+    p = rows_matmul(x_src, w1)              # per source point: W_x p + W_f f
     q = centres @ w1[:, :3].t()             # per centre: W_x c
     h = hoisted_gather(p, q, groups)
     n_blocks = len(mods) // 3
@@ -539,7 +586,7 @@ def ragged_mlp_max(seq: nn.Sequential, x_src: torch.Tensor, centres: torch.Tenso
             if pooled is not None:
                 return F.relu(pooled)
         if i:
-            h = h @ _weight(conv).t()
+            h = rows_matmul(h, _weight(conv))
         # the last block's ReLU comes after the max (max relu(y) = relu(max y))
         h = batch_norm_rows(bn, h, relu=i + 1 < n_blocks)
     return F.relu(segment_max(h, groups))
