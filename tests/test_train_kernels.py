@@ -343,6 +343,67 @@ def test_hoisted_gather_against_numpy_loop_and_torch(counts, c):
 # ------------------------------------------------------------------ pooled last layer
 
 
+def _outer_ref(a, b):
+    """aᵀ b with one float32 fused multiply-add per row, rows in order (np.float64 product of
+    two float32 values is exact; rounding it with the running sum once is the fma)."""
+    out = np.zeros((a.shape[1], b.shape[1]), np.float32)
+    for r in range(a.shape[0]):
+        out = (out.astype(np.float64) + np.outer(a[r].astype(np.float64), b[r])).astype(np.float32)
+    return out
+
+
+@pytest.mark.parametrize("t,p,q", [(0, 3, 5), (1, 1, 1), (37, 9, 33), (300, 17, 50),
+                                   (700, 64, 128), (530, 5, 300)])
+def test_rows_outer_sum_is_the_fma_loop_on_every_path(t, p, q):
+    """One fused multiply-add per row, rows in order: the numpy loop's bits, here and with
+    DET6D_ISA=avx2 / portable in child processes, at 1 and 2 threads."""
+    rng = np.random.default_rng(t + p + q)
+    a = rng.normal(size=(t, p)).astype(np.float32)
+    b = rng.normal(size=(t, q)).astype(np.float32)
+    want = _outer_ref(a, b)
+    got = _ext.rows_outer_sum(a, b)
+    assert got.shape == (p, q) and got.dtype == np.float32
+    assert got.tobytes() == want.tobytes()
+    ops.set_num_threads(1)
+    try:
+        assert _ext.rows_outer_sum(a, b).tobytes() == want.tobytes()
+    finally:
+        ops.set_num_threads(2)
+    if t == 300:  # the narrower ISA paths, once
+        import os
+        import subprocess
+        import sys
+
+        from helpers import child_env
+
+        code = ("import sys, numpy as np\nfrom det6d_rt import _ext\n"
+                "a, b = np.load(sys.argv[1]), np.load(sys.argv[2])\n"
+                "np.save(sys.argv[3], _ext.rows_outer_sum(a, b))\n")
+        tmp = os.environ.get("TMPDIR", "/tmp")
+        files = [f"{tmp}/outer_{n}_{os.getpid()}.npy" for n in ("a", "b", "out")]
+        np.save(files[0], a)
+        np.save(files[1], b)
+        try:
+            for isa in ("avx2", "portable"):
+                subprocess.run([sys.executable, "-c", code, *files],
+                               env=child_env(DET6D_ISA=isa), check=True)
+                assert np.load(files[2]).tobytes() == want.tobytes(), isa
+        finally:
+            for f in files:
+                if os.path.exists(f):
+                    os.unlink(f)
+
+
+def test_rows_outer_sum_errors_name_the_argument():
+    a = np.zeros((4, 3), np.float32)
+    with pytest.raises(ValueError, match=r"b: expected shape \(T, Q\) with the rows of a"):
+        _ext.rows_outer_sum(a, np.zeros((5, 2), np.float32))
+    with pytest.raises(ValueError, match=r"a: expected shape \(T, P\)"):
+        _ext.rows_outer_sum(np.zeros(4, np.float32), a)
+    with pytest.raises(TypeError):
+        _ext.rows_outer_sum(a.astype(np.float64), a)
+
+
 def _pooled_ref(coef, arg, x, w):
     """Loop reference of pooled_rows_backward in float64."""
     gx = np.zeros((x.shape[0], x.shape[1]))

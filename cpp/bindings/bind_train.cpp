@@ -79,6 +79,23 @@ void bind_train(py::module_& m) {
       "grad_weight (C,), grad_bias (C,)) float32.");
 
   m.def(
+      "rows_outer_sum",
+      [](CArray<float> a, CArray<float> b) {
+        require_shape(a, "a", {-1, -1}, "(T, P)");
+        require_shape(b, "b", {a.shape(0), -1}, "(T, Q) with the rows of a");
+        const py::ssize_t t = a.shape(0), p = a.shape(1), q = b.shape(1);
+        auto out = empty<float>({p, q});
+        {
+          py::gil_scoped_release release;
+          det6d::rows_outer_sum(a.data(), t, p, b.data(), q, out.mutable_data());
+        }
+        return out;
+      },
+      py::arg("a").noconvert(), py::arg("b").noconvert(),
+      "a.T @ b for rows a (T, P), b (T, Q) float32 -> (P, Q): one fused multiply-add per row, "
+      "rows in order (the same bits on every ISA and thread count; det6d/train_rows.h).");
+
+  m.def(
       "pooled_rows_backward",
       [](CArray<float> coef, CArray<std::int64_t> argmax, CArray<std::int64_t> offsets,
          CArray<float> x, CArray<float> w) {

@@ -12,6 +12,11 @@
 #include "det6d/cpu.h"
 #include "det6d/parallel.h"
 
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#define DET6D_OUTER_X86 1
+#include <immintrin.h>
+#endif
+
 namespace det6d {
 
 namespace {
@@ -337,7 +342,196 @@ DET6D_MULTIVERSIONED(void, gather_x_rows, (const float* __restrict coef, const I
     }
 }
 
+// ---- rows_outer_sum --------------------------------------------------------------------------
+
+// Rows per pass over the output tiles: a chunk of a and of b (≤ ~512 KB) stays in L2 while every
+// tile of the thread's output rows takes its products (the tile is loaded and stored once a chunk).
+Index outer_chunk(Index p, Index q) {
+  return std::max<Index>(16, std::min<Index>(256, (512 * 1024 / 4) / std::max<Index>(1, p + q)));
+}
+
+// out rows [p0, p1), every column: the portable path (std::fma: the vector paths' rounding).
+void outer_portable(const float* a, Index t, Index p, const float* b, Index q, Index p0, Index p1,
+                    float* out) {
+  for (Index r = 0; r < t; ++r) {
+    const float* ar = a + r * p;
+    const float* br = b + r * q;
+    for (Index i = p0; i < p1; ++i) {
+      float* o = out + i * q;
+      for (Index j = 0; j < q; ++j) o[j] = std::fma(ar[i], br[j], o[j]);
+    }
+  }
+}
+
+#ifdef DET6D_OUTER_X86
+
+// One PT x (NV · 16) tile of out (ld q) over rows [r0, r1), masks for the last columns.
+template <int PT, int NV>
+__attribute__((target("avx512f,fma"))) inline void outer_tile512(
+    const float* a, Index p, const float* b, Index q, Index r0, Index r1, const __mmask16* mk,
+    float* out) {
+  __m512 acc[PT][NV];
+  for (int i = 0; i < PT; ++i)
+    for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_maskz_loadu_ps(mk[v], out + i * q + 16 * v);
+  for (Index r = r0; r < r1; ++r) {
+    const float* ar = a + r * p;
+    const float* br = b + r * q;
+    __m512 bv[NV];
+    for (int v = 0; v < NV; ++v) bv[v] = _mm512_maskz_loadu_ps(mk[v], br + 16 * v);
+    for (int i = 0; i < PT; ++i) {
+      const __m512 av = _mm512_set1_ps(ar[i]);
+      for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_fmadd_ps(av, bv[v], acc[i][v]);
+    }
+  }
+  for (int i = 0; i < PT; ++i)
+    for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(out + i * q + 16 * v, mk[v], acc[i][v]);
+}
+
+// The 8 x 32 tile with its 16 accumulators as named variables: GCC 12 keeps an array of vectors
+// in memory and stores all 16 every row (measured: ~60 GFLOP/s on 2 Zen 5 cores instead of ~200).
+__attribute__((target("avx512f,fma"))) inline void outer_tile512_8(
+    const float* a, Index p, const float* b, Index q, Index r0, Index r1, __mmask16 m0,
+    __mmask16 m1, float* out) {
+#define DET6D_OUTER_ROW(i) \
+  __m512 c##i##0 = _mm512_maskz_loadu_ps(m0, out + (i) * q), \
+         c##i##1 = _mm512_maskz_loadu_ps(m1, out + (i) * q + 16);
+  DET6D_OUTER_ROW(0) DET6D_OUTER_ROW(1) DET6D_OUTER_ROW(2) DET6D_OUTER_ROW(3)
+  DET6D_OUTER_ROW(4) DET6D_OUTER_ROW(5) DET6D_OUTER_ROW(6) DET6D_OUTER_ROW(7)
+#undef DET6D_OUTER_ROW
+  for (Index r = r0; r < r1; ++r) {
+    const float* ar = a + r * p;
+    const float* br = b + r * q;
+    const __m512 b0 = _mm512_maskz_loadu_ps(m0, br), b1 = _mm512_maskz_loadu_ps(m1, br + 16);
+#define DET6D_OUTER_FMA(i)                         \
+  {                                                \
+    const __m512 av = _mm512_set1_ps(ar[i]);       \
+    c##i##0 = _mm512_fmadd_ps(av, b0, c##i##0);    \
+    c##i##1 = _mm512_fmadd_ps(av, b1, c##i##1);    \
+  }
+    DET6D_OUTER_FMA(0) DET6D_OUTER_FMA(1) DET6D_OUTER_FMA(2) DET6D_OUTER_FMA(3)
+    DET6D_OUTER_FMA(4) DET6D_OUTER_FMA(5) DET6D_OUTER_FMA(6) DET6D_OUTER_FMA(7)
+#undef DET6D_OUTER_FMA
+  }
+#define DET6D_OUTER_STORE(i)                                    \
+  _mm512_mask_storeu_ps(out + (i) * q, m0, c##i##0);            \
+  _mm512_mask_storeu_ps(out + (i) * q + 16, m1, c##i##1);
+  DET6D_OUTER_STORE(0) DET6D_OUTER_STORE(1) DET6D_OUTER_STORE(2) DET6D_OUTER_STORE(3)
+  DET6D_OUTER_STORE(4) DET6D_OUTER_STORE(5) DET6D_OUTER_STORE(6) DET6D_OUTER_STORE(7)
+#undef DET6D_OUTER_STORE
+}
+
+// Chunks of rows outermost: the chunk's rows of a and b stay in L2 while every tile of the
+// thread's output rows [p0, p1) takes their products (a b column slice of 32 stays in L1 across the
+// tiles of one column block).
+__attribute__((target("avx512f,fma"))) void outer_avx512(const float* a, Index t, Index p,
+                                                         const float* b, Index q, Index p0,
+                                                         Index p1, float* out) {
+  const Index chunk = outer_chunk(p, q);
+  for (Index r0 = 0; r0 < t; r0 += chunk) {
+    const Index r1 = std::min(t, r0 + chunk);
+    for (Index j = 0; j < q; j += 32) {
+      __mmask16 mk[2];
+      for (int v = 0; v < 2; ++v) {
+        const Index left = std::max<Index>(0, std::min<Index>(16, q - j - 16 * v));
+        mk[v] = static_cast<__mmask16>(left == 16 ? 0xffff : (1u << left) - 1u);
+      }
+      Index i = p0;
+      for (; i + 8 <= p1; i += 8) {
+        outer_tile512_8(a + i, p, b + j, q, r0, r1, mk[0], mk[1], out + i * q + j);
+      }
+      for (; i < p1; ++i) outer_tile512<1, 2>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+    }
+  }
+}
+
+// AVX2: 16 registers, so 4 x 24 tiles (12 accumulators, 3 of b, 1 broadcast).
+// (Masked only in the last column block: VMASKMOVPS is slow on AMD cores.)
+template <int PT, int NV, bool Masked>
+__attribute__((target("avx2,fma"))) inline void outer_tile256(const float* a, Index p,
+                                                              const float* b, Index q, Index r0,
+                                                              Index r1, const __m256i* mk,
+                                                              float* out) {
+  __m256 acc[PT][NV];
+  for (int i = 0; i < PT; ++i)
+    for (int v = 0; v < NV; ++v) {
+      acc[i][v] = Masked ? _mm256_maskload_ps(out + i * q + 8 * v, mk[v])
+                         : _mm256_loadu_ps(out + i * q + 8 * v);
+    }
+  for (Index r = r0; r < r1; ++r) {
+    const float* ar = a + r * p;
+    const float* br = b + r * q;
+    __m256 bv[NV];
+    for (int v = 0; v < NV; ++v) {
+      bv[v] = Masked ? _mm256_maskload_ps(br + 8 * v, mk[v]) : _mm256_loadu_ps(br + 8 * v);
+    }
+    for (int i = 0; i < PT; ++i) {
+      const __m256 av = _mm256_broadcast_ss(ar + i);
+      for (int v = 0; v < NV; ++v) acc[i][v] = _mm256_fmadd_ps(av, bv[v], acc[i][v]);
+    }
+  }
+  for (int i = 0; i < PT; ++i)
+    for (int v = 0; v < NV; ++v) {
+      if (Masked) {
+        _mm256_maskstore_ps(out + i * q + 8 * v, mk[v], acc[i][v]);
+      } else {
+        _mm256_storeu_ps(out + i * q + 8 * v, acc[i][v]);
+      }
+    }
+}
+
+__attribute__((target("avx2,fma"))) void outer_avx2(const float* a, Index t, Index p,
+                                                    const float* b, Index q, Index p0, Index p1,
+                                                    float* out) {
+  const Index chunk = outer_chunk(p, q);
+  for (Index r0 = 0; r0 < t; r0 += chunk) {
+    const Index r1 = std::min(t, r0 + chunk);
+    for (Index j = 0; j < q; j += 24) {
+      __m256i mk[3];
+      for (int v = 0; v < 3; ++v) {
+        const Index left = std::max<Index>(0, std::min<Index>(8, q - j - 8 * v));
+        mk[v] = _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int>(left)),
+                                   _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+      }
+      Index i = p0;
+      if (j + 24 <= q) {
+        for (; i + 4 <= p1; i += 4) {
+          outer_tile256<4, 3, false>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+        }
+        for (; i < p1; ++i) outer_tile256<1, 3, false>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+      } else {
+        for (; i + 4 <= p1; i += 4) {
+          outer_tile256<4, 3, true>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+        }
+        for (; i < p1; ++i) outer_tile256<1, 3, true>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+      }
+    }
+  }
+}
+
+#endif  // DET6D_OUTER_X86
+
 }  // namespace
+
+void rows_outer_sum(const float* a, Index t, Index p, const float* b, Index q, float* out) {
+  DET6D_CHECK(t >= 0 && p >= 0 && q >= 0, "rows_outer_sum: expected non-negative sizes, got t=",
+              t, ", p=", p, ", q=", q);
+  // threads split the output rows (8 at a time: the AVX-512 tile), each summing every row
+  parallel_for(p, 8, [&](Index p0, Index p1) {
+    std::fill(out + p0 * q, out + p1 * q, 0.0f);
+    if (t == 0 || q == 0) return;
+#ifdef DET6D_OUTER_X86
+    switch (cpu_isa()) {
+      case Isa::kAvx512:
+        return outer_avx512(a, t, p, b, q, p0, p1, out);
+      case Isa::kAvx2:
+        return outer_avx2(a, t, p, b, q, p0, p1, out);
+      default:
+        break;
+    }
+#endif
+    outer_portable(a, t, p, b, q, p0, p1, out);
+  });
+}
 
 void pooled_rows_backward(const float* coef, const Index* argmax, const Index* offsets,
                           Index segments, const float* x, Index t, Index c_in, const float* w,

@@ -34,6 +34,14 @@
 //                        row of grad_x, s ascending per row of grad_w): the same bits on any thread
 //                        count.
 //
+// rows_outer_sum:       out (P, Q) = aᵀ · b = Σ_r a[r, :]ᵀ b[r, :] for rows a (T, P), b (T, Q): the
+//                        weight gradient gᵀ · x of a channels-last layer (torch's matmul there:
+//                        MKL on AMD EPYC runs it at 60-150 GFLOP/s). Every output value is one
+//                        fused multiply-add per row, r ascending from 0 (so the same bits on every
+//                        ISA and thread count: threads split the output rows); register tiles of
+//                        8 x 32 (AVX-512) or 4 x 24 (AVX2) outputs over chunks of rows that stay
+//                        in L2. T = 0 gives zeros.
+//
 // Preconditions (std::invalid_argument naming the argument): t >= 1 and eps >= 0. mean and var are
 // those batch_norm_rows_stats returned (not checked); channel data are not checked for finiteness
 // (a NaN propagates).
@@ -57,6 +65,8 @@ void batch_norm_rows_backward(const float* grad_out, const float* y, Index t,
                               Index c, const double* mean, const double* var,
                               const float* gamma, const float* beta, double eps, bool relu,
                               float* grad_y, float* grad_gamma, float* grad_beta);
+
+void rows_outer_sum(const float* a, Index t, Index p, const float* b, Index q, float* out);
 
 void pooled_rows_backward(const float* coef, const Index* argmax, const Index* offsets,
                           Index segments, const float* x, Index t, Index c_in, const float* w,

@@ -356,10 +356,11 @@ class RowsMatmul(torch.autograd.Function):
     (fused kernels, CPU float32): the product and the input gradient ``g @ w`` are row products,
     which the C++ dense op (the runtime's) runs 2.3-2.9× faster than torch's matmul on the
     2-core AMD EPYC (Zen 5; MKL there: 40-150 GFLOP/s on these shapes, the dense op 150-350 —
-    benchmarks/README.md, "Training step"); the weight gradient ``gᵀ @ x`` (a sum over the rows)
-    stays torch's. Float32 sums in another order than torch's: values agree to float32 rounding,
-    not bit for bit (eval mode and no-grad runs keep torch's matmul, so the inference parity
-    tests see no change)."""
+    benchmarks/README.md, "Training step"); the weight gradient ``gᵀ @ x``, a sum over the rows,
+    by ``_ext.rows_outer_sum`` (one fused multiply-add per row in row order). Float32 sums in
+    another order than torch's: values agree to float32 rounding, not bit for bit; the same bits
+    on every SIMD path and thread count (eval mode and no-grad runs keep torch's matmul, so the
+    inference parity tests see no change)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -374,7 +375,7 @@ class RowsMatmul(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             gx = torch.from_numpy(_dense_rows(_np(grad), _np(w)))
         if ctx.needs_input_grad[1]:
-            gw = grad.t() @ x
+            gw = torch.from_numpy(_cext.rows_outer_sum(_np(grad), _np(x)))
         return gx, gw
 
 
@@ -441,7 +442,8 @@ class LinearBatchNormMax(torch.autograd.Function):
         gx, gw = torch.from_numpy(gx), torch.from_numpy(gw)
         # + x·(wᵀ diag(d2) w) + 1·(v·w)ᵀ (the row product by the dense op, as RowsMatmul)
         gx.add_(torch.from_numpy(_dense_rows(_np(x), _np((w.t() * d2) @ w)))).add_(v @ w)
-        gw.add_(d2[:, None] * (w @ (x.t() @ x))).add_(v[:, None] * x.sum(0))
+        xtx = torch.from_numpy(_cext.rows_outer_sum(_np(x), _np(x)))  # xᵀx, as RowsMatmul's gw
+        gw.add_(d2[:, None] * (w @ xtx)).add_(v[:, None] * x.sum(0))
         return gx, gw, sgx.float(), sg.float(), None, None
 
 
