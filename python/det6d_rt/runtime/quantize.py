@@ -174,17 +174,25 @@ def write_calibration(artifact_dir, record: Dict[str, Any]) -> Path:
     return path
 
 
+def _read_record(manifest: Dict[str, Any]) -> Tuple[Path, Any]:
+    """The artifact's calibration file and its parsed JSON (None when there is no file);
+    ArtifactError naming the file when it cannot be read."""
+    path = Path(manifest["_dir"]) / CALIBRATION_FILE
+    if not path.is_file():
+        return path, None
+    try:
+        return path, json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ArtifactError(f"{path}: cannot read the int8 calibration ({e})") from e
+
+
 def load_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, List[np.ndarray]]]:
     """``{graph: [per scale (L,) float32 scales]}`` of the artifact's calibration, None when it has
     none. ArtifactError naming the file and the field when it is malformed or made for other
     weights."""
-    path = Path(manifest["_dir"]) / CALIBRATION_FILE
-    if not path.is_file():
+    path, rec = _read_record(manifest)
+    if rec is None:
         return None
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ArtifactError(f"{path}: cannot read the int8 calibration ({e})") from e
     if not isinstance(rec, dict) or rec.get("schema") != CALIBRATION_SCHEMA:
         raise ArtifactError(f"{path}: field 'schema': expected {CALIBRATION_SCHEMA}, got "
                             f"{rec.get('schema') if isinstance(rec, dict) else type(rec).__name__}")
@@ -225,13 +233,7 @@ def load_dense_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, Dict[
     malformed (the record's other fields: :func:`load_calibration`)."""
     from .dense import DenseStage
 
-    path = Path(manifest["_dir"]) / CALIBRATION_FILE
-    if not path.is_file():
-        return None
-    try:
-        rec = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise ArtifactError(f"{path}: cannot read the int8 calibration ({e})") from e
+    path, rec = _read_record(manifest)
     dense = rec.get("dense") if isinstance(rec, dict) else None
     if dense is None:
         return None
