@@ -540,6 +540,66 @@ def section_dense(ctx) -> List[Dict]:
     return rows
 
 
+# Products of one training step on the default Det6D config (batch 2, KITTI frames): rows T,
+# layer input C_in and output C_out (model/ragged.py, RowsMatmul and LinearBatchNormMax).
+_TRAIN_PRODUCTS = [("head pooled 9919x512->1024", 9919, 512, 1024),
+                   ("sa2 layer 13134x256->256", 13134, 256, 256),
+                   ("sa0 layer 142668x32->64", 142668, 32, 64)]
+
+
+def section_train(ctx) -> List[Dict]:
+    """The training step's products: the weight gradient gᵀx (``_ext.rows_outer_sum``) and the
+    row product x·Wᵀ (``_ext.mlp_dense``, as ``ragged.RowsMatmul`` runs it) against torch's
+    matmul (skipped without torch) and numpy's, each checked against numpy to 1e-4 of the range
+    first. Both threads counts the op's; torch and numpy use their own pools at 2 threads."""
+    try:
+        import torch
+    except ImportError:
+        torch = None
+    rng = np.random.default_rng(3)
+    reps = 3 if ctx["quick"] else 11
+    rows = []
+    for name, t_rows, c_in, c_out in _TRAIN_PRODUCTS:
+        x = rng.normal(size=(t_rows, c_in)).astype(F32)
+        g = rng.normal(size=(t_rows, c_out)).astype(F32)
+        w = rng.normal(size=(c_out, c_in)).astype(F32)
+        wt = np.ascontiguousarray(w.T)
+        packed = _ext.PackedMlp(c_in, [wt], [np.zeros(c_out, F32)])
+        fns = {"weight gradient g^T x": {
+            "det6d_rt rows_outer_sum": lambda: _ext.rows_outer_sum(g, x),
+            "numpy g.T @ x": lambda: g.T @ x},
+            "row product x W^T": {
+            "det6d_rt dense op": lambda: _ext.mlp_dense(x, packed, False),
+            "numpy x @ W.T": lambda: x @ wt}}
+        if torch is not None:
+            tx, tg, tw = torch.from_numpy(x), torch.from_numpy(g), torch.from_numpy(w)
+            fns["weight gradient g^T x"]["torch g.t() @ x"] = lambda: tg.t() @ tx
+            fns["row product x W^T"]["torch x @ w.t()"] = lambda: tx @ tw.t()
+        for product, impls in fns.items():
+            flops = 2.0 * t_rows * c_in * c_out
+            ref = np.asarray(impls[next(k for k in impls if k.startswith("numpy"))](), np.float64)
+            scale = max(float(np.abs(ref).max()), 1e-30)
+            base = None
+            for impl, fn in impls.items():
+                dev = float(np.abs(np.asarray(fn(), np.float64) - ref).max()) / scale
+                if dev > 1e-4:
+                    raise AssertionError(f"{name} {product}: {impl} deviates {dev:.2g}")
+                ours = impl.startswith("det6d_rt")
+                for threads in ((1, 2) if ours and _cores() >= 2 else (2,)):
+                    if ours:
+                        ms = _with_threads(threads, lambda: timeit(fn, repeats=reps))["median_ms"]
+                    else:
+                        if torch is not None:
+                            torch.set_num_threads(2)
+                        ms = timeit(fn, repeats=reps)["median_ms"]
+                    if base is None:
+                        base = ms
+                    rows.append(dict(section="train", case=f"{name}: {product}", impl=impl,
+                                     threads=threads, ms=ms, **{"GFLOP/s": flops / ms / 1e6},
+                                     vs_first=ms / base))
+    return rows
+
+
 def section_crop(ctx) -> List[Dict]:
     """The scan crop of preprocessing (``ops.crop_rows``: x, y inside the default range, one C++
     pass) against numpy's float64 comparisons + np.flatnonzero (the crop before the op) and numpy
@@ -575,7 +635,7 @@ def section_crop(ctx) -> List[Dict]:
 
 
 SECTIONS = [section_fps, section_ball_query, section_grouping, section_mlp, section_dense,
-            section_crop]
+            section_train, section_crop]
 
 
 def _columns(rows: List[Dict]) -> List[str]:

@@ -566,10 +566,13 @@ def test_rows_matmul_against_float64_autograd(r, c_in, c_out):
     w0 = torch.from_numpy(rng.normal(size=(c_out, c_in)).astype(np.float32))
     up = torch.from_numpy(rng.normal(size=(r, c_out)).astype(np.float32))
 
+    # the C++ products run where the ops have a vector path (the portable baseline: torch's)
+    fast = _ext.cpu_isa() != "portable"
+
     def run():
         x, w = x0.clone().requires_grad_(True), w0.clone().requires_grad_(True)
         out = ragged.rows_matmul(x, w)
-        assert out.grad_fn is not None and type(out.grad_fn).__name__ == "RowsMatmulBackward"
+        assert (type(out.grad_fn).__name__ == "RowsMatmulBackward") == fast
         return [out.detach(), *torch.autograd.grad(out, (x, w), up)]
 
     got = run()
@@ -585,8 +588,9 @@ def test_rows_matmul_against_float64_autograd(r, c_in, c_out):
         again = run()
     finally:
         ops.set_num_threads(2)
-    for a, e in zip(again[:2], got[:2]):  # the dense op's bits do not depend on the threads
-        assert a.numpy().tobytes() == e.numpy().tobytes()
+    if fast:  # the dense op's bits do not depend on the threads
+        for a, e in zip(again, got):
+            assert a.numpy().tobytes() == e.numpy().tobytes()
     with torch.no_grad():
         assert torch.equal(ragged.rows_matmul(x0, w0), x0 @ w0.t())
     with ragged.use_kernels("torch"):

@@ -343,6 +343,28 @@ class BatchNormRows(torch.autograd.Function):
         return torch.from_numpy(gy), torch.from_numpy(gw), torch.from_numpy(gb), None, None
 
 
+def _row_products() -> bool:
+    """Whether the step's products run in C++ (:class:`RowsMatmul`): where the ops have a vector
+    path (AVX2 / AVX-512, ``DET6D_ISA`` allowing). The portable baseline has no FMA instruction, so
+    its exact-FMA loops (std::fma in software) are far slower than torch's matmul."""
+    return _cext.cpu_isa() != "portable"
+
+
+def _mm(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``x @ w`` (x: (R, K) rows, w: (K, N)) as :class:`RowsMatmul` computes it: the dense op where
+    :func:`_row_products`, else torch's matmul."""
+    if _row_products():
+        return torch.from_numpy(_dense_rows(_np(x), _np(w)))
+    return x @ w
+
+
+def _gram(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``aᵀ @ b`` over the rows: ``_ext.rows_outer_sum`` where :func:`_row_products`, else torch's."""
+    if _row_products():
+        return torch.from_numpy(_cext.rows_outer_sum(_np(a), _np(b)))
+    return a.t() @ b
+
+
 def _dense_rows(x: np.ndarray, w: np.ndarray) -> np.ndarray:
     """``x @ w`` for rows x (R, K) and a weight (K, N), float32, by the C++ dense op (one layer,
     zero bias; det6d/mlp.h, ``mlp_dense``): each row's sums in k order (the same bits on every
@@ -381,9 +403,10 @@ class RowsMatmul(torch.autograd.Function):
 
 def rows_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``x @ wᵀ`` (x: (R, C_in) rows, w: (C_out, C_in)): :class:`RowsMatmul` when gradients are
-    wanted with the fused kernels on CPU float32 tensors and no autocast, else torch's matmul."""
+    wanted with the fused kernels on CPU float32 tensors, no autocast and a vector ISA path
+    (:func:`_row_products`), else torch's matmul."""
     if (torch.is_grad_enabled() and x.ndim == 2 and _fused(x, w)
-            and not torch.is_autocast_enabled("cpu")):
+            and not torch.is_autocast_enabled("cpu") and _row_products()):
         return RowsMatmul.apply(x, w)
     return x @ w.t()
 
@@ -391,8 +414,8 @@ def rows_matmul(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 class LinearBatchNormMax(torch.autograd.Function):
     """``segment_max(BN(x @ wᵀ))`` for the last block of a shared MLP (train-mode BatchNorm
     without ReLU; the ReLU comes after the max): the forward is the three kernels of the plain path
-    (the C++ dense op's product as in :class:`RowsMatmul`, ``_ext.batch_norm_rows_train``, ``_ext.segment_max`` with arg-max rows), the
-    same bits. Why a Function of its own: only the S · C arg-max entries of the BN output receive
+    (the product of :func:`rows_matmul`, ``_ext.batch_norm_rows_train``, ``_ext.segment_max``
+    with arg-max rows), the same bits. Why a Function of its own: only the S · C arg-max entries of the BN output receive
     a gradient (g), so with a = γ/σ, x̂ = (z − μ)/σ and the per-channel means m1 = Σg / T,
     m2 = Σ g·x̂ / T (both over the arg-max entries only), BatchNorm's backward is
 
@@ -411,7 +434,7 @@ class LinearBatchNormMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, w: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor,
                 eps: float, offsets: torch.Tensor):
-        z = torch.from_numpy(_dense_rows(_np(x), _np(w.t())))  # RowsMatmul's product
+        z = _mm(x, w.t())  # RowsMatmul's product (rows_matmul's, on every ISA path)
         y, mean, var = _cext.batch_norm_rows_train(_np(z), _np(gamma), _np(beta), float(eps),
                                                    False)
         out, arg = _cext.segment_max(y, offsets.numpy(), None, True)
@@ -441,8 +464,8 @@ class LinearBatchNormMax(torch.autograd.Function):
                                             _np(w))
         gx, gw = torch.from_numpy(gx), torch.from_numpy(gw)
         # + x·(wᵀ diag(d2) w) + 1·(v·w)ᵀ (the row product by the dense op, as RowsMatmul)
-        gx.add_(torch.from_numpy(_dense_rows(_np(x), _np((w.t() * d2) @ w)))).add_(v @ w)
-        xtx = torch.from_numpy(_cext.rows_outer_sum(_np(x), _np(x)))  # xᵀx, as RowsMatmul's gw
+        gx.add_(_mm(x, (w.t() * d2) @ w)).add_(v @ w)
+        xtx = _gram(x, x)  # xᵀx, as RowsMatmul's weight gradient
         gw.add_(d2[:, None] * (w @ xtx)).add_(v[:, None] * x.sum(0))
         return gx, gw, sgx.float(), sg.float(), None, None
 
