@@ -32,7 +32,9 @@ on CPU float32 tensors the memory-bound steps run as C++ kernels with a backward
 ReLU mask recomputed; :class:`SegmentMaxFused`: max and arg-max in one call, the gradient rows
 written in one pass; :class:`HoistedGather`: ``P[src] - Q[seg]`` in one pass, its backward an
 index-add and a per-segment sum; :class:`LinearBatchNormMax`: a pooled last layer's matmul,
-BatchNorm and segment max, whose backward never forms the dense (T, C_out) gradient — see there).
+BatchNorm and segment max, whose backward never forms the dense (T, C_out) gradient — see there;
+:class:`RowsMatmul`: the layers' products and their gradients by the C++ dense op and
+``_ext.rows_outer_sum`` instead of torch's matmul, where the ops have a vector path).
 The torch ops they replace (batch_norm, relu and their
 backwards, zero fills, index_select / index_add, scatter_reduce) each make a full (T, C) pass.
 Eval-mode BatchNorm, float64, bfloat16 (autocast), CUDA, Sync / RowSync BatchNorm and anything
@@ -376,7 +378,7 @@ def _dense_rows(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 class RowsMatmul(torch.autograd.Function):
     """``x @ wᵀ`` for channels-last rows (R, C_in) and a weight (C_out, C_in) in a training step
     (fused kernels, CPU float32): the product and the input gradient ``g @ w`` are row products,
-    which the C++ dense op (the runtime's) runs 2.3-2.9× faster than torch's matmul on the
+    which the C++ dense op (the runtime's) runs 2-3× faster than torch's matmul on the
     2-core AMD EPYC (Zen 5; MKL there: 40-150 GFLOP/s on these shapes, the dense op 150-350 —
     benchmarks/README.md, "Training step"); the weight gradient ``gᵀ @ x``, a sum over the rows,
     by ``_ext.rows_outer_sum`` (one fused multiply-add per row in row order). Float32 sums in
