@@ -542,12 +542,10 @@ std::vector<Fp32Worker> make_fp32_workers(const PackedImpl& im, const detail::Ce
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlp& mlp, float* out) {
-  detail::check_groups(n, m, indices, counts, k);
-  if (m == 0) return;
-  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
-  std::vector<Fp32Worker> workers =
-      make_fp32_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
-  detail::run_blocks(m, kTargetRows, plan, workers);
+  detail::run_hoisted_form(point_terms, n, center_terms, m, indices, counts, k, kTargetRows, out,
+                           [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                             return make_fp32_workers(*mlp.impl_, plan, in);
+                           });
 }
 
 namespace {

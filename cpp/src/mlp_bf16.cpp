@@ -595,14 +595,12 @@ std::vector<Bf16Worker> make_workers(const PackedImpl& im, const detail::CentreB
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms, Index m,
                      const Index* indices, const Index* counts, Index k, const PackedMlpBf16& mlp,
                      float* out) {
-  detail::check_groups(n, m, indices, counts, k);
-  if (m == 0) return;
   DET6D_CHECK(mlp.impl_->k32 == 0, "mlp: an fp32 prefix (", mlp.impl_->k32,
               " channels) is for the dense form only; mlp_max_hoisted takes none");
-  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
-  std::vector<Bf16Worker> workers =
-      make_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
-  detail::run_blocks(m, kTargetRows, plan, workers);
+  detail::run_hoisted_form(point_terms, n, center_terms, m, indices, counts, k, kTargetRows, out,
+                           [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                             return make_workers(*mlp.impl_, plan, in);
+                           });
 }
 
 void mlp_dense(const DenseInput& x, const PackedMlpBf16& mlp, bool relu_last,

@@ -170,6 +170,19 @@ void run_dense_form(const DenseInput& x, Index c0, Index c_last, Index target, b
   run_blocks(x.m, target, plan, workers);
 }
 
+// The grouped (max-pooled) forms' entry, every packed form: checks the groups, plans the blocks
+// and runs the workers of `make(plan, inputs)` on them.
+template <class Make>
+void run_hoisted_form(const float* point_terms, Index n, const float* center_terms, Index m,
+                      const Index* indices, const Index* counts, Index k, Index target,
+                      float* out, Make make) {
+  check_groups(n, m, indices, counts, k);
+  if (m == 0) return;
+  const CentreBlocks plan = plan_blocks(m, counts, target);
+  auto workers = make(plan, GroupInputs{point_terms, center_terms, indices, counts, k, out});
+  run_blocks(m, target, plan, workers);
+}
+
 // Runs `make_worker(w)` → worker on each of plan.workers threads; a worker is called as
 // `add(i, rows)` for every claimed centre i (it gathers centre i's rows at row `rows` of its block
 // and returns how many it added) and `flush(rows)` when its block holds >= target rows and once

@@ -465,9 +465,8 @@ struct Int8Worker {
   std::vector<float> zero;
   AlignedBuffer<float> stage;
 
-  void set_dense(const DenseInput* x, const DenseOutput* out, bool relu) {
-    DET6D_CHECK(relu, "mlp_dense: the int8 form ReLUs its last layer (relu_last must be true); "
-                "run a final linear layer in the fp32 form");
+  // relu_last: true, mlp_dense checked it
+  void set_dense(const DenseInput* x, const DenseOutput* out, bool /*relu_last*/) {
     dense_x = x;
     dense_out = out;
     dense_row.resize(orow.size());
@@ -619,12 +618,10 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlpInt8& mlp, float* out) {
-  detail::check_groups(n, m, indices, counts, k);
-  if (m == 0) return;
-  const detail::CentreBlocks plan = detail::plan_blocks(m, counts, kTargetRows);
-  std::vector<Int8Worker> workers =
-      make_int8_workers(*mlp.impl_, plan, {point_terms, center_terms, indices, counts, k, out});
-  detail::run_blocks(m, kTargetRows, plan, workers);
+  detail::run_hoisted_form(point_terms, n, center_terms, m, indices, counts, k, kTargetRows, out,
+                           [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
+                             return make_int8_workers(*mlp.impl_, plan, in);
+                           });
 }
 
 void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,

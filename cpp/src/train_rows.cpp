@@ -365,26 +365,18 @@ void outer_portable(const float* a, Index t, Index p, const float* b, Index q, I
 
 #ifdef DET6D_OUTER_X86
 
-// One PT x (NV · 16) tile of out (ld q) over rows [r0, r1), masks for the last columns.
-template <int PT, int NV>
-__attribute__((target("avx512f,fma"))) inline void outer_tile512(
-    const float* a, Index p, const float* b, Index q, Index r0, Index r1, const __mmask16* mk,
-    float* out) {
-  __m512 acc[PT][NV];
-  for (int i = 0; i < PT; ++i)
-    for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_maskz_loadu_ps(mk[v], out + i * q + 16 * v);
+// One output row's 32 columns (the tail rows below a multiple of 8) over rows [r0, r1).
+__attribute__((target("avx512f,fma"))) inline void outer_tile512_1(
+    const float* a, Index p, const float* b, Index q, Index r0, Index r1, __mmask16 m0,
+    __mmask16 m1, float* out) {
+  __m512 c0 = _mm512_maskz_loadu_ps(m0, out), c1 = _mm512_maskz_loadu_ps(m1, out + 16);
   for (Index r = r0; r < r1; ++r) {
-    const float* ar = a + r * p;
-    const float* br = b + r * q;
-    __m512 bv[NV];
-    for (int v = 0; v < NV; ++v) bv[v] = _mm512_maskz_loadu_ps(mk[v], br + 16 * v);
-    for (int i = 0; i < PT; ++i) {
-      const __m512 av = _mm512_set1_ps(ar[i]);
-      for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_fmadd_ps(av, bv[v], acc[i][v]);
-    }
+    const __m512 av = _mm512_set1_ps(a[r * p]);
+    c0 = _mm512_fmadd_ps(av, _mm512_maskz_loadu_ps(m0, b + r * q), c0);
+    c1 = _mm512_fmadd_ps(av, _mm512_maskz_loadu_ps(m1, b + r * q + 16), c1);
   }
-  for (int i = 0; i < PT; ++i)
-    for (int v = 0; v < NV; ++v) _mm512_mask_storeu_ps(out + i * q + 16 * v, mk[v], acc[i][v]);
+  _mm512_mask_storeu_ps(out, m0, c0);
+  _mm512_mask_storeu_ps(out + 16, m1, c1);
 }
 
 // The 8 x 32 tile with its 16 accumulators as named variables: GCC 12 keeps an array of vectors
@@ -439,7 +431,9 @@ __attribute__((target("avx512f,fma"))) void outer_avx512(const float* a, Index t
       for (; i + 8 <= p1; i += 8) {
         outer_tile512_8(a + i, p, b + j, q, r0, r1, mk[0], mk[1], out + i * q + j);
       }
-      for (; i < p1; ++i) outer_tile512<1, 2>(a + i, p, b + j, q, r0, r1, mk, out + i * q + j);
+      for (; i < p1; ++i) {
+        outer_tile512_1(a + i, p, b + j, q, r0, r1, mk[0], mk[1], out + i * q + j);
+      }
     }
   }
 }

@@ -80,12 +80,7 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
         x = np.maximum(point_terms[idx[mask]] - np.repeat(center_terms, cnt, axis=0), 0)
         pool = pools.setdefault((graph, s), [[] for _ in range(n_layers)])
         ws, bs = det._fused_layers[graph][s]  # the Detector's checked float32 layers
-        for l, (wt, b) in enumerate(zip(ws, bs)):
-            v = x[x > 0]
-            if v.size > _SAMPLES:
-                v = rng.choice(v, _SAMPLES, replace=False)
-            pool[l].append(v.astype(np.float32))
-            x = np.maximum(x @ wt + b, 0)
+        _sample_layers(x, list(zip(ws, bs)), pool, rng)
 
     # The dense stages in their fp32 dense form (an artifact with ONNX graphs runs them in
     # onnxruntime otherwise: the same layers), each int8 block's input rows observed on the way.
@@ -107,12 +102,7 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
 
             def watch(*x, _real=block.parts, _layers=layers, _pool=pool):
                 h = np.maximum(np.concatenate([np.asarray(a, np.float32) for a in x], axis=1), 0)
-                for l, (wt, b) in enumerate(_layers):
-                    v = h[h > 0]
-                    if v.size > _SAMPLES:
-                        v = drng.choice(v, _SAMPLES, replace=False)
-                    _pool[l].append(v.astype(np.float32))
-                    h = np.maximum(h @ wt + b, 0)
+                _sample_layers(h, _layers, _pool, drng)
                 return _real(*x)
 
             block.parts = watch
@@ -131,26 +121,8 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     for g, per_scale in mw["mlps"].items():
         if g not in det._fused:
             continue
-        rows = []
-        for s, n_layers in enumerate(per_scale):
-            pool = pools.get((g, s), [[] for _ in range(n_layers)])
-            out = []
-            for l in range(n_layers):
-                v = np.concatenate(pool[l]) if pool[l] else np.zeros(0, np.float32)
-                top = float(np.percentile(v, percentile)) if v.size else 0.0
-                # a layer input that never fired gets the unit scale (its codes stay 0 anyway)
-                out.append(top / ACT_MAX if top > 0 else 1.0)
-            rows.append(out)
-        scales[g] = rows
-    def to_scales(pool_layers):
-        out = []
-        for v in pool_layers:
-            v = np.concatenate(v) if v else np.zeros(0, np.float32)
-            top = float(np.percentile(v, percentile)) if v.size else 0.0
-            # a layer input that never fired gets the unit scale (its codes stay 0 anyway)
-            out.append(top / ACT_MAX if top > 0 else 1.0)
-        return out
-
+        scales[g] = [_to_scales(pools.get((g, s), [[] for _ in range(n_layers)]), percentile)
+                     for s, n_layers in enumerate(per_scale)]
     rec = {
         "schema": CALIBRATION_SCHEMA,
         "weights_sha256": mw["sha256"],
@@ -162,9 +134,31 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     if dense_stages:
         dense: Dict[str, Dict[str, List[float]]] = {}
         for (g, name), pool in dpools.items():
-            dense.setdefault(g, {})[name] = to_scales(pool)
+            dense.setdefault(g, {})[name] = _to_scales(pool, percentile)
         rec["dense"] = dense
     return rec
+
+
+def _sample_layers(x: np.ndarray, layers, pool: List[List[np.ndarray]], rng) -> None:
+    """Walks non-negative rows `x` through the fp32 `layers` [(wt, b)], ReLU'd, adding to
+    ``pool[l]`` (at most ``_SAMPLES`` drawn from) the positive values of layer l's input."""
+    for l, (wt, b) in enumerate(layers):
+        v = x[x > 0]
+        if v.size > _SAMPLES:
+            v = rng.choice(v, _SAMPLES, replace=False)
+        pool[l].append(v.astype(np.float32))
+        x = np.maximum(x @ wt + b, 0)
+
+
+def _to_scales(pool: List[List[np.ndarray]], percentile: float) -> List[float]:
+    """One scale per layer: the `percentile` of its pooled input values / ACT_MAX."""
+    out = []
+    for vals in pool:
+        v = np.concatenate(vals) if vals else np.zeros(0, np.float32)
+        top = float(np.percentile(v, percentile)) if v.size else 0.0
+        # a layer input that never fired gets the unit scale (its codes stay 0 anyway)
+        out.append(top / ACT_MAX if top > 0 else 1.0)
+    return out
 
 
 def write_calibration(artifact_dir, record: Dict[str, Any]) -> Path:
