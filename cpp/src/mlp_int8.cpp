@@ -187,6 +187,35 @@ inline __m256i bcast4(const std::uint8_t* p) {
   return _mm256_set1_epi32(v);
 }
 
+// The last layer's pool, in int32: y = max(float(acc) * mult + bias, 0) rises with acc (mult > 0;
+// each float32 step rounds monotonically), so the max of y over a centre's rows is y of the max
+// acc, to the bit. Runs of tile rows with the same output row (one centre) are max-reduced as
+// int32 and the epilogue runs once per run (not once per row), then maxed into the output row
+// (rows of one centre in earlier tiles; it starts at 0). `left` of the 8 columns are valid.
+inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, int rows, Index col,
+                           int left, __m256 mu, __m256 bi) {
+  const __m256i mk =
+      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  const __m256 zero = _mm256_setzero_ps();
+  auto emit = [&](float* o, __m256i run) {
+    const __m256 y = _mm256_max_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(run), mu), bi),
+                                   zero);
+    detail::max_into8(o + col, mk, y);
+  };
+  float* cur = orow[0];
+  __m256i run = acc[0];
+  for (int r = 1; r < rows; ++r) {
+    if (orow[r] == cur) {
+      run = _mm256_max_epi32(run, acc[r * stride]);
+    } else {
+      emit(cur, run);
+      cur = orow[r];
+      run = acc[r * stride];
+    }
+  }
+  emit(cur, run);
+}
+
 template <int RT, int NV>
 void tile8_avx2(const Tile8& t) {
   __m256i acc[RT][NV];
@@ -213,6 +242,15 @@ void tile8_avx2(const Tile8& t) {
     }
   }
   const __m256 zero = _mm256_setzero_ps();
+  if (t.orow != nullptr) {
+    for (int v = 0; v < NV; ++v) {
+      const int left = t.ncols - v * kGroup;
+      if (left <= 0) break;
+      pool_runs8_int(t.orow, &acc[0][v], NV, RT, v * kGroup, left,
+                     _mm256_loadu_ps(t.mult + v * kGroup), _mm256_loadu_ps(t.bias + v * kGroup));
+    }
+    return;
+  }
   __m256 y[RT][NV];
   for (int v = 0; v < NV; ++v) {
     const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup);
@@ -222,20 +260,12 @@ void tile8_avx2(const Tile8& t) {
       y[r][v] = _mm256_max_ps(_mm256_add_ps(prod, bi), zero);  // NaN -> 0 (second operand)
     }
   }
-  if (t.orow == nullptr) {
-    const __m256 inv = _mm256_set1_ps(t.inv), top = _mm256_set1_ps(kActMax);
-    for (int r = 0; r < RT; ++r) {
-      for (int v = 0; v < NV; ++v) {
-        const __m256 s = _mm256_min_ps(_mm256_mul_ps(y[r][v], inv), top);
-        store8_u8(t.y + r * t.ldy + v * kGroup, _mm256_cvtps_epi32(s));
-      }
+  const __m256 inv = _mm256_set1_ps(t.inv), top = _mm256_set1_ps(kActMax);
+  for (int r = 0; r < RT; ++r) {
+    for (int v = 0; v < NV; ++v) {
+      const __m256 s = _mm256_min_ps(_mm256_mul_ps(y[r][v], inv), top);
+      store8_u8(t.y + r * t.ldy + v * kGroup, _mm256_cvtps_epi32(s));
     }
-    return;
-  }
-  for (int v = 0; v < NV; ++v) {
-    const int left = t.ncols - v * kGroup;
-    if (left <= 0) break;
-    detail::pool_runs8(t.orow, &y[0][v], NV, RT, v * kGroup, left);
   }
 }
 
@@ -318,6 +348,35 @@ void tile8_vnni(const Tile8& t, Index pstride) {
     }
   }
   const __m512 zero = _mm512_setzero_ps();
+  if (t.orow != nullptr) {
+    // the int32 pool of pool_runs8_int on 16 columns (a mask for the valid ones)
+    for (int p = 0; p < NP; ++p) {
+      const int left = t.ncols - 16 * p;
+      if (left <= 0) break;
+      const __mmask16 mk = left >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << left) - 1);
+      const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p);
+      const __m512 bi = _mm512_loadu_ps(t.bias + 16 * p);
+      auto emit = [&](float* o, __m512i run) {
+        const __m512 y =
+            _mm512_max_ps(_mm512_add_ps(_mm512_mul_ps(_mm512_cvtepi32_ps(run), mu), bi), zero);
+        float* dst = o + 16 * p;
+        _mm512_mask_storeu_ps(dst, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, dst), y));
+      };
+      float* cur = t.orow[0];
+      __m512i run = acc[0][p];
+      for (int r = 1; r < RT; ++r) {
+        if (t.orow[r] == cur) {
+          run = _mm512_max_epi32(run, acc[r][p]);
+        } else {
+          emit(cur, run);
+          cur = t.orow[r];
+          run = acc[r][p];
+        }
+      }
+      emit(cur, run);
+    }
+    return;
+  }
   __m512 y[RT][NP];
   for (int p = 0; p < NP; ++p) {
     const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p);
@@ -327,29 +386,13 @@ void tile8_vnni(const Tile8& t, Index pstride) {
       y[r][p] = _mm512_max_ps(_mm512_add_ps(prod, bi), zero);  // NaN -> 0 (second operand)
     }
   }
-  if (t.orow == nullptr) {
-    const __m512 inv = _mm512_set1_ps(t.inv), top = _mm512_set1_ps(kActMax);
-    for (int r = 0; r < RT; ++r) {
-      for (int p = 0; p < NP; ++p) {
-        const __m512 s = _mm512_min_ps(_mm512_mul_ps(y[r][p], inv), top);
-        _mm_storeu_si128(reinterpret_cast<__m128i*>(t.y + r * t.ldy + 16 * p),
-                         _mm512_cvtusepi32_epi8(_mm512_cvtps_epi32(s)));
-      }
-    }
-    return;
-  }
-  __m256 y8[RT][2 * NP];  // the pooling helper walks 8-column groups
+  const __m512 inv = _mm512_set1_ps(t.inv), top = _mm512_set1_ps(kActMax);
   for (int r = 0; r < RT; ++r) {
     for (int p = 0; p < NP; ++p) {
-      y8[r][2 * p] = _mm512_castps512_ps256(y[r][p]);
-      y8[r][2 * p + 1] =
-          _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(y[r][p]), 1));
+      const __m512 s = _mm512_min_ps(_mm512_mul_ps(y[r][p], inv), top);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(t.y + r * t.ldy + 16 * p),
+                       _mm512_cvtusepi32_epi8(_mm512_cvtps_epi32(s)));
     }
-  }
-  for (int v = 0; v < 2 * NP; ++v) {
-    const int left = t.ncols - v * kGroup;
-    if (left <= 0) break;
-    detail::pool_runs8(t.orow, &y8[0][v], 2 * NP, RT, v * kGroup, left);
   }
 }
 
