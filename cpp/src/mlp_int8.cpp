@@ -318,6 +318,15 @@ void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma")
 
+// acc += vpdpbusd(u8 x, s8 w), accumulated in place. Written as asm because GCC (12-14) compiles the
+// intrinsic in this unrolled tile into a copy of every accumulator before and after each
+// instruction (38 register moves per 24 vpdpbusd): the front end then held the tile at ~70 % of
+// the instruction's throughput (benchmarks/README.md, "Design measurements").
+__attribute__((always_inline)) inline __m512i dpbusd(__m512i acc, __m512i x, __m512i w) {
+  __asm__("vpdpbusd %[w], %[x], %[acc]" : [acc] "+v"(acc) : [x] "v"(x), [w] "v"(w));
+  return acc;
+}
+
 inline __m512i bcast4_512(const std::uint8_t* p) {
   std::int32_t v;
   std::memcpy(&v, p, 4);
@@ -342,8 +351,7 @@ void tile8_vnni(const Tile8& t, Index pstride) {
       const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
       const __m512i b0 = bcast4_512(x), b1 = bcast4_512(x + 4);
       for (int p = 0; p < NP; ++p) {
-        acc[r][p] = _mm512_dpbusd_epi32(acc[r][p], b0, w0[p]);
-        acc[r][p] = _mm512_dpbusd_epi32(acc[r][p], b1, w1[p]);
+        acc[r][p] = dpbusd(dpbusd(acc[r][p], b0, w0[p]), b1, w1[p]);
       }
     }
   }
