@@ -159,11 +159,19 @@ def test_refusals_name_the_argument_or_the_file(tmp_path):
     cal.write_text(json.dumps(bad))
     with pytest.raises(ArtifactError, match=r"dense.head_post.cls': not an int8 block"):
         Detector(bare, precision="int8")
-    assert "dense" not in rec  # the shipped record: the dense stages run in fp32
+    assert "dense" not in rec  # the shipped record: no int8 dense stages
     cal.write_text(json.dumps(rec))
     if FAST:
+        # the dense stages: bf16 where the bf16 kernel runs, else fp32; fp32 when told so
         det = Detector(bare, precision="int8")
-        assert det.backends["head_post"] == "c++ dense" and det.precision == "int8"
+        assert det.precision == "int8"
+        assert det.backends["head_post"] == ("c++ dense bf16" if BF16 else "c++ dense")
+        assert isinstance(det._dense["head_post"].blocks["shared"].packed,
+                          _ext.PackedMlpBf16 if BF16 else _ext.PackedMlp)
+        assert det._dense["sa0_pre"].blocks["pre"].packed.__class__ is _ext.PackedMlp
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(Detector, "DENSE_BF16_IN_INT8", False)
+            assert Detector(bare, precision="int8").backends["head_post"] == "c++ dense"
     if FAST:
         with pytest.raises(ValueError, match="fused_mlp"):
             with warnings.catch_warnings():

@@ -224,7 +224,8 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
+        int32 sums; ``det6d/mlp.h``; the per-centre layers after each pool in bf16 where the bf16
+        kernel runs, else fp32: ``DENSE_BF16_IN_INT8``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
         float32 sums on the AMX tile unit, or by AVX512-BF16 instructions on CPUs without one
         (AMD Zen 4 / 5), and so the per-centre layers after each pool, from
         ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of hoisted terms stay fp32); no
@@ -475,6 +476,11 @@ class Detector:
         return out
 
     PRECISIONS = ("fp32", "int8", "bf16", "auto")
+    # The int8 mode's dense stages in bf16 where the bf16 kernel runs (else fp32), by measurement
+    # (2-core Zen 5 EPYC, KITTI 000001, interleaved: int8 0.53x -> 0.49x of fp32; eval_zoo: no
+    # moderate 3D AP or RODS more than 0.07 under fp32; benchmarks/README.md). False keeps them
+    # fp32 everywhere, so that int8 results are the same bits on every CPU with the int8 kernel.
+    DENSE_BF16_IN_INT8 = True
 
     def _load_precision(self, precision, fused_mlp) -> str:
         """Swap the fused graphs' packed layers for int8 or bf16 ones when `precision` asks for it;
@@ -550,16 +556,20 @@ class Detector:
     def _load_dense(self) -> Dict[str, Any]:
         """The dense stages that run from ``mlp_weights.dense`` (runtime/dense.py) rather than
         onnxruntime: the dense-only graphs in every mode; in the bf16 mode every one described
-        there (in the dense form of the bf16 op), and so in the int8 mode when the calibration
-        has the dense stages' scales (their ReLU'd layers on quantised rows)."""
+        there (in the dense form of the bf16 op), and so in the int8 mode where the bf16 kernel
+        runs (AMX or AVX512-BF16: ~1.5x the fp32 dense form, against bf16's 1e-3 relative error,
+        which moved no AP of the shipped model; ``DENSE_BF16_IN_INT8``) and where the calibration
+        has the dense stages' int8 scales (those ReLU'd blocks on quantised rows, the others in
+        bf16 or fp32)."""
         mw = self.manifest["mlp_weights"]
-        bf16 = self.precision == "bf16"
         int8 = self._dense_int8 if self.precision == "int8" else None
+        bf16 = self.precision == "bf16" or (
+            self.precision == "int8" and self.DENSE_BF16_IN_INT8 and ops.mlp_bf16_path() != "portable")
         graphs = list(mw.get("dense", {})) if bf16 or int8 else list(mw.get("dense_only", []))
         stages = load_dense_stages(self.manifest, self._arrays, graphs, bf16, int8)
         for g in stages:
-            self.backends[g] = ("c++ dense bf16" if bf16 else
-                                "c++ dense int8" if int8 and g in int8 else "c++ dense")
+            self.backends[g] = ("c++ dense int8" if int8 and g in int8 else
+                                "c++ dense bf16" if bf16 else "c++ dense")
         return stages
 
     # ---- construction helpers -------------------------------------------------------------------
