@@ -318,12 +318,14 @@ void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512bw,avx512vl,avx512vnni,avx2,fma")
 
-// acc += vpdpbusd(u8 x, s8 w), accumulated in place. Written as asm because GCC (12-14) compiles the
-// intrinsic in this unrolled tile into a copy of every accumulator before and after each
-// instruction (38 register moves per 24 vpdpbusd): the front end then held the tile at ~70 % of
-// the instruction's throughput (benchmarks/README.md, "Design measurements").
+// acc += vpdpbusd(u8 x, s8 w), accumulated in place. Written as asm because GCC 12.2 (this build's)
+// compiles the intrinsic in the unrolled tile into register copies around the accumulators (38
+// moves per 24 vpdpbusd), which held the head layer ~16 % slower on the Zen 5 EPYC
+// (benchmarks/README.md, "Design measurements"). Both assembler dialects are spelled out.
 __attribute__((always_inline)) inline __m512i dpbusd(__m512i acc, __m512i x, __m512i w) {
-  __asm__("vpdpbusd %[w], %[x], %[acc]" : [acc] "+v"(acc) : [x] "v"(x), [w] "v"(w));
+  __asm__("vpdpbusd {%[w], %[x], %[acc]|%[acc], %[x], %[w]}"
+          : [acc] "+v"(acc)
+          : [x] "v"(x), [w] "v"(w));
   return acc;
 }
 
