@@ -335,6 +335,32 @@ inline __m512i bcast4_512(const std::uint8_t* p) {
   return _mm512_set1_epi32(v);
 }
 
+// gather8_avx2 on 16 channels per step (the same operations, so the same codes): the narrow SA
+// layers spend about a third of their int8 time gathering and quantising rows.
+void gather8_512(const float* pt, const float* ct, Index c0, Index ld, const Index* idx,
+                 Index cnt, float inv, std::uint8_t* x) {
+  const __m512 zero = _mm512_setzero_ps(), vinv = _mm512_set1_ps(inv),
+               top = _mm512_set1_ps(kActMax);
+  for (Index r = 0; r < cnt; ++r) {
+    if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
+    const float* p = pt + idx[r] * c0;
+    std::uint8_t* row = x + r * ld;
+    Index c = 0;
+    for (; c + 16 <= c0; c += 16) {
+      const __m512 v = _mm512_sub_ps(_mm512_loadu_ps(p + c), _mm512_loadu_ps(ct + c));
+      const __m512 s = _mm512_min_ps(_mm512_mul_ps(_mm512_max_ps(v, zero), vinv), top);
+      _mm_storeu_si128(reinterpret_cast<__m128i*>(row + c),
+                       _mm512_cvtusepi32_epi8(_mm512_cvtps_epi32(s)));
+    }
+    for (; c < c0; ++c) {
+      float v = p[c] - ct[c];
+      v = v > 0.f ? v : 0.f;
+      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
+    }
+    for (; c < ld; ++c) row[c] = 0;
+  }
+}
+
 // RT rows against NP consecutive 16-column panels (panel p's weights at t.w + p * pstride).
 template <int RT, int NP>
 void tile8_vnni(const Tile8& t, Index pstride) {
@@ -532,6 +558,10 @@ struct Int8Worker {
   void quantise(const float* part, Index w, Index i, float inv, std::uint8_t* dst) {
     const Index one = i;  // row i of a (m, w) part: the one-row "group" {i}
 #ifdef DET6D_MLP8_X86
+    if (vnni) {
+      gather8_512(part, zero.data(), w, w, &one, 1, inv, dst);
+      return;
+    }
     if (avx2) {
       gather8_avx2(part, zero.data(), w, w, &one, 1, inv, dst);
       return;
@@ -572,7 +602,10 @@ struct Int8Worker {
     const Index c = in.counts[i];
     const float inv = (*this->inv)[0];
 #ifdef DET6D_MLP8_X86
-    if (avx2) {
+    if (vnni) {
+      gather8_512(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
+                  xbuf.data() + rows * ld0);
+    } else if (avx2) {
       gather8_avx2(in.point_terms, in.center_terms + i * c0, c0, ld0, in.indices + i * in.k, c, inv,
                    xbuf.data() + rows * ld0);
     } else
