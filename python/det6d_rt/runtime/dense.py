@@ -12,9 +12,11 @@ per-neighbour MLPs run on AMX (1.3 GFLOP per KITTI frame in fp32 onnxruntime: 11
 2-core Xeon); the dense form of the bf16 op (``_ext.mlp_dense``, ``det6d/mlp.h``) runs them at
 350-850 GFLOP/s. And a shipped (fused-only) artifact leaves these graphs out
 (``mlp_weights.dense_only``) because the zoo's size limit leaves no room for their 1.5 M weights
-twice; there every precision runs them here, fp32 and int8 in the dense form of the fp32 op (the graphs' arithmetic up to
-summation order, like the fused MLP op against its graphs; numpy's own sgemm was tried and left:
-its BLAS threads spin after each call and took the two cores from the C++ ops, 62 -> 105 ms).
+twice; there every precision runs them here, fp32 in the dense form of the fp32 op (the graphs' arithmetic up to
+summation order, like the fused MLP op against its graphs), int8 in that of the bf16 op where its kernel runs
+(``Detector.DENSE_BF16_IN_INT8``: 1.5x faster on the Zen 5 EPYC, no AP lost) and of the fp32 op
+elsewhere. numpy's own sgemm was tried for the fp32 form and left: its BLAS threads spin after each
+call and took the two cores from the C++ ops (62 -> 105 ms).
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ the head's shared layers, on pooled features), from the same scans run through t
 form; the int8 mode then runs those on quantised rows too. It is an option, not the default, by
 measurement: on the shipped model it takes the AVX2 path from 0.635x to 0.59x of fp32, but moved
 some evaluation sets by more than the 0.5 AP budget of the int8 mode (benchmarks/README.md,
-"Reduced precision"). Without the field the dense stages run in fp32.
+"Reduced precision"). Without the field the dense stages run in bf16 where the bf16 kernel runs, else
+fp32 (``Detector.DENSE_BF16_IN_INT8``).
 
 The result is the artifact's ``int8_calibration.json`` (written by :func:`write_calibration` or
 ``det6d-rt calibrate ARTIFACT DATA``), tied to the MLP weights by their sha256: a re-exported
