@@ -239,11 +239,17 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
         mlp = float(np.median([sum(v for k, v in t.items() if k.endswith(".mlp"))
                                for t in stages[m]]))
         agree = _agreement(res["fp32"], res[m])
+        # each round times every mode back to back: the median of the rounds' ratios follows a
+        # host whose speed drifts during the run better than the ratio of the medians
+        paired = np.asarray(walls[m]) / np.asarray(walls["fp32"])
+        pq = np.percentile(paired, [25, 50, 75])
         rows.append({"mode": m, "ran": ran[m], "p50 ms": p50, "ratio": p50 / base,
+                     "paired ratio (IQR)": f"{pq[1]:.3f} ({pq[0]:.3f}-{pq[2]:.3f})",
                      "fused MLP ms": mlp, "G(FL)OP/s": mlp_flops / mlp / 1e6,
                      "kept": agree["other"], "matched@0.7": agree["matched"]})
         out["modes"][m] = {"p50_ms": p50, "p90_ms": float(np.percentile(walls[m], 90)),
-                           "ratio_vs_fp32": p50 / base, "mlp_ms": mlp,
+                           "ratio_vs_fp32": p50 / base,
+                           "paired_ratio_vs_fp32": [float(v) for v in pq], "mlp_ms": mlp,
                            "mlp_gops": mlp_flops / mlp / 1e6, "agreement_vs_fp32": agree}
     print_table(rows, list(rows[0]))
     for m in dets:
