@@ -73,12 +73,22 @@ class DenseStage:
     """One graph's layers; ``run(feeds)`` → ``{output name: array}`` as the graph gives."""
 
     SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
-    # the blocks the int8 mode runs on quantised rows: the wide layers on pooled features (the
+    # the blocks the int8 mode may run on quantised rows: the wide layers on pooled features (the
     # aggregations, the head's shared layers: ~95 % of the dense stages' FLOPs). The hoisted terms
-    # (next, head_pt) carry xyz and stay fp32, and so do the narrow confidence, vote, cls and reg
-    # layers: all on non-negative rows too, but little time, and in int8 they moved the boxes
-    # (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
+    # (next, head_pt) carry xyz and stay fp32 / bf16, and so do the narrow confidence, vote, cls
+    # and reg layers: all on non-negative rows too, but little time, and in int8 they moved the
+    # boxes (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
     INT8_BLOCKS = ("agg", "shared")
+
+    @staticmethod
+    def int8_calibrated(plan) -> Dict[str, str]:
+        """{graph: block} that ``calibrate(dense_stages=True)`` quantises: those of INT8_BLOCKS
+        after the last sampling — the last SA layer's aggregation and the head's shared layers.
+        Their errors reach the boxes only; the earlier aggregations feed the next layers' S-FPS /
+        F-FPS picks, where a small change moves the sampled points (with them in int8, 3D AP
+        moved by up to -2.8 on the shipped model; without them by none beyond -0.33,
+        benchmarks/README.md)."""
+        return {plan.layers[-1].graphs.post: "agg", plan.head.graphs.post: "shared"}
     HEAD_BLOCKS = ("shared", "cls", "reg")
     PRE_BLOCKS = ("pre",)
     HOISTED = ("next", "head_pt")  # on [xyz, features]

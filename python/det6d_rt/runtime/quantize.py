@@ -11,13 +11,16 @@ chosen over per-row ones by measurement: on the shipped model, 20 sim-slopes fra
 and a per-row scale would cost a max-reduction pass over every row block.
 
 With ``dense_stages=True`` (``det6d-rt calibrate --dense-stages``) the record also holds a scale
-per layer of the wide dense layers after the pools (``dense[graph][block]``: the aggregations and
-the head's shared layers, on pooled features), from the same scans run through their fp32 dense
-form; the int8 mode then runs those on quantised rows too. It is an option, not the default, by
-measurement: on the shipped model it takes the AVX2 path from 0.635x to 0.59x of fp32, but moved
-some evaluation sets by more than the 0.5 AP budget of the int8 mode (benchmarks/README.md,
-"Reduced precision"). Without the field the dense stages run in bf16 where the bf16 kernel runs, else
-fp32 (``Detector.DENSE_BF16_IN_INT8``).
+per layer of the wide dense layers after the last sampling (``dense[graph][block]``: the last SA
+layer's aggregation and the head's shared layers, on pooled features;
+``DenseStage.int8_calibrated``), from the same scans run through their fp32 dense form; the int8
+mode then runs those on quantised rows too, the other dense layers in bf16 where the bf16 kernel
+runs, else fp32 (``Detector.DENSE_BF16_IN_INT8``; all of them so without the field). The shipped
+model's record has the field, by measurement: 0.60x -> 0.56x of fp32 on the AVX2 path of the Zen 5
+EPYC, and no moderate 3D AP or RODS more than 0.33 under fp32 on any evaluation set; the earlier
+aggregations were left out because in int8 they moved the next layers' sampled points and some
+sets by more than the 0.5 AP budget (benchmarks/README.md, "Reduced precision"). A record with
+scales for them (made before 25 Dec) still loads and runs them in int8.
 
 The result is the artifact's ``int8_calibration.json`` (written by :func:`write_calibration` or
 ``det6d-rt calibrate ARTIFACT DATA``), tied to the MLP weights by their sha256: a re-exported
@@ -53,7 +56,8 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     scans : iterable of ``(points (N, 4), calib or None)``; calib as in :meth:`Detector.run`
         (the camera crop of FOV models; the KITTI image size is assumed)
     percentile : of the positive values of each layer input, pooled over the scans (100 = max)
-    dense_stages : also calibrate the dense stages' int8 blocks (``DenseStage.INT8_BLOCKS``)
+    dense_stages : also calibrate the dense stages' int8 blocks (``DenseStage.int8_calibrated``:
+        the last SA layer's aggregation and the head's shared layers)
 
     Returns
     -------
@@ -91,10 +95,11 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     if dense_stages:
         det._dense = load_dense_stages(det.manifest, det._arrays, list(mw.get("dense", {})), False)
     drng = np.random.default_rng(seed + 1)  # its own stream: the fused scales stay as without
+    chosen = DenseStage.int8_calibrated(det.pipeline)
     for g, stage in (det._dense.items() if dense_stages else ()):
         for name, block in stage.blocks.items():
             spec = mw["dense"][g][name]
-            if name not in DenseStage.INT8_BLOCKS or not spec["relu_last"]:
+            if chosen.get(g) != name or not spec["relu_last"]:
                 continue
             layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32),
                        det._arrays[f"{g}.{name}.l{k}.b"].astype(np.float32))
