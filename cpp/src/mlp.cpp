@@ -176,31 +176,19 @@ void tile_avx512(const Tile& t) {
     }
     return;
   }
-  // Rows of one centre are consecutive: pool runs of equal output rows in registers and touch
-  // memory once per run (a load-max-store per row made every row wait for the previous row's store
-  // to forward: a third of the narrow SA1 layers' time).
+  // the pool per run of one centre's rows (detail::for_runs)
   for (int v = 0; v < NV; ++v) {
     const int left = t.ncols - v * kLanes;
     if (left <= 0) break;
     const __mmask16 mk =
         left >= kLanes ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << left) - 1u);
     // out starts at 0 for every centre, so max(out, acc) is also the ReLU.
-    auto flush = [&](float* o, __m512 run) {
-      o += v * kLanes;
-      _mm512_mask_storeu_ps(o, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, o), run));
-    };
-    float* cur = t.orow[0];
-    __m512 run = acc[0][v];
-    for (int r = 1; r < RT; ++r) {
-      if (t.orow[r] == cur) {
-        run = _mm512_max_ps(run, acc[r][v]);
-      } else {
-        flush(cur, run);
-        cur = t.orow[r];
-        run = acc[r][v];
-      }
-    }
-    flush(cur, run);
+    detail::for_runs(
+        t.orow, &acc[0][v], NV, RT, [](__m512 a, __m512 b) { return _mm512_max_ps(a, b); },
+        [&](float* o, __m512 run) {
+          o += v * kLanes;
+          _mm512_mask_storeu_ps(o, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, o), run));
+        });
   }
 }
 

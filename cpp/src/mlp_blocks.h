@@ -75,36 +75,47 @@ struct GroupInputs {
   float* out;
 };
 
-#ifdef DET6D_MLP_POOL_AVX2
-__attribute__((target("avx2"), always_inline)) inline void max_into8(float* o, __m256i mk,
-                                                                    __m256 run) {
-  _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
-}
-
-// Max-pools the last layer's 8-column vectors of `rows` tile rows (vals[r * stride]) into their
-// output rows at column `col`, `left` of the 8 columns valid. Rows of one centre are consecutive:
-// runs of equal output rows are pooled in registers and memory is touched once per run (a
-// load-max-store per row made every row wait for the previous row's store to forward: a third of
-// the narrow SA1 layers' time). out starts at 0 for every centre, so the max is also the ReLU.
-__attribute__((target("avx2"), always_inline)) inline void pool_runs8(float* const* orow,
-                                                                     const __m256* vals,
-                                                                     int stride, int rows,
-                                                                     Index col, int left) {
-  const __m256i mk =
-      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+// The last layer's pool walk, every kernel's: the tile's `rows` rows (vals[r * stride]) in runs of
+// equal output rows (rows of one centre are consecutive), reduced in registers by `max(a, b)`, and
+// `emit(output row, run)` once per run. Touching memory once per run matters: a load-max-store per
+// row made every row wait for the previous row's store to forward (a third of the narrow SA1
+// layers' time). Each output row starts at 0, so emit's max with it is also the ReLU.
+template <class V, class Max, class Emit>
+__attribute__((always_inline)) inline void for_runs(float* const* orow, const V* vals, int stride,
+                                                    int rows, Max max, Emit emit) {
   float* cur = orow[0];
-  __m256 run = vals[0];
+  V run = vals[0];
   for (int r = 1; r < rows; ++r) {
     if (orow[r] == cur) {
-      run = _mm256_max_ps(run, vals[r * stride]);
+      run = max(run, vals[r * stride]);
     } else {
-      max_into8(cur + col, mk, run);
+      emit(cur, run);
       cur = orow[r];
       run = vals[r * stride];
     }
   }
-  max_into8(cur + col, mk, run);
+  emit(cur, run);
 }
+
+#ifdef DET6D_MLP_POOL_AVX2
+// a target region, not per-function attributes: the lambdas given to for_runs need AVX2 too
+#pragma GCC push_options
+#pragma GCC target("avx2")
+__attribute__((always_inline)) inline void max_into8(float* o, __m256i mk, __m256 run) {
+  _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
+}
+
+// Max-pools the last layer's 8-column vectors of `rows` tile rows (vals[r * stride]) into their
+// output rows at column `col`, `left` of the 8 columns valid (for_runs).
+__attribute__((always_inline)) inline void pool_runs8(float* const* orow, const __m256* vals,
+                                                     int stride, int rows, Index col, int left) {
+  const __m256i mk =
+      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  for_runs(
+      orow, vals, stride, rows, [](__m256 a, __m256 b) { return _mm256_max_ps(a, b); },
+      [&](float* o, __m256 run) { max_into8(o + col, mk, run); });
+}
+#pragma GCC pop_options
 #endif
 
 struct CentreBlocks {

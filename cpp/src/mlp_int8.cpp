@@ -53,6 +53,13 @@ inline float rint_clamped(float t) {
   return std::nearbyint(t);
 }
 
+// The u7 code of one gathered value relu(p - c) (a NaN difference becomes 0 at the relu).
+inline std::uint8_t gathered_code(float p, float c, float inv) {
+  float v = p - c;
+  v = v > 0.f ? v : 0.f;
+  return static_cast<std::uint8_t>(rint_clamped(v * inv));
+}
+
 PackedLayer8 pack8(const DenseLayer& l, float s_in) {
   PackedLayer8 p;
   p.cin = l.cin;
@@ -156,11 +163,7 @@ void gather8_scalar(const float* pt, const float* ct, Index c0, Index ld,
   for (Index r = 0; r < cnt; ++r) {
     const float* p = pt + idx[r] * c0;
     std::uint8_t* row = x + r * ld;
-    for (Index c = 0; c < c0; ++c) {
-      float v = p[c] - ct[c];
-      v = v > 0.f ? v : 0.f;
-      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
-    }
+    for (Index c = 0; c < c0; ++c) row[c] = gathered_code(p[c], ct[c], inv);
     for (Index c = c0; c < ld; ++c) row[c] = 0;
   }
 }
@@ -197,23 +200,13 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
   const __m256i mk =
       _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
   const __m256 zero = _mm256_setzero_ps();
-  auto emit = [&](float* o, __m256i run) {
-    const __m256 y = _mm256_max_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(run), mu), bi),
-                                   zero);
-    detail::max_into8(o + col, mk, y);
-  };
-  float* cur = orow[0];
-  __m256i run = acc[0];
-  for (int r = 1; r < rows; ++r) {
-    if (orow[r] == cur) {
-      run = _mm256_max_epi32(run, acc[r * stride]);
-    } else {
-      emit(cur, run);
-      cur = orow[r];
-      run = acc[r * stride];
-    }
-  }
-  emit(cur, run);
+  detail::for_runs(
+      orow, acc, stride, rows, [](__m256i a, __m256i b) { return _mm256_max_epi32(a, b); },
+      [&](float* o, __m256i run) {
+        const __m256 y = _mm256_max_ps(
+            _mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(run), mu), bi), zero);
+        detail::max_into8(o + col, mk, y);
+      });
 }
 
 template <int RT, int NV>
@@ -298,11 +291,7 @@ void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
       const __m256 s = _mm256_min_ps(_mm256_mul_ps(_mm256_max_ps(v, zero), vinv), top);
       store8_u8(row + c, _mm256_cvtps_epi32(s));
     }
-    for (; c < c0; ++c) {
-      float v = p[c] - ct[c];
-      v = v > 0.f ? v : 0.f;
-      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
-    }
+    for (; c < c0; ++c) row[c] = gathered_code(p[c], ct[c], inv);
     for (; c < ld; ++c) row[c] = 0;
   }
 }
@@ -352,11 +341,7 @@ void gather8_512(const float* pt, const float* ct, Index c0, Index ld, const Ind
       _mm_storeu_si128(reinterpret_cast<__m128i*>(row + c),
                        _mm512_cvtusepi32_epi8(_mm512_cvtps_epi32(s)));
     }
-    for (; c < c0; ++c) {
-      float v = p[c] - ct[c];
-      v = v > 0.f ? v : 0.f;
-      row[c] = static_cast<std::uint8_t>(rint_clamped(v * inv));
-    }
+    for (; c < c0; ++c) row[c] = gathered_code(p[c], ct[c], inv);
     for (; c < ld; ++c) row[c] = 0;
   }
 }
@@ -392,24 +377,15 @@ void tile8_vnni(const Tile8& t, Index pstride) {
       const __mmask16 mk = left >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << left) - 1);
       const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p);
       const __m512 bi = _mm512_loadu_ps(t.bias + 16 * p);
-      auto emit = [&](float* o, __m512i run) {
-        const __m512 y =
-            _mm512_max_ps(_mm512_add_ps(_mm512_mul_ps(_mm512_cvtepi32_ps(run), mu), bi), zero);
-        float* dst = o + 16 * p;
-        _mm512_mask_storeu_ps(dst, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, dst), y));
-      };
-      float* cur = t.orow[0];
-      __m512i run = acc[0][p];
-      for (int r = 1; r < RT; ++r) {
-        if (t.orow[r] == cur) {
-          run = _mm512_max_epi32(run, acc[r][p]);
-        } else {
-          emit(cur, run);
-          cur = t.orow[r];
-          run = acc[r][p];
-        }
-      }
-      emit(cur, run);
+      detail::for_runs(
+          t.orow, &acc[0][p], NP, RT,
+          [](__m512i a, __m512i b) { return _mm512_max_epi32(a, b); },
+          [&](float* o, __m512i run) {
+            const __m512 y = _mm512_max_ps(
+                _mm512_add_ps(_mm512_mul_ps(_mm512_cvtepi32_ps(run), mu), bi), zero);
+            float* dst = o + 16 * p;
+            _mm512_mask_storeu_ps(dst, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, dst), y));
+          });
     }
     return;
   }
