@@ -79,6 +79,9 @@ class DenseStage:
     # and reg layers: all on non-negative rows too, but little time, and in int8 they moved the
     # boxes (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
     INT8_BLOCKS = ("agg", "shared")
+    HEAD_BLOCKS = ("shared", "cls", "reg")
+    PRE_BLOCKS = ("pre",)
+    HOISTED = ("next", "head_pt")  # on [xyz, features]
 
     @staticmethod
     def int8_calibrated(plan) -> Dict[str, str]:
@@ -89,9 +92,6 @@ class DenseStage:
         moved by up to -2.8 on the shipped model; without them by none beyond -0.33,
         benchmarks/README.md)."""
         return {plan.layers[-1].graphs.post: "agg", plan.head.graphs.post: "shared"}
-    HEAD_BLOCKS = ("shared", "cls", "reg")
-    PRE_BLOCKS = ("pre",)
-    HOISTED = ("next", "head_pt")  # on [xyz, features]
 
     def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
                  n_scales: int, plan, bf16: bool, manifest_path: str,

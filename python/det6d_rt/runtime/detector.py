@@ -224,9 +224,10 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``; the per-centre layers after each pool in bf16 where the bf16
-        kernel runs, else fp32: ``DENSE_BF16_IN_INT8``), ``"bf16"`` (the fused MLPs with bf16 rows and weights and
-        float32 sums on the AMX tile unit, or by AVX512-BF16 instructions on CPUs without one
+        int32 sums; ``det6d/mlp.h``; the per-centre layers after the last sampling too where the
+        calibration has their scales, as the shipped model's has, and the other per-centre layers
+        in bf16 where the bf16 kernel runs, else fp32: ``DENSE_BF16_IN_INT8``), ``"bf16"`` (the
+        fused MLPs with bf16 rows and weights and float32 sums on the AMX tile unit, or by AVX512-BF16 instructions on CPUs without one
         (AMD Zen 4 / 5), and so the per-centre layers after each pool, from
         ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of hoisted terms stay fp32); no
         calibration; fp32 with a RuntimeWarning on a CPU with neither) or ``"auto"`` (the
