@@ -180,15 +180,11 @@ void tile_avx512(const Tile& t) {
   for (int v = 0; v < NV; ++v) {
     const int left = t.ncols - v * kLanes;
     if (left <= 0) break;
-    const __mmask16 mk =
-        left >= kLanes ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << left) - 1u);
+    const __mmask16 mk = detail::mask16(left);
     // out starts at 0 for every centre, so max(out, acc) is also the ReLU.
     detail::for_runs(
         t.orow, &acc[0][v], NV, RT, [](__m512 a, __m512 b) { return _mm512_max_ps(a, b); },
-        [&](float* o, __m512 run) {
-          o += v * kLanes;
-          _mm512_mask_storeu_ps(o, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, o), run));
-        });
+        [&](float* o, __m512 run) { detail::max_into16(o + v * kLanes, mk, run); });
   }
 }
 
@@ -583,8 +579,7 @@ void direct_block_avx512(const DenseInput& x, const PackedLayer& p, bool relu,
         for (int r = 0; r < R; ++r) acc[r] = _mm512_fmadd_ps(_mm512_set1_ps(xr[r][k]), wv, acc[r]);
       }
       const Index c = p.col0[q] + v * kLanes, left = p.cout - c;
-      const __mmask16 mk = left >= kLanes ? static_cast<__mmask16>(0xFFFF)
-                                          : static_cast<__mmask16>((1u << left) - 1u);
+      const __mmask16 mk = detail::mask16(left);
       const RunCol& rc = cols[static_cast<size_t>(c / kLanes)];
       for (int r = 0; r < R; ++r) {
         _mm512_mask_storeu_ps(rc.out + (i + r) * rc.ld + rc.col, mk,

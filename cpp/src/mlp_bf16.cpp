@@ -208,9 +208,7 @@ void epilogue_hidden(const float* scratch, int rows, const float* bias, std::uin
 // first `left` (<= 32) columns; rows of one centre are consecutive, pooled in registers.
 void epilogue_pool(const float* scratch, int rows, const float* bias, float* const* orow,
                    Index col, int left) {
-  const __mmask16 m0 = static_cast<__mmask16>(left >= 16 ? 0xffff : (1u << left) - 1u);
-  const __mmask16 m1 =
-      static_cast<__mmask16>(left >= 32 ? 0xffff : left <= 16 ? 0 : (1u << (left - 16)) - 1u);
+  const __mmask16 m0 = detail::mask16(left), m1 = detail::mask16(left - 16);
   const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
   const __m512 zero = _mm512_setzero_ps();
   float* cur = nullptr;
@@ -225,19 +223,16 @@ void epilogue_pool(const float* scratch, int rows, const float* bias, float* con
       continue;
     }
     if (cur != nullptr) {
-      _mm512_mask_storeu_ps(cur + col, m0,
-                            _mm512_max_ps(_mm512_maskz_loadu_ps(m0, cur + col), run0));
-      _mm512_mask_storeu_ps(cur + col + 16, m1,
-                            _mm512_max_ps(_mm512_maskz_loadu_ps(m1, cur + col + 16), run1));
+      detail::max_into16(cur + col, m0, run0);
+      detail::max_into16(cur + col + 16, m1, run1);
     }
     cur = orow[r];
     run0 = v0;
     run1 = v1;
   }
   if (cur != nullptr) {
-    _mm512_mask_storeu_ps(cur + col, m0, _mm512_max_ps(_mm512_maskz_loadu_ps(m0, cur + col), run0));
-    _mm512_mask_storeu_ps(cur + col + 16, m1,
-                          _mm512_max_ps(_mm512_maskz_loadu_ps(m1, cur + col + 16), run1));
+    detail::max_into16(cur + col, m0, run0);
+    detail::max_into16(cur + col + 16, m1, run1);
   }
 }
 
@@ -245,9 +240,7 @@ void epilogue_pool(const float* scratch, int rows, const float* bias, float* con
 // their output rows' column col, the first `left` (<= 32) columns.
 void epilogue_store(const float* scratch, int rows, const float* bias, float* const* orow,
                     Index col, int left, bool relu) {
-  const __mmask16 m0 = static_cast<__mmask16>(left >= 16 ? 0xffff : (1u << left) - 1u);
-  const __mmask16 m1 =
-      static_cast<__mmask16>(left >= 32 ? 0xffff : left <= 16 ? 0 : (1u << (left - 16)) - 1u);
+  const __mmask16 m0 = detail::mask16(left), m1 = detail::mask16(left - 16);
   const __m512 b0 = _mm512_loadu_ps(bias), b1 = _mm512_loadu_ps(bias + 16);
   const __m512 zero = _mm512_setzero_ps();
   for (int r = 0; r < rows; ++r) {
@@ -282,7 +275,7 @@ void prefix_add(float* scratch, int rows, const float* xf, Index k32, const floa
 void convert16_avx512(const float* x, Index c0, std::uint16_t* row) {
   for (Index c = 0; c < c0; c += 16) {
     const Index left = std::min<Index>(16, c0 - c);
-    const __mmask16 mk = static_cast<__mmask16>(left == 16 ? 0xffff : (1u << left) - 1u);
+    const __mmask16 mk = detail::mask16(left);
     _mm256_mask_storeu_epi16(row + c, mk, (__m256i)_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(mk, x + c)));
   }
 }
@@ -297,7 +290,7 @@ void gather16_avx512(const float* pt, const float* ct, Index c0, Index ld, const
     std::uint16_t* row = x + r * ld;
     for (Index c = 0; c < c0; c += 16) {
       const Index left = std::min<Index>(16, c0 - c);
-      const __mmask16 mk = static_cast<__mmask16>(left == 16 ? 0xffff : (1u << left) - 1u);
+      const __mmask16 mk = detail::mask16(left);
       const __m512 v = _mm512_max_ps(
           _mm512_sub_ps(_mm512_maskz_loadu_ps(mk, p + c), _mm512_maskz_loadu_ps(mk, ct + c)),
           zero);

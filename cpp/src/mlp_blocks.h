@@ -115,6 +115,19 @@ __attribute__((always_inline)) inline void pool_runs8(float* const* orow, const 
       orow, vals, stride, rows, [](__m256 a, __m256 b) { return _mm256_max_ps(a, b); },
       [&](float* o, __m256 run) { max_into8(o + col, mk, run); });
 }
+
+// The 16-lane (AVX-512) counterparts: the mask of the first `left` of 16 columns (none for
+// left <= 0) and the masked max of a pooled run into its output row.
+#pragma GCC target("avx512f")
+__attribute__((always_inline)) inline __mmask16 mask16(Index left) {
+  return left >= 16 ? static_cast<__mmask16>(0xFFFF)
+                    : left <= 0 ? static_cast<__mmask16>(0)
+                                : static_cast<__mmask16>((1u << left) - 1u);
+}
+
+__attribute__((always_inline)) inline void max_into16(float* o, __mmask16 mk, __m512 run) {
+  _mm512_mask_storeu_ps(o, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, o), run));
+}
 #pragma GCC pop_options
 #endif
 

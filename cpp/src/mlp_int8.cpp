@@ -374,7 +374,7 @@ void tile8_vnni(const Tile8& t, Index pstride) {
     for (int p = 0; p < NP; ++p) {
       const int left = t.ncols - 16 * p;
       if (left <= 0) break;
-      const __mmask16 mk = left >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << left) - 1);
+      const __mmask16 mk = detail::mask16(left);
       const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p);
       const __m512 bi = _mm512_loadu_ps(t.bias + 16 * p);
       detail::for_runs(
@@ -383,8 +383,7 @@ void tile8_vnni(const Tile8& t, Index pstride) {
           [&](float* o, __m512i run) {
             const __m512 y = _mm512_max_ps(
                 _mm512_add_ps(_mm512_mul_ps(_mm512_cvtepi32_ps(run), mu), bi), zero);
-            float* dst = o + 16 * p;
-            _mm512_mask_storeu_ps(dst, mk, _mm512_max_ps(_mm512_maskz_loadu_ps(mk, dst), y));
+            detail::max_into16(o + 16 * p, mk, y);
           });
     }
     return;
