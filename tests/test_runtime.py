@@ -371,8 +371,11 @@ print('ok', len(r))
 
 def test_retain_malloc_keeps_frames_from_faulting_pages_in():
     """Detector(retain_malloc=True) (the default) sets glibc to keep freed memory: after warm-up a
-    frame faults almost no page in; with False the frame's MB-sized arrays fault theirs in again
-    (glibc's dynamic thresholds trim and regrow the heap). The shipped model (fused-only: its
+    frame faults almost no page in. Against glibc's default 128 KiB mmap threshold, the frame's
+    MB-sized arrays are fresh mmaps that fault their pages in again, every frame. The False arm
+    pins that threshold: left alone, glibc raises it dynamically after the first frees, and whether
+    the heap is then trimmed and regrown depends on the run (usually ~2 000-2 600 faults a frame;
+    one CI run saw 0, which made an unpinned comparison flaky). The shipped model (fused-only: its
     dense stages return numpy arrays; a test artifact's graphs allocate in onnxruntime's arena).
     Child processes: the setting is process-wide."""
     code = """
@@ -383,6 +386,8 @@ try:
     ctypes.CDLL('libc.so.6').mallopt
 except (OSError, AttributeError):
     print('noglibc'); sys.exit(0)
+if sys.argv[1] == '0':
+    ctypes.CDLL('libc.so.6').mallopt(-3, 128 << 10)  # M_MMAP_THRESHOLD: the static default
 det = Detector('det6d_car_sim', num_threads=2, retain_malloc=sys.argv[1] == '1')
 rng = np.random.default_rng(0)
 pts = rng.uniform([0, -40, -2, 0], [70, 40, 1, 1], (60000, 4)).astype(np.float32)
