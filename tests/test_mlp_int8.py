@@ -143,12 +143,20 @@ def test_close_to_fp32_with_calibrated_scales():
     assert err > 0  # it is quantised
 
 
-def test_non_finite_rows_become_zero_at_the_relu():
+@pytest.mark.parametrize("widths", [(9, 12), (40, 24, 16)])
+def test_non_finite_rows_become_zero_at_the_relu(widths):
+    """NaN -> code 0, +inf -> 127, -inf -> 0: in a vector step of 8 channels and a scalar tail
+    (9 wide), and in the AVX2 gather's 16-channel steps and its 8-channel step (40 wide)."""
     rng = np.random.default_rng(8)
-    pt, ct, idx, cnt, ws, bs = make_case(rng, widths=(9, 12))
+    pt, ct, idx, cnt, ws, bs = make_case(rng, widths=widths)
     pt[idx[1, 0], 2] = np.nan
     pt[idx[1, 1], 3] = np.inf
-    scales = np.array([0.05], F)
+    c = widths[0] - 1
+    cnt[2] = idx.shape[1]
+    pt[idx[2, 0], c] = np.nan
+    pt[idx[2, 1], c - 1] = -np.inf
+    pt[idx[2, 1], c - 12] = np.nan
+    scales = np.full(len(ws), 0.05, F)
     got = ops.mlp_max_hoisted(pt, ct, idx, cnt, ops.pack_mlp_int8(ws, bs, scales))
     np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
     assert np.all(np.isfinite(got))

@@ -174,13 +174,25 @@ void gather8_scalar(const float* pt, const float* ct, Index c0, Index ld,
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
 
-// 8 int32 in [0, 127] -> 8 bytes at dst.
-inline void store8_u8(std::uint8_t* dst, __m256i q) {
-  const __m256i pick = _mm256_setr_epi8(0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
-                                        -1, 0, 4, 8, 12, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1,
-                                        -1, -1);
-  const __m256i b = _mm256_shuffle_epi8(q, pick);  // lane 0: q0..q3 in dword 0, lane 1: q4..q7
-  const __m256i d = _mm256_permutevar8x32_epi32(b, _mm256_setr_epi32(0, 4, 1, 1, 1, 1, 1, 1));
+// u7 codes of scaled values s (s = v * inv with v the value before the relu): min(top, s) keeps a
+// NaN (the second operand), which converts to INT_MIN; the signed then unsigned saturating packs
+// below send it and every negative code to 0 and keep [0, 127] as is — so the relu need not run
+// first, and the codes are those of the relu'd value to the bit (gathered_code, tile8_scalar).
+inline __m256i codes8(__m256 s, __m256 top) { return _mm256_cvtps_epi32(_mm256_min_ps(top, s)); }
+
+// 16 codes (a: 8 columns, b: the next 8) -> 16 bytes at dst.
+inline void store16_codes(std::uint8_t* dst, __m256i a, __m256i b) {
+  const __m256i w = _mm256_packs_epi32(a, b);   // int16; lane 0: a0-3 b0-3, lane 1: a4-7 b4-7
+  const __m256i u = _mm256_packus_epi16(w, w);  // u8; dwords 0, 4, 1, 5: a0-3, a4-7, b0-3, b4-7
+  const __m256i d = _mm256_permutevar8x32_epi32(u, _mm256_setr_epi32(0, 4, 1, 5, 0, 4, 1, 5));
+  _mm_storeu_si128(reinterpret_cast<__m128i*>(dst), _mm256_castsi256_si128(d));
+}
+
+// 8 codes -> 8 bytes at dst.
+inline void store8_codes(std::uint8_t* dst, __m256i a) {
+  const __m256i w = _mm256_packs_epi32(a, a);
+  const __m256i u = _mm256_packus_epi16(w, w);  // dwords 0 and 4: a0-3, a4-7
+  const __m256i d = _mm256_permutevar8x32_epi32(u, _mm256_setr_epi32(0, 4, 0, 4, 0, 4, 0, 4));
   _mm_storel_epi64(reinterpret_cast<__m128i*>(dst), _mm256_castsi256_si128(d));
 }
 
@@ -234,7 +246,6 @@ void tile8_avx2(const Tile8& t) {
       }
     }
   }
-  const __m256 zero = _mm256_setzero_ps();
   if (t.orow != nullptr) {
     for (int v = 0; v < NV; ++v) {
       const int left = t.ncols - v * kGroup;
@@ -244,20 +255,23 @@ void tile8_avx2(const Tile8& t) {
     }
     return;
   }
-  __m256 y[RT][NV];
+  // the hidden layer's codes of relu(acc * mult + bias) / s_next, the relu left to codes8's packs
+  const __m256 inv = _mm256_set1_ps(t.inv), top = _mm256_set1_ps(kActMax);
+  __m256i q[RT][NV];
   for (int v = 0; v < NV; ++v) {
     const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup);
     const __m256 bi = _mm256_loadu_ps(t.bias + v * kGroup);
     for (int r = 0; r < RT; ++r) {
-      const __m256 prod = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), mu);
-      y[r][v] = _mm256_max_ps(_mm256_add_ps(prod, bi), zero);  // NaN -> 0 (second operand)
+      const __m256 y = _mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), mu), bi);
+      q[r][v] = codes8(_mm256_mul_ps(y, inv), top);
     }
   }
-  const __m256 inv = _mm256_set1_ps(t.inv), top = _mm256_set1_ps(kActMax);
   for (int r = 0; r < RT; ++r) {
-    for (int v = 0; v < NV; ++v) {
-      const __m256 s = _mm256_min_ps(_mm256_mul_ps(y[r][v], inv), top);
-      store8_u8(t.y + r * t.ldy + v * kGroup, _mm256_cvtps_epi32(s));
+    std::uint8_t* dst = t.y + r * t.ldy;
+    if constexpr (NV == 2) {
+      store16_codes(dst, q[r][0], q[r][1]);
+    } else {
+      store8_codes(dst, q[r][0]);
     }
   }
 }
@@ -277,19 +291,24 @@ void tile8_run_avx2(const Tile8& t, int rows, int groups) {
   (groups == 1 ? pick_rows<1>(rows) : pick_rows<2>(rows))(t);
 }
 
+// The codes of relu(p - c) * inv, 16 channels a step where 16 remain (codes8: the relu is the
+// packs' saturation).
 void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
                   const Index* idx, Index cnt, float inv, std::uint8_t* x) {
-  const __m256 zero = _mm256_setzero_ps(), vinv = _mm256_set1_ps(inv),
-               top = _mm256_set1_ps(kActMax);
+  const __m256 vinv = _mm256_set1_ps(inv), top = _mm256_set1_ps(kActMax);
+  auto codes = [&](const float* p, Index c) {
+    return codes8(_mm256_mul_ps(_mm256_sub_ps(_mm256_loadu_ps(p + c), _mm256_loadu_ps(ct + c)),
+                                vinv), top);
+  };
   for (Index r = 0; r < cnt; ++r) {
     if (r + 4 < cnt) __builtin_prefetch(pt + idx[r + 4] * c0);
     const float* p = pt + idx[r] * c0;
     std::uint8_t* row = x + r * ld;
     Index c = 0;
-    for (; c + kGroup <= c0; c += kGroup) {
-      const __m256 v = _mm256_sub_ps(_mm256_loadu_ps(p + c), _mm256_loadu_ps(ct + c));
-      const __m256 s = _mm256_min_ps(_mm256_mul_ps(_mm256_max_ps(v, zero), vinv), top);
-      store8_u8(row + c, _mm256_cvtps_epi32(s));
+    for (; c + 2 * kGroup <= c0; c += 2 * kGroup) store16_codes(row + c, codes(p, c), codes(p, c + kGroup));
+    if (c + kGroup <= c0) {
+      store8_codes(row + c, codes(p, c));
+      c += kGroup;
     }
     for (; c < c0; ++c) row[c] = gathered_code(p[c], ct[c], inv);
     for (; c < ld; ++c) row[c] = 0;
