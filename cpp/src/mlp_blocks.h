@@ -101,6 +101,11 @@ __attribute__((always_inline)) inline void for_runs(float* const* orow, const V*
 // a target region, not per-function attributes: the lambdas given to for_runs need AVX2 too
 #pragma GCC push_options
 #pragma GCC target("avx2")
+// The mask of the first `left` of 8 int32 / float lanes (none for left <= 0).
+__attribute__((always_inline)) inline __m256i mask8(int left) {
+  return _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+}
+
 __attribute__((always_inline)) inline void max_into8(float* o, __m256i mk, __m256 run) {
   _mm256_maskstore_ps(o, mk, _mm256_max_ps(_mm256_maskload_ps(o, mk), run));
 }
@@ -109,8 +114,7 @@ __attribute__((always_inline)) inline void max_into8(float* o, __m256i mk, __m25
 // output rows at column `col`, `left` of the 8 columns valid (for_runs).
 __attribute__((always_inline)) inline void pool_runs8(float* const* orow, const __m256* vals,
                                                      int stride, int rows, Index col, int left) {
-  const __m256i mk =
-      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  const __m256i mk = mask8(left);
   for_runs(
       orow, vals, stride, rows, [](__m256 a, __m256 b) { return _mm256_max_ps(a, b); },
       [&](float* o, __m256 run) { max_into8(o + col, mk, run); });

@@ -209,8 +209,7 @@ inline __m256i bcast4(const std::uint8_t* p) {
 // (rows of one centre in earlier tiles; it starts at 0). `left` of the 8 columns are valid.
 inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, int rows, Index col,
                            int left, __m256 mu, __m256 bi) {
-  const __m256i mk =
-      _mm256_cmpgt_epi32(_mm256_set1_epi32(left), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  const __m256i mk = detail::mask8(left);
   const __m256 zero = _mm256_setzero_ps();
   detail::for_runs(
       orow, acc, stride, rows, [](__m256i a, __m256i b) { return _mm256_max_epi32(a, b); },
@@ -305,7 +304,9 @@ void gather8_avx2(const float* pt, const float* ct, Index c0, Index ld,
     const float* p = pt + idx[r] * c0;
     std::uint8_t* row = x + r * ld;
     Index c = 0;
-    for (; c + 2 * kGroup <= c0; c += 2 * kGroup) store16_codes(row + c, codes(p, c), codes(p, c + kGroup));
+    for (; c + 2 * kGroup <= c0; c += 2 * kGroup) {
+      store16_codes(row + c, codes(p, c), codes(p, c + kGroup));
+    }
     if (c + kGroup <= c0) {
       store8_codes(row + c, codes(p, c));
       c += kGroup;
@@ -343,8 +344,9 @@ inline __m512i bcast4_512(const std::uint8_t* p) {
   return _mm512_set1_epi32(v);
 }
 
-// gather8_avx2 on 16 channels per step (the same operations, so the same codes): the narrow SA
-// layers spend about a third of their int8 time gathering and quantising rows.
+// gather8_avx2's codes, 16 channels per step: the narrow SA layers spend about a third of their
+// int8 time gathering and quantising rows. The relu runs here before the scaling: vpmovusdb
+// saturates as unsigned, so a negative code would become 255, not 0 (AVX2's signed packs give 0).
 void gather8_512(const float* pt, const float* ct, Index c0, Index ld, const Index* idx,
                  Index cnt, float inv, std::uint8_t* x) {
   const __m512 zero = _mm512_setzero_ps(), vinv = _mm512_set1_ps(inv),

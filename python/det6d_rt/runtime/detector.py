@@ -227,13 +227,13 @@ class Detector:
         int32 sums; ``det6d/mlp.h``; the per-centre layers after the last sampling too where the
         calibration has their scales, as the shipped model's has, and the other per-centre layers
         in bf16 where the bf16 kernel runs, else fp32: ``DENSE_BF16_IN_INT8``), ``"bf16"`` (the
-        fused MLPs with bf16 rows and weights and float32 sums on the AMX tile unit, or by AVX512-BF16 instructions on CPUs without one
-        (AMD Zen 4 / 5), and so the per-centre layers after each pool, from
-        ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of hoisted terms stay fp32); no
-        calibration; fp32 with a RuntimeWarning on a CPU with neither) or ``"auto"`` (the
-        fastest mode measured: bf16 where the AMX kernel
-        runs; else int8 where the artifact has a calibration and the int8 kernel is AVX512-VNNI,
-        or AVX2 on a CPU whose fp32 kernels are AVX2 too; else fp32).
+        fused MLPs with bf16 rows and weights and float32 sums on the AMX tile unit, or by
+        AVX512-BF16 instructions on CPUs without one (AMD Zen 4 / 5), and so the per-centre
+        layers after each pool, from ``mlp_weights.dense`` (runtime/dense.py; the xyz channels of
+        hoisted terms stay fp32); no calibration; fp32 with a RuntimeWarning on a CPU with
+        neither) or ``"auto"`` (the fastest mode measured: bf16 where the AMX kernel runs; else
+        int8 where the artifact has a calibration and the int8 kernel is AVX512-VNNI, or AVX2 on
+        a CPU whose fp32 kernels are AVX2 too; else fp32).
         ``int8`` needs ``int8_calibration.json`` (``det6d-rt calibrate``); on a CPU without AVX2 it
         falls back to fp32 with a RuntimeWarning. ``Detector.precision`` and
         ``Detections.precision`` say what ran.
