@@ -9,7 +9,9 @@ its ratio to the FMA rate of the same round and vector width:
 
 - ``fma_ymm`` / ``fma_zmm``: the fp32 kernels' step (8 / 16 products per instruction);
 - ``int8_avx2``: the AVX2 int8 kernel's step (2 vpmaddubsw + vpaddw + vpmaddwd + vpaddd per 64
-  products; ``cpp/src/mlp_int8.cpp``); ``vpdpbusd_ymm_vex``: AVX-VNNI on ymm, for comparison;
+  products; ``cpp/src/mlp_int8.cpp``) and ``int8_avx2_short``, its short form for rows of small
+  codes (the int16 pair sums accumulated in int16 over 8 octets, then widened: 4.25 instructions
+  per 64 products); ``vpdpbusd_ymm_vex``: AVX-VNNI on ymm, for comparison;
 - ``vpdpbusd_zmm``: the AVX512-VNNI int8 kernel's step; ``vdpbf16ps_zmm``: the AVX512-BF16 kernel's.
 
 Kernels the CPU lacks are skipped (AMX is not measured here). Why it matters: where a kernel runs at
@@ -37,7 +39,8 @@ from harness import cpu_name, print_table, write_json  # noqa: E402
 
 SOURCE = Path(__file__).resolve().parent / "isa_rates.cpp"
 # the FMA rate each kernel is compared with (same vector width)
-BASELINE = {"fma_ymm": "fma_ymm", "int8_avx2": "fma_ymm", "vpdpbusd_ymm_vex": "fma_ymm",
+BASELINE = {"fma_ymm": "fma_ymm", "int8_avx2": "fma_ymm", "int8_avx2_short": "fma_ymm",
+            "vpdpbusd_ymm_vex": "fma_ymm",
             "fma_zmm": "fma_zmm", "vpdpbusd_zmm": "fma_zmm", "vdpbf16ps_zmm": "fma_zmm"}
 
 

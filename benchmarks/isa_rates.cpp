@@ -69,6 +69,39 @@ __attribute__((target("avx2"))) double int8_avx2(long iters) {
   return r;
 }
 
+// Its short form (tile8_avx2's sums8_avx2<..., true>, for rows of small codes): the octets' two
+// vpmaddubsw pair sums added in int16 into an int16 accumulator for a block of 8 octets, then one
+// vpmaddwd + vpaddd — 4.25 instructions per 64 products.
+__attribute__((target("avx2"))) double int8_avx2_short(long iters) {
+  __m256i acc[4];
+  for (int i = 0; i < 4; ++i) acc[i] = _mm256_set1_epi32(i);
+  __m256i w0 = _mm256_set1_epi8(3), w1 = _mm256_set1_epi8(5);
+  __m256i b0 = _mm256_set1_epi8(7), b1 = _mm256_set1_epi8(9);
+  const __m256i ones = _mm256_set1_epi16(1);
+  const auto t0 = Clock::now();
+  for (long i = 0; i < iters; i += 8) {
+    __m256i a16[4];
+    for (int r = 0; r < 4; ++r) a16[r] = _mm256_setzero_si256();
+    for (int o = 0; o < 8; ++o) {
+      for (int r = 0; r < 4; ++r) {
+        __asm__ volatile("" : "+x"(b0), "+x"(b1));
+        a16[r] = _mm256_add_epi16(
+            a16[r], _mm256_add_epi16(_mm256_maddubs_epi16(b0, w0), _mm256_maddubs_epi16(b1, w1)));
+        // keeps each row's step in program order: else GCC hoists all 64 vpmaddubsw of a block
+        // ahead of their adds and spills them
+        __asm__ volatile("" : "+x"(a16[r]));
+      }
+      __asm__ volatile("" : "+x"(w0), "+x"(w1));
+    }
+    for (int r = 0; r < 4; ++r) acc[r] = _mm256_add_epi32(acc[r], _mm256_madd_epi16(a16[r], ones));
+  }
+  const double r = gmacs(t0, iters, 4 * 64);
+  int s = 0;
+  for (int i = 0; i < 4; ++i) s += _mm256_extract_epi32(acc[i], 0);
+  g_sink = s;
+  return r;
+}
+
 __attribute__((target("avx512f"))) double fma_zmm(long iters) {
   __m512 acc[12];
   for (int i = 0; i < 12; ++i) acc[i] = _mm512_set1_ps(static_cast<float>(i));
@@ -157,6 +190,7 @@ int main(int argc, char** argv) {
   const Kernel kernels[] = {
       {"fma_ymm", avx2, fma_ymm, 40000000},
       {"int8_avx2", avx2, int8_avx2, 20000000},
+      {"int8_avx2_short", avx2, int8_avx2_short, 20000000},
       {"vpdpbusd_ymm_vex", avx2 && __builtin_cpu_supports("avxvnni"), vpdpbusd_ymm_vex, 20000000},
       {"fma_zmm", avx512, fma_zmm, 40000000},
       {"vpdpbusd_zmm", avx512 && __builtin_cpu_supports("avx512vnni"), vpdpbusd_zmm, 20000000},

@@ -143,6 +143,78 @@ def test_close_to_fp32_with_calibrated_scales():
     assert err > 0  # it is quantised
 
 
+def code_case(rng, codes, widths):
+    """One centre per row of `codes` (integer u7 values, scale 1: the gathered codes are exactly
+    these), layers of `widths`."""
+    m = len(codes)
+    pt = np.asarray(codes, F)
+    ct = np.zeros((m, pt.shape[1]), F)
+    idx = np.arange(m).reshape(m, 1)
+    cnt = np.ones(m, np.int64)
+    ws = [(rng.normal(size=(a, b)) / np.sqrt(a)).astype(F) for a, b in zip(widths, widths[1:])]
+    bs = [(rng.normal(size=b) * 0.1).astype(F) for b in widths[1:]]
+    return pt, ct, idx, cnt, ws, bs
+
+
+def test_small_and_large_code_rows_in_one_block():
+    """The AVX2 kernel's short form (int16 sums over blocks of 64 inputs, for tiles whose rows'
+    half-block code sums are <= 511) next to the long form, in tiles of small-code rows,
+    large-code rows and mixed ones; 200 inputs (three blocks and a partial one), so the layer
+    qualifies, and a narrow second layer that does not. Groups of several rows too (the centres
+    pool over both forms)."""
+    rng = np.random.default_rng(21)
+    small = rng.integers(0, 16, size=(40, 200))    # half-block sums <= 15 * 32 = 480
+    large = rng.integers(60, 128, size=(20, 200))  # half-block sums >= 1920
+    codes = np.concatenate([small[:25], large[:5], small[25:], large[5:]])
+    pt, _, idx, cnt, ws, bs = code_case(rng, codes, (200, 40, 16))
+    groups = rng.integers(0, len(codes), size=(12, 5))
+    gcnt = np.array([5, 3, 1, 5, 4, 2, 5, 5, 1, 3, 5, 0])
+    scales = np.array([1.0, 0.05], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    for i, c in ((idx, cnt), (groups, gcnt)):
+        z = np.zeros((len(c), 200), F)
+        got = ops.mlp_max_hoisted(pt, z, i, c, packed)
+        np.testing.assert_array_equal(got, ref_mlp_int8(pt, z, i, c, ws, bs, scales))
+
+
+def edge_row(total, half, width=136):
+    """Codes 16 (and one remainder) summing to `total` at the inputs k % 4 in {0, 1} (half 0) or
+    {2, 3} (half 1) of the first 64-input block, 7 elsewhere (4 * 7 = 28 per half of the partial
+    block at inputs 128-135, 7 * 32 = 224 per half of the second block)."""
+    r = np.full(width, 7)
+    r[:64] = 0
+    ks = [k for k in range(64) if (k % 4 >= 2) == bool(half)]
+    for j, k in enumerate(ks[: total // 16]):
+        r[k] = 16
+    if total % 16:
+        r[ks[total // 16]] = total % 16
+    return r
+
+
+def test_short_form_bound_is_exact_at_the_int16_edge():
+    """A column whose weights all quantise to +64 (and one to -64): half a 64-input block of codes
+    summing to 511 puts +-32 704 in one int16 lane, inside int16 (short form); 512 puts +-32 768
+    there, whose +32 768 an int16 sum would wrap to -32 768 — those rows must take the long form.
+    With the bound one higher, column 0 of the 512 rows would come out 0 (the wrapped sum is
+    negative) instead of the right 32 768 + 28 * 64 * 2 + ... times mult."""
+    rng = np.random.default_rng(22)
+    rows = [edge_row(t, h) for t, h in ((511, 0), (512, 0), (511, 1), (512, 1), (300, 0), (511, 0))]
+    rows.append(np.full(136, 15))  # every half-block 480: short form throughout
+    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (136, 8))
+    ws[0][:, 0] = 0.5
+    ws[0][:, 1] = -0.25
+    bs[0][:] = 0
+    bs[0][1] = 400.0  # keeps column 1 above the ReLU for the -32 768 rows
+    scales = np.array([1.0], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    wq, sw = packed.weights(0)
+    assert np.all(wq[:, 0] == WMAX) and np.all(wq[:, 1] == -WMAX)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
+    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    acc = int(np.sum(rows[1])) * WMAX
+    assert got[1, 0] == F(F(acc) * F(sw[0])) and acc > 32768  # the 512 row: no wrap
+
+
 @pytest.mark.parametrize("widths", [(9, 12), (40, 24, 16)])
 def test_non_finite_rows_become_zero_at_the_relu(widths):
     """NaN -> code 0, +inf -> 127, -inf -> 0: in a vector step of 8 channels and a scalar tail

@@ -33,6 +33,17 @@ constexpr int kTileRows = 3;    // rows per register tile (3 x 2 groups: 6 accum
 constexpr int kTileRowsVnni = 6;  // AVX512-VNNI: 6 rows x 2 panels of 16 columns: 12 zmm accumulators
 constexpr Index kTargetRows = 96;
 constexpr float kActMax = static_cast<float>(kInt8ActMax);
+// The AVX2 kernel's short form (sums8_avx2): int16 sums over blocks of kShortOctets octets (64
+// inputs). Each int16 lane of a column sums the products of half the block's inputs (those at
+// k % 4 = 0, 1, or at 2, 3: vpmaddubsw pairs adjacent bytes, and the two quads of an octet add
+// lane by lane), so a lane stays inside int16 when each half's codes sum to <= kShortSum:
+// 64 * 511 = 32 704. Post-ReLU codes are mostly small enough (KITTI 000001: 93-100 % of the
+// head's 3-row tiles; fits_short_avx2 checks every row). Layers of fewer than kShortMinIn inputs
+// keep the long form: there the check and the form's set-up cost more than they save (SA layer
+// 0's 16- and 32-wide layers ran 20-28 % slower in it, SA layer 1's 64-wide ones 5-15 %).
+constexpr Index kShortOctets = 8;
+constexpr int kShortSum = 32767 / kInt8WeightMax;  // 511
+constexpr Index kShortMinIn = 128;
 
 using detail::AlignedBuffer;
 using detail::round_up;
@@ -220,31 +231,69 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
       });
 }
 
-template <int RT, int NV>
+// The tile's sums. Long form: per octet, two u8 x s8 pair sums per int16 lane added in int16
+// (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions per
+// 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are added in int16
+// for a block of kShortOctets octets, and widened once per block — four instructions and a
+// fraction; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's true
+// block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the exact dot
+// products. The weights are memory operands: held in registers they pushed the 4 x 2
+// accumulators out to the stack.
+template <int RT, int NV, bool Short>
+inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
+  const __m256i ones = _mm256_set1_epi16(1);
+  const std::int8_t* w = t.w;
+  auto pair_sums = [](int v, __m256i b0, __m256i b1, const std::int8_t* wo) {
+    return _mm256_add_epi16(
+        _mm256_maddubs_epi16(b0, _mm256_load_si256(reinterpret_cast<const __m256i*>(wo + v * 32))),
+        _mm256_maddubs_epi16(b1, _mm256_load_si256(
+                                     reinterpret_cast<const __m256i*>(wo + (NV + v) * 32))));
+  };
+  if constexpr (!Short) {
+#pragma GCC unroll 2
+    for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
+      for (int r = 0; r < RT; ++r) {
+        const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
+        const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
+        for (int v = 0; v < NV; ++v) {
+          acc[r][v] = _mm256_add_epi32(acc[r][v],
+                                       _mm256_madd_epi16(pair_sums(v, b0, b1, w), ones));
+        }
+      }
+    }
+  } else {
+    for (Index o0 = 0; o0 < t.octets; o0 += kShortOctets) {
+      const Index n = std::min<Index>(kShortOctets, t.octets - o0);
+      __m256i a16[RT][NV];
+      for (int r = 0; r < RT; ++r) {
+        for (int v = 0; v < NV; ++v) a16[r][v] = _mm256_setzero_si256();
+      }
+#pragma GCC unroll 8
+      for (Index j = 0; j < n; ++j, w += 64 * NV) {
+        for (int r = 0; r < RT; ++r) {
+          const std::uint8_t* x = t.x + r * t.ldx + 8 * (o0 + j);
+          const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
+          for (int v = 0; v < NV; ++v) {
+            a16[r][v] = _mm256_add_epi16(a16[r][v], pair_sums(v, b0, b1, w));
+          }
+        }
+      }
+      for (int r = 0; r < RT; ++r) {
+        for (int v = 0; v < NV; ++v) {
+          acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(a16[r][v], ones));
+        }
+      }
+    }
+  }
+}
+
+template <int RT, int NV, bool Short>
 void tile8_avx2(const Tile8& t) {
   __m256i acc[RT][NV];
   for (int r = 0; r < RT; ++r) {
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_setzero_si256();
   }
-  const __m256i ones = _mm256_set1_epi16(1);
-  const std::int8_t* w = t.w;
-#pragma GCC unroll 2
-  for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
-    for (int r = 0; r < RT; ++r) {
-      const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
-      const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
-      for (int v = 0; v < NV; ++v) {
-        // two u8 x s8 pair sums per int16 lane, added in int16 (<= 4 * 127 * 64: no saturation);
-        // the weights are memory operands: held in registers they pushed the 4 x 2 accumulators
-        // out to the stack
-        const __m256i s = _mm256_add_epi16(
-            _mm256_maddubs_epi16(b0, _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32))),
-            _mm256_maddubs_epi16(b1, _mm256_load_si256(
-                                         reinterpret_cast<const __m256i*>(w + (NV + v) * 32))));
-        acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(s, ones));
-      }
-    }
-  }
+  sums8_avx2<RT, NV, Short>(t, acc);
   if (t.orow != nullptr) {
     for (int v = 0; v < NV; ++v) {
       const int left = t.ncols - v * kGroup;
@@ -277,17 +326,49 @@ void tile8_avx2(const Tile8& t) {
 
 using Tile8Fn = void (*)(const Tile8&);
 
-template <int NV>
+template <int NV, bool Short>
 Tile8Fn pick_rows(int rows) {
   switch (rows) {
-    case 1: return &tile8_avx2<1, NV>;
-    case 2: return &tile8_avx2<2, NV>;
-    default: return &tile8_avx2<3, NV>;
+    case 1: return &tile8_avx2<1, NV, Short>;
+    case 2: return &tile8_avx2<2, NV, Short>;
+    default: return &tile8_avx2<3, NV, Short>;
   }
 }
 
-void tile8_run_avx2(const Tile8& t, int rows, int groups) {
-  (groups == 1 ? pick_rows<1>(rows) : pick_rows<2>(rows))(t);
+void tile8_run_avx2(const Tile8& t, int rows, int groups, bool short_form) {
+  if (short_form) {
+    (groups == 1 ? pick_rows<1, true>(rows) : pick_rows<2, true>(rows))(t);
+  } else {
+    (groups == 1 ? pick_rows<1, false>(rows) : pick_rows<2, false>(rows))(t);
+  }
+}
+
+// fits_short for one row of `octets` octets of codes: per block of kShortOctets octets, the sums
+// of its codes at k % 4 = 0, 1 and at k % 4 = 2, 3 (vpsadbw adds eight bytes into each 64-bit
+// lane: of the row, and of the row with the second kind masked out) against kShortSum.
+bool fits_short_avx2(const std::uint8_t* x, Index octets) {
+  const __m256i zero = _mm256_setzero_si256();
+  const __m256i first = _mm256_set1_epi32(0x0000ffff);  // the bytes at k % 4 = 0, 1
+  auto block_ok = [](__m256i all, __m256i lo) {
+    const __m128i a = _mm_add_epi64(_mm256_castsi256_si128(all), _mm256_extracti128_si256(all, 1));
+    const __m128i l = _mm_add_epi64(_mm256_castsi256_si128(lo), _mm256_extracti128_si256(lo, 1));
+    const long long sa = _mm_cvtsi128_si64(a) + _mm_extract_epi64(a, 1);
+    const long long sl = _mm_cvtsi128_si64(l) + _mm_extract_epi64(l, 1);
+    return sl <= kShortSum && sa - sl <= kShortSum;
+  };
+  Index o = 0;
+  for (; o + kShortOctets <= octets; o += kShortOctets) {
+    __m256i all = zero, lo = zero;
+    for (Index j = 0; j < kShortOctets; j += 4) {
+      const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(x + 8 * (o + j)));
+      all = _mm256_add_epi64(all, _mm256_sad_epu8(v, zero));
+      lo = _mm256_add_epi64(lo, _mm256_sad_epu8(_mm256_and_si256(v, first), zero));
+    }
+    if (!block_ok(all, lo)) return false;
+  }
+  int sums[2] = {0, 0};
+  for (Index k = 8 * o; k < 8 * octets; ++k) sums[(k & 3) >> 1] += x[k];
+  return sums[0] <= kShortSum && sums[1] <= kShortSum;
 }
 
 // The codes of relu(p - c) * inv, 16 channels a step where 16 remain (codes8: the relu is the
@@ -531,6 +612,7 @@ struct Int8Worker {
   bool avx2, vnni;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
+  std::vector<std::uint8_t> fits;  // AVX2: the block rows' fits_short for the layer being run
   // the dense form (mlp_dense): one row of `dense_x` per "centre" (a one-row group, quantised part
   // by part against a zero centre), pooled into its zeroed output row — straight into the output
   // for one output run, else into the block's row of `stage`, copied to the runs after the block
@@ -622,6 +704,14 @@ struct Int8Worker {
       const PackedLayer8& p = layers[l];
       const bool last = l + 1 == layers.size();
       std::uint8_t* hout = hbuf[l & 1].data();
+#ifdef DET6D_MLP8_X86
+      const bool short_ok = avx2 && !vnni && p.cin8 >= kShortMinIn;
+      if (short_ok) {
+        for (Index r = 0; r < rows; ++r) {
+          fits[static_cast<size_t>(r)] = fits_short_avx2(x + r * ldx, p.cin8 / 8) ? 1 : 0;
+        }
+      }
+#endif
       for (size_t q = 0; q < p.groups.size(); ++q) {
         const int g = p.groups[q];
         Tile8 t{};
@@ -656,7 +746,9 @@ struct Int8Worker {
             continue;
           }
           if (avx2) {
-            tile8_run_avx2(t, rt, g);
+            bool all = short_ok;
+            for (int r = 0; r < rt && all; ++r) all = fits[static_cast<size_t>(r0 + r)] != 0;
+            tile8_run_avx2(t, rt, g, all);
             continue;
           }
 #endif
@@ -691,6 +783,7 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
     w.hbuf[0].reset(cap * im.max_ld);
     w.hbuf[1].reset(cap * im.max_ld);
     w.orow.resize(static_cast<size_t>(cap));
+    w.fits.resize(static_cast<size_t>(cap));
   }
   return workers;
 }
