@@ -21,8 +21,9 @@ camera-FOV cropped with ``--calib`` when the model was trained so) or KITTI ``--
 Also times: the PyTorch model forward (``det6d_rt.model``) on the same input and thread count when
 that package is available; a raw ~120k-point scan end to end; the per-neighbour MLPs in the fused
 C++ op (default) vs grouping → onnxruntime → segment max (``fused_mlp="none"``), per SA layer; and
-the onnxruntime spinning variant. Machines here are shared: report medians, and compare variants
-timed in the same run.
+the onnxruntime spinning variant; the default ``hold_pool=True`` against ``hold_pool=False``
+(wall and process CPU time). Machines here are shared: report medians, and compare variants timed
+in the same run.
 """
 
 from __future__ import annotations
@@ -258,6 +259,34 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
     return out
 
 
+def compare_hold(det, artifact, points, threads: int, repeats: int) -> dict:
+    """The default Detector (hold_pool: the C++ pool polls through the frame) against
+    hold_pool=False (workers sleep after ~100 us between calls), interleaved: p50, paired ratio
+    and process CPU time per run of each."""
+    from det6d_rt import Detector
+
+    dets = {"hold": det, "no_hold": Detector(artifact, num_threads=threads, hold_pool=False)}
+    walls = {k: [] for k in dets}
+    cpu = {k: 0.0 for k in dets}
+    for d in dets.values():
+        d.run(points)
+    for _ in range(repeats):
+        for k, d in dets.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            d.run(points)
+            walls[k].append((time.perf_counter() - t0) * 1e3)
+            cpu[k] += (time.process_time() - c0) * 1e3
+    paired = np.asarray(walls["hold"]) / np.asarray(walls["no_hold"])
+    out = {k: {"p50_ms": float(np.median(v)), "cpu_ms_per_run": cpu[k] / repeats}
+           for k, v in walls.items()}
+    out["paired_ratio_hold_vs_no_hold"] = float(np.median(paired))
+    print(f"\npool hold (interleaved, {repeats} runs): hold_pool=True p50 {out['hold']['p50_ms']:.1f} "
+          f"ms, CPU {out['hold']['cpu_ms_per_run']:.0f} ms/run | hold_pool=False "
+          f"{out['no_hold']['p50_ms']:.1f} ms, CPU {out['no_hold']['cpu_ms_per_run']:.0f} ms/run | "
+          f"paired ratio {out['paired_ratio_hold_vs_no_hold']:.3f}")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -273,7 +302,7 @@ def main() -> int:
         help="KITTI frame id to preprocess to 16384 points instead of the case_a input",
     )
     ap.add_argument(
-        "--no-variants", action="store_true", help="skip the ORT-MLP and ORT spinning variants"
+        "--no-variants", action="store_true", help="skip the ORT-MLP, ORT spinning and pool-hold variants"
     )
     ap.add_argument("--model", default=None,
                     help="a trained model: zoo name or artifact folder (see the docstring)")
@@ -511,6 +540,9 @@ def main() -> int:
             "spin_p50_ms": p50["spin"],
             "per_layer": rows,
         }
+
+    if not args.no_variants:
+        result["hold_pool"] = compare_hold(det, artifact, points, args.threads, args.repeats)
 
     if args.precision:
         result["precision"] = compare_precisions(

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import ast
 import re
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import det6d_rt
@@ -59,8 +61,8 @@ def test_ops_all_lists_only_public_functions():
 
     assert all(inspect.isfunction(getattr(ops, n)) for n in ops.__all__)
     assert not {"sampling", "neighbors", "geometry", "annotations"} & set(ops.__all__)
-    # exactly the thread budget and what every public submodule exports
-    want = {"get_num_threads", "set_num_threads"}
+    # exactly the thread budget, the pool hold and what every public submodule exports
+    want = {"get_num_threads", "set_num_threads", "pool_hold", "pool_holds"}
     for info in pkgutil.iter_modules(ops.__path__):
         if not info.name.startswith("_"):
             want |= set(importlib.import_module(f"det6d_rt.ops.{info.name}").__all__)
@@ -108,8 +110,6 @@ def test_thread_budget_rejects_non_integer():
 
 
 def test_compiled_out_buffer_errors_say_what_was_given():
-    import numpy as np
-
     values = np.zeros((4, 3), np.float32)
     offsets = np.array([0, 2, 4], np.int64)
     with pytest.raises(ValueError, match=r"out: expected a C-contiguous float32 array, got dtype "
@@ -159,3 +159,42 @@ print(digest[0] == digest[1])
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split()[-1] == "True"
+
+
+def test_pool_hold_nests_and_keeps_results():
+    """ops.pool_hold counts holds (nested, a release without a hold is ignored), and with the pool
+    held — its workers polling through pauses far longer than the ~100 us budget — 2-thread calls
+    equal the 1-thread results."""
+    assert ops.pool_holds() == 0
+    ops.pool_hold(False)  # nothing held: ignored
+    assert ops.pool_holds() == 0
+    with pytest.raises(TypeError, match="hold: expected a bool, got int"):
+        ops.pool_hold(1)
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-20, 20, (20000, 3)).astype(np.float32)
+    old = ops.get_num_threads()
+    results = []
+    try:
+        for threads, hold in ((1, False), (2, True)):
+            ops.set_num_threads(threads)
+            if hold:
+                ops.pool_hold(True)
+                ops.pool_hold(True)
+                assert ops.pool_holds() == 2
+            out = []
+            for i in range(8):
+                out.append(ops.ball_query(xyz, xyz[i::7], 1.5, 32))
+                time.sleep(0.003 * (i % 2))
+            results.append(out)
+            if hold:
+                ops.pool_hold(False)
+                assert ops.pool_holds() == 1
+                ops.pool_hold(False)
+    finally:
+        while ops.pool_holds():
+            ops.pool_hold(False)
+        ops.set_num_threads(old)
+    assert ops.pool_holds() == 0
+    for (i1, c1), (i2, c2) in zip(*results):
+        np.testing.assert_array_equal(i1, i2)
+        np.testing.assert_array_equal(c1, c2)

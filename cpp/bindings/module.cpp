@@ -23,6 +23,10 @@ PYBIND11_MODULE(_ext, m) {
   m.def("set_num_threads", &det6d::set_num_threads, py::arg("n"),
         "Set the number of threads the C++ ops may use (>= 1).");
   m.def("get_num_threads", &det6d::get_num_threads, "Threads the C++ ops may use.");
+  m.def("pool_hold", &det6d::pool_hold, py::arg("hold"),
+        "True: keep the C++ ops' idle pool workers polling (not sleeping) between calls until the "
+        "matching False (holds nest).");
+  m.def("pool_holds", &det6d::pool_holds, "Pool holds taken and not released.");
   m.def("hardware_threads", &det6d::hardware_threads, "Hardware threads reported by the OS.");
   m.def(
       "cpu_isa", [] { return std::string(det6d::isa_name(det6d::cpu_isa())); },

@@ -91,7 +91,12 @@ inline void cpu_relax() {
 #endif
 }
 
-// Polls `ready()` for up to the spin budget; true when it became true.
+// Holds taken by pool_hold(true) and not yet released: while any is held, the pool's workers
+// poll past the spin budget instead of sleeping (see det6d/parallel.h).
+std::atomic<int> g_holds{0};
+
+// Polls `ready()` for up to the spin budget, or for as long as a hold is taken (DET6D_SPIN_US=0
+// turns both off); true when it became true.
 template <class Ready>
 bool spin_until(Ready ready) {
   const auto budget = spin_budget();
@@ -102,7 +107,10 @@ bool spin_until(Ready ready) {
       if (ready()) return true;
       cpu_relax();
     }
-    if (std::chrono::steady_clock::now() - start > budget) return ready();
+    if (g_holds.load(std::memory_order_relaxed) == 0 &&
+        std::chrono::steady_clock::now() - start > budget) {
+      return ready();
+    }
   }
 }
 
@@ -213,6 +221,18 @@ void run_spawned(const Split& split, const std::function<void(Index, Index)>& fn
 }
 
 }  // namespace
+
+void pool_hold(bool hold) {
+  if (hold) {
+    g_holds.fetch_add(1, std::memory_order_relaxed);
+    return;
+  }
+  int h = g_holds.load(std::memory_order_relaxed);
+  while (h > 0 && !g_holds.compare_exchange_weak(h, h - 1, std::memory_order_relaxed)) {
+  }
+}
+
+int pool_holds() { return g_holds.load(std::memory_order_relaxed); }
 
 void parallel_for(Index n,
                   Index grain,

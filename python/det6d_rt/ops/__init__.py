@@ -63,6 +63,24 @@ def get_num_threads() -> int:
     return int(_ext.get_num_threads())
 
 
+def pool_hold(hold: bool) -> None:
+    """``True``: keep the C++ ops' idle pool workers polling between calls (not sleeping after
+    their ~100 us poll) until the matching ``False``; holds nest, and a release without a hold does
+    nothing. For many parallel calls separated by short serial work, such as a
+    :class:`det6d_rt.Detector` frame (which holds the pool itself, ``hold_pool``): no call then waits
+    for a worker to wake. The polling worker keeps a core busy, so release it before other
+    threads need the cores. ``DET6D_SPIN_US=0`` turns polling off, held or not.
+    """
+    if not isinstance(hold, bool):
+        raise TypeError(f"hold: expected a bool, got {type(hold).__name__}")
+    _ext.pool_hold(hold)
+
+
+def pool_holds() -> int:
+    """Holds taken by :func:`pool_hold` and not released yet (0 when the pool may sleep)."""
+    return int(_ext.pool_holds())
+
+
 # Public functions only: importing a submodule also binds its name (sampling, neighbors, ...) in
 # this package, and `annotations` comes from the __future__ import; neither belongs here.
 __all__ = sorted(

@@ -70,6 +70,8 @@ from .dense import load_dense_stages
 __all__ = ["Detector"]
 
 _F32 = np.float32
+# per thread: whether the frame running on it holds the C++ pool (Detector.hold_pool)
+_FRAME = threading.local()
 
 
 # Input contract of Detector.run (see its docstring). A coordinate beyond 10 km is no LiDAR return
@@ -211,6 +213,12 @@ class Detector:
     seed : seed of the (deterministic) point sampling when a scan does not have exactly the
         network's point count after the crop
     allow_spinning : let onnxruntime's idle workers spin (off by default; see the module docstring)
+    hold_pool : keep the C++ ops' idle pool workers polling, not sleeping, for the whole of a
+        frame (``det6d_rt.ops.pool_hold``; released around every onnxruntime run, so its threads
+        have the cores there): a frame makes ~40 parallel C++ calls separated by Python, often
+        longer than the pool's ~100 us poll, and waking a sleeping worker costs each call tens
+        of microseconds or more (benchmarks/README.md, "Design measurements"). The second core
+        is busy polling while a frame runs; ``False`` for the plain poll-then-sleep
     shared_arena : let all sessions share one process-wide onnxruntime CPU arena (halves peak RSS)
     retain_malloc : set glibc to keep freed memory for reuse, process-wide
         (:func:`det6d_rt._process.retain_malloc`, as ``det6d-train`` does): a frame's 0.1-4 MB
@@ -261,6 +269,7 @@ class Detector:
         *,
         seed: int = 0,
         allow_spinning: bool = False,
+        hold_pool: bool = True,
         shared_arena: bool = True,
         retain_malloc: bool = True,
         verify_checksums: bool = True,
@@ -316,6 +325,7 @@ class Detector:
 
             _retain()
         ops.set_num_threads(self.num_threads)
+        self.hold_pool = bool(hold_pool)
         so = ort.SessionOptions()
         so.intra_op_num_threads = self.num_threads
         so.inter_op_num_threads = 1
@@ -683,7 +693,14 @@ class Detector:
 
     def _ort(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         outs = self._outputs[name]
-        return dict(zip(outs, self._sessions[name].run(outs, feeds)))
+        held = self._held
+        if held:  # onnxruntime's threads get the cores while it runs
+            ops.pool_hold(False)
+        try:
+            return dict(zip(outs, self._sessions[name].run(outs, feeds)))
+        finally:
+            if held:
+                ops.pool_hold(True)
 
     def _run_dense(self, name: str, feeds: Dict[str, np.ndarray]) -> Dict[str, np.ndarray]:
         stage = self._dense.get(name)
@@ -720,7 +737,24 @@ class Detector:
         clock.lap(f"{tag}.pool")
         return pooled, balls, sum(int(o[-1]) for o in offs)
 
+    @property
+    def _held(self) -> bool:
+        """Whether this thread's frame holds the C++ pool (hold_pool, inside _run)."""
+        return getattr(_FRAME, "held", False)
+
     def _run(self, points, *, calib=None, image_shape=None, tap: "_Tap" = None):
+        """preprocess → SA layers → head → decode → NMS, with the C++ pool held (hold_pool)."""
+        if not self.hold_pool or self._held:
+            return self._run_frame(points, calib=calib, image_shape=image_shape, tap=tap)
+        ops.pool_hold(True)
+        _FRAME.held = True
+        try:
+            return self._run_frame(points, calib=calib, image_shape=image_shape, tap=tap)
+        finally:
+            _FRAME.held = False
+            ops.pool_hold(False)
+
+    def _run_frame(self, points, *, calib=None, image_shape=None, tap: "_Tap" = None):
         """preprocess → SA layers → head → decode → NMS; `tap` records / replaces tensors."""
         tap = _NO_TAP if tap is None else tap
         clock = _Clock()
