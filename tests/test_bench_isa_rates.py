@@ -47,7 +47,7 @@ def test_ratios_are_taken_round_by_round():
 def test_every_kernel_has_a_baseline_of_its_width():
     source = bench_isa_rates.SOURCE.read_text()
     for kernel, base in bench_isa_rates.BASELINE.items():
-        width = "ymm" if "ymm" in kernel or kernel == "int8_avx2" else "zmm"
+        width = "ymm" if "ymm" in kernel or kernel.startswith("int8_avx2") else "zmm"
         assert base == f"fma_{width}", kernel
         assert f'"{kernel}"' in source  # the name the binary prints
 
@@ -61,7 +61,7 @@ def test_builds_and_runs_the_kernels_this_cpu_has(tmp_path):
     ran = {s["kernel"] for s in samples}
     want = set()
     if {"avx2", "fma"} <= flags:
-        want |= {"fma_ymm", "int8_avx2"}
+        want |= {"fma_ymm", "int8_avx2", "int8_avx2_short"}
         if "avx_vnni" in flags:
             want.add("vpdpbusd_ymm_vex")
     if "avx512f" in flags:
