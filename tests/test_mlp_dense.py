@@ -216,8 +216,68 @@ def test_int8_form_is_the_emulated_quantised_arithmetic(m, widths, split):
     want = ref_mlp_int8(x, np.zeros_like(x), idx, np.ones(m, np.int64), ws, bs, scales)
     np.testing.assert_array_equal(got, want)
     assert (got > 0).any()
-    with pytest.raises(ValueError, match="relu_last must be true"):
-        _ext.mlp_dense(parts, packed, False)
+
+
+def ref_dense_int8(x, ws, bs, scales, relu_last, k32=0):
+    """The int8 dense form written out (loops, Python ints): channels k32.. quantised, hidden
+    layers as the fused op's (ReLU, codes), the last layer's y = float(acc) * mult + bias, then
+    y + x_k * w_k for each prefix channel k in order (a product, then a sum), then the ReLU when
+    relu_last."""
+    from test_mlp_int8 import ref_q, ref_quantise_weights
+
+    quant = [ref_quantise_weights(w[k32:] if l == 0 else w) for l, w in enumerate(ws)]
+    inv = [F(F(1) / F(s)) for s in scales]
+    out = np.zeros((x.shape[0], ws[-1].shape[1]), F)
+    for r in range(x.shape[0]):
+        q = [ref_q(F(v), inv[0]) for v in x[r, k32:]]
+        for l, (wq, sw) in enumerate(quant):
+            mult = F(scales[l]) * sw
+            last = l + 1 == len(quant)
+            nxt = []
+            for c in range(wq.shape[1]):
+                acc = sum(q[k] * int(wq[k, c]) for k in range(wq.shape[0]))
+                y = F(F(F(acc) * F(mult[c])) + bs[l][c])
+                if not last:
+                    nxt.append(ref_q(y if y > 0 else F(0), inv[l + 1]))
+                    continue
+                for k in range(k32):
+                    y = F(y + F(x[r, k] * ws[0][k, c]))
+                out[r, c] = (y if y > 0 else F(0)) if relu_last else y
+            q = nxt
+    return out
+
+
+@pytest.mark.parametrize("widths,k32,relu_last,split,parts_at", [
+    ((13, 20, 37), 0, False, None, (5,)),   # a linear last layer after a hidden one
+    ((40, 33), 0, False, [16, 17], (8,)),
+    ((67, 48), 3, False, [16, 32], (3,)),   # hoisted terms: [xyz, features], a split per scale
+    ((67, 48), 3, True, None, (3,)),        # prefix, then the ReLU
+    ((20, 9), 5, False, None, (3, 7)),      # a prefix ending inside a part
+    ((131, 40), 3, False, None, (3,)),
+])
+def test_int8_linear_last_layer_and_fp32_prefix(widths, k32, relu_last, split, parts_at):
+    """The int8 dense form with a linear last layer (relu_last False: y stored, negatives kept)
+    and an fp32 prefix (the first k32 channels float32, their products added after the quantised
+    sum): bit for bit the emulation on every ISA path (.ci/run reruns this file per path), with
+    prefix values far outside the quantised channels' range (xyz of ~70 m)."""
+    rng = np.random.default_rng(sum(widths) + k32)
+    ws, bs = make_layers(rng, widths)
+    m = 45
+    x = rng.normal(size=(m, widths[0])).astype(F)
+    x[:, :k32] = rng.uniform(-70, 70, size=(m, k32)).astype(F)
+    scales = np.array([0.02 + 0.01 * l for l in range(len(ws))], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales, fp32_prefix=k32)
+    assert packed.fp32_prefix == k32 and packed.in_width == widths[0]
+    cuts = [0, *parts_at, widths[0]]
+    parts = [np.ascontiguousarray(x[:, a:b]) for a, b in zip(cuts, cuts[1:])]
+    got = _ext.mlp_dense(parts, packed, relu_last, split)
+    got = np.concatenate(got, axis=1) if split else got
+    want = ref_dense_int8(x, ws, bs, scales, relu_last, k32)
+    np.testing.assert_array_equal(got, want)
+    assert (got < 0).any() != relu_last
+    if k32:  # the prefix is not quantised: its contribution is in float32
+        wq0, _ = packed.weights(0)
+        assert wq0.shape == (widths[0] - k32, widths[1])
 
 
 def test_no_rows_and_bad_arguments():
@@ -239,8 +299,17 @@ def test_no_rows_and_bad_arguments():
         _ext.PackedMlpBf16(8, ws, bs, fp32_prefix=8)
     with pytest.raises(ValueError, match="the dense form expects >= 1 layer"):
         _ext.mlp_dense(np.zeros((2, 8), F), _ext.PackedMlp(8, [], []), True)
-    with pytest.raises(ValueError, match="relu_last must be true"):
-        _ext.mlp_dense(np.zeros((2, 8), F), ops.pack_mlp_int8(ws, bs, np.ones(1, F)), False)
+    sc = np.array([0.1], F)
+    with pytest.raises(ValueError, match=r"fp32_prefix: expected 0 <= k < 8 \(the input width\), "
+                                         r"got 8"):
+        ops.pack_mlp_int8(ws, bs, sc, fp32_prefix=8)
+    ws2, bs2 = make_layers(rng, (8, 4, 3))
+    with pytest.raises(ValueError, match="fp32_prefix: expected one layer .*got 2 layers"):
+        ops.pack_mlp_int8(ws2, bs2, np.array([0.1, 0.1], F), fp32_prefix=3)
+    pre = ops.pack_mlp_int8(ws, bs, sc, fp32_prefix=3)
+    with pytest.raises(ValueError, match=r"an fp32 prefix \(3 channels\) is for the dense form"):
+        ops.mlp_max_hoisted(np.zeros((4, 8), F), np.zeros((1, 8), F), np.zeros((1, 2), np.int64),
+                            np.ones(1, np.int64), pre)
     with pytest.raises(TypeError, match="mlp: expected a PackedMlp, PackedMlpBf16 or "
                                         "PackedMlpInt8, got list"):
         _ext.mlp_dense(np.zeros((2, 8), F), [ws, bs], True)

@@ -159,27 +159,34 @@ def test_refusals_name_the_argument_or_the_file(tmp_path):
     cal.write_text(json.dumps(bad))
     with pytest.raises(ArtifactError, match=r"dense.head_post.cls': not an int8 block"):
         Detector(bare, precision="int8")
-    # the shipped record: int8 for the dense blocks past the last sampling
-    assert {g: set(b) for g, b in rec["dense"].items()} == {"sa2_post": {"agg"},
-                                                           "head_post": {"shared"}}
+    # the shipped record: int8 for the dense blocks whose outputs reach no sampler
+    assert {g: set(b) for g, b in rec["dense"].items()} == {
+        "sa1_post": {"next"}, "sa2_post": {"agg", "head_pt"}, "head_post": {"shared"}}
     cal.write_text(json.dumps(rec))
     if FAST:
         # the other dense layers: bf16 where the bf16 kernel runs, else fp32; fp32 when told so
         det = Detector(bare, precision="int8")
         assert det.precision == "int8"
         assert det.backends["head_post"] == det.backends["sa2_post"] == "c++ dense int8"
-        assert det.backends["sa1_post"] == ("c++ dense bf16" if BF16 else "c++ dense")
+        assert det.backends["sa1_post"] == "c++ dense int8"
+        assert det.backends["sa0_post"] == ("c++ dense bf16" if BF16 else "c++ dense")
+        # the hoisted terms: features quantised, the xyz channels an fp32 prefix
+        for g, b in (("sa1_post", "next"), ("sa2_post", "head_pt")):
+            packed = det._dense[g].blocks[b].packed
+            assert isinstance(packed, _ext.PackedMlpInt8) and packed.fp32_prefix == 3
         head = det._dense["head_post"].blocks
         assert isinstance(head["shared"].packed, _ext.PackedMlpInt8)
         assert isinstance(head["reg"].packed, _ext.PackedMlpBf16 if BF16 else _ext.PackedMlp)
         assert isinstance(det._dense["sa2_post"].blocks["agg"].packed, _ext.PackedMlpInt8)
         assert isinstance(det._dense["sa1_post"].blocks["agg"].packed,
                           _ext.PackedMlpBf16 if BF16 else _ext.PackedMlp)
+        assert isinstance(det._dense["sa0_post"].blocks["next"].packed,
+                          _ext.PackedMlpBf16 if BF16 else _ext.PackedMlp)
         assert det._dense["sa0_pre"].blocks["pre"].packed.__class__ is _ext.PackedMlp
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(Detector, "DENSE_BF16_IN_INT8", False)
             det = Detector(bare, precision="int8")
-            assert det.backends["sa1_post"] == "c++ dense"
+            assert det.backends["sa0_post"] == "c++ dense"
             assert isinstance(det._dense["head_post"].blocks["reg"].packed, _ext.PackedMlp)
         # without the field: every dense layer in bf16 / fp32
         cal.write_text(json.dumps({k: v for k, v in rec.items() if k != "dense"}))
@@ -205,10 +212,14 @@ def test_calibrate_writes_a_file_the_detector_reads(tmp_path, scene):
     assert set(rec["scales"]) == {"sa0_mlp", "sa1_mlp", "sa2_mlp", "head_mlp"}
     flat = [v for per in rec["scales"].values() for s in per for v in s]
     assert all(v > 0 for v in flat)
-    # the dense stages' int8 blocks past the last sampling: the last SA layer's aggregation and
-    # the head's shared layers, a scale per layer
+    # the dense stages' int8 blocks whose outputs reach no sampler: the last SA layer's
+    # aggregation and head-point terms, SA layer 1's next-layer terms, the head's shared layers;
+    # a scale per layer
     assert {g: {b: len(v) for b, v in blocks.items()} for g, blocks in rec["dense"].items()} == {
-        "sa2_post": {"agg": 1}, "head_post": {"shared": 2}}
+        "sa1_post": {"next": 1}, "sa2_post": {"agg": 1, "head_pt": 1}, "head_post": {"shared": 2}}
+    # the hoisted terms' scales are their feature channels' (the xyz prefix, tens of metres,
+    # would make them ~0.5)
+    assert rec["dense"]["sa1_post"]["next"][0] < 0.2 and rec["dense"]["sa2_post"]["head_pt"][0] < 0.2
     write_calibration(art, rec)
     assert json.loads((art / CALIBRATION_FILE).read_text()) == rec
     det = _detector(art, precision="int8")
@@ -238,7 +249,7 @@ def test_calibrate_cli(tmp_path, capsys):
     assert "22 activation scales of 4 graphs from 1 scans" in capsys.readouterr().out
     assert main(["calibrate", str(art), str(data), "--frames", "1", "--threads", "2",
                  "--dense-stages"]) == 0
-    assert "22 activation scales of 4 graphs and 3 of 2 dense stages from 1 scans" in (
+    assert "22 activation scales of 4 graphs and 5 of 3 dense stages from 1 scans" in (
         capsys.readouterr().out)
     assert main(["calibrate", str(art), str(tmp_path / "none")]) == 1
     assert "no velodyne/*.bin" in capsys.readouterr().err

@@ -49,13 +49,14 @@ det6d::PackedMlp make_packed(py::ssize_t c0, const py::list& weights, const py::
 }
 
 det6d::PackedMlpInt8 make_packed_int8(py::ssize_t c0, const py::list& weights,
-                                      const py::list& biases, CArray<float> act_scales) {
+                                      const py::list& biases, CArray<float> act_scales,
+                                      py::ssize_t fp32_prefix) {
   std::vector<CArray<float>> ws, bs;
   const auto layers = dense_layers(c0, weights, biases, ws, bs);
   const std::string want = "(" + std::to_string(layers.size()) + ",) one per layer";
   require_shape(act_scales, "act_scales", {static_cast<py::ssize_t>(layers.size())}, want.c_str());
   return det6d::PackedMlpInt8(c0, layers.data(), static_cast<int>(layers.size()),
-                              act_scales.data());
+                              act_scales.data(), fp32_prefix);
 }
 
 det6d::PackedMlpBf16 make_packed_bf16(py::ssize_t c0, const py::list& weights,
@@ -172,7 +173,8 @@ void bind_mlp(py::module_& m) {
       "Dense ReLU layers quantised (s7 weights per column, u7 activations per layer) and packed "
       "once for mlp_max_hoisted (immutable).")
       .def(py::init(&make_packed_int8), py::arg("c0"), py::arg("weights"), py::arg("biases"),
-           py::arg("act_scales").noconvert())
+           py::arg("act_scales").noconvert(), py::arg("fp32_prefix") = 0)
+      .def_property_readonly("fp32_prefix", &det6d::PackedMlpInt8::fp32_prefix)
       .def_property_readonly("in_width", &det6d::PackedMlpInt8::in_width)
       .def_property_readonly("out_width", &det6d::PackedMlpInt8::out_width)
       .def_property_readonly("num_layers", &det6d::PackedMlpInt8::num_layers)
@@ -182,9 +184,9 @@ void bind_mlp(py::module_& m) {
           [](const det6d::PackedMlpInt8& p, int l) {
             DET6D_CHECK(l >= 0 && l < p.num_layers(), "layer: expected 0..", p.num_layers() - 1,
                         ", got ", l);
-            // layer l's input is layer l-1's output
+            // layer l's input is layer l-1's output; layer 0's quantised rows follow the prefix
             const py::ssize_t cout = p.layer_width(l);
-            const py::ssize_t cin = l > 0 ? p.layer_width(l - 1) : p.in_width();
+            const py::ssize_t cin = l > 0 ? p.layer_width(l - 1) : p.in_width() - p.fp32_prefix();
             auto wq = empty<std::int8_t>({cin, cout});
             auto sw = empty<float>({cout});
             p.weights(l, wq.mutable_data(), sw.mutable_data());

@@ -139,6 +139,7 @@ struct Tile8 {
   float inv;             // hidden layer: 1 / scale of the next layer's input
   float* const* orow;    // last layer: output row of each tile row, at the panel's first column
   int ncols;             // last layer: valid columns of this panel
+  bool linear = false;   // last layer of a dense form: y stored as it is (no ReLU, no pool)
 };
 
 // ---- portable path ------------------------------------------------------------------------------
@@ -158,6 +159,10 @@ void tile8_scalar(const Tile8& t, int rows, int groups) {
       }
       const float prod = static_cast<float>(acc) * t.mult[c];
       float y = prod + t.bias[c];
+      if (t.linear) {
+        if (c < t.ncols) t.orow[r][c] = y;
+        continue;
+      }
       y = y > 0.f ? y : 0.f;
       if (t.orow == nullptr) {
         t.y[r * t.ldy + c] = static_cast<std::uint8_t>(rint_clamped(y * t.inv));
@@ -294,6 +299,19 @@ void tile8_avx2(const Tile8& t) {
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_setzero_si256();
   }
   sums8_avx2<RT, NV, Short>(t, acc);
+  if (t.orow != nullptr && t.linear) {
+    for (int v = 0; v < NV; ++v) {
+      const int left = t.ncols - v * kGroup;
+      if (left <= 0) break;
+      const __m256i mk = detail::mask8(left);
+      const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup), bi = _mm256_loadu_ps(t.bias + v * kGroup);
+      for (int r = 0; r < RT; ++r) {
+        const __m256 y = _mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), mu), bi);
+        _mm256_maskstore_ps(t.orow[r] + v * kGroup, mk, y);
+      }
+    }
+    return;
+  }
   if (t.orow != nullptr) {
     for (int v = 0; v < NV; ++v) {
       const int left = t.ncols - v * kGroup;
@@ -471,6 +489,19 @@ void tile8_vnni(const Tile8& t, Index pstride) {
     }
   }
   const __m512 zero = _mm512_setzero_ps();
+  if (t.orow != nullptr && t.linear) {
+    for (int p = 0; p < NP; ++p) {
+      const int left = t.ncols - 16 * p;
+      if (left <= 0) break;
+      const __mmask16 mk = detail::mask16(left);
+      const __m512 mu = _mm512_loadu_ps(t.mult + 16 * p), bi = _mm512_loadu_ps(t.bias + 16 * p);
+      for (int r = 0; r < RT; ++r) {
+        const __m512 y = _mm512_add_ps(_mm512_mul_ps(_mm512_cvtepi32_ps(acc[r][p]), mu), bi);
+        _mm512_mask_storeu_ps(t.orow[r] + 16 * p, mk, y);
+      }
+    }
+    return;
+  }
   if (t.orow != nullptr) {
     // the int32 pool of pool_runs8_int on 16 columns (a mask for the valid ones)
     for (int p = 0; p < NP; ++p) {
@@ -555,18 +586,24 @@ const char* mlp_int8_path() {
 
 struct PackedMlpInt8::Impl {
   Index c0 = 0, ld0 = 0, c_last = 0, max_ld = kGroup;
+  Index k32 = 0;          // fp32 prefix: layer 0's first k32 input channels stay float32
+  std::vector<float> wf;  // (k32, c_last) their weights
   std::vector<float> scales;  // s_l
   std::vector<float> inv;     // 1 / s_l, formed once (the hot loops read it per centre and tile)
   std::vector<PackedLayer8> layers;
 };
 
 PackedMlpInt8::PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers,
-                             const float* act_scales)
+                             const float* act_scales, Index fp32_prefix)
     : impl_(new Impl) {
   DET6D_CHECK(c0 >= 1, "c0: expected >= 1 input channels, got ", c0);
   DET6D_CHECK(num_layers >= 1, "layers: the int8 op expects >= 1 layer after the hoisted one, got ",
               num_layers);
   const Index c_last = detail::check_layer_chain(c0, layers, num_layers);
+  DET6D_CHECK(fp32_prefix >= 0 && fp32_prefix < c0, "fp32_prefix: expected 0 <= k < ", c0,
+              " (the input width), got ", fp32_prefix);
+  DET6D_CHECK(fp32_prefix == 0 || num_layers == 1, "fp32_prefix: expected one layer (the prefix "
+              "is added to the dense form's output), got ", num_layers, " layers");
   for (int l = 0; l < num_layers; ++l) {
     DET6D_CHECK(layers[l].cin <= 2048, "layers[", l, "]: expected <= 2048 input channels (int32 "
                 "sums exact in float32), got ", layers[l].cin);
@@ -575,20 +612,28 @@ PackedMlpInt8::PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers,
                 "]: expected a positive finite scale, got ", s);
   }
   impl_->c0 = c0;
-  impl_->ld0 = round_up(c0, kGroup);
+  impl_->k32 = fp32_prefix;
+  impl_->ld0 = round_up(c0 - fp32_prefix, kGroup);
   impl_->c_last = c_last;
   impl_->scales.assign(act_scales, act_scales + num_layers);
   for (int l = 0; l < num_layers; ++l) impl_->inv.push_back(1.f / act_scales[l]);
   for (int l = 0; l < num_layers; ++l) {
-    impl_->layers.push_back(pack8(layers[l], act_scales[l]));
+    DenseLayer rest = layers[l];
+    if (l == 0) {  // the quantised rows of layer 0: those after the prefix
+      rest.wt += fp32_prefix * rest.cout;
+      rest.cin -= fp32_prefix;
+    }
+    impl_->layers.push_back(pack8(rest, act_scales[l]));
     impl_->max_ld = std::max(impl_->max_ld, impl_->layers.back().ld);
   }
+  impl_->wf.assign(layers[0].wt, layers[0].wt + fp32_prefix * layers[0].cout);
 }
 
 PackedMlpInt8::~PackedMlpInt8() = default;
 PackedMlpInt8::PackedMlpInt8(PackedMlpInt8&&) noexcept = default;
 PackedMlpInt8& PackedMlpInt8::operator=(PackedMlpInt8&&) noexcept = default;
 Index PackedMlpInt8::in_width() const { return impl_->c0; }
+Index PackedMlpInt8::fp32_prefix() const { return impl_->k32; }
 Index PackedMlpInt8::out_width() const { return impl_->c_last; }
 int PackedMlpInt8::num_layers() const { return static_cast<int>(impl_->layers.size()); }
 float PackedMlpInt8::act_scale(int l) const { return impl_->scales.at(static_cast<size_t>(l)); }
@@ -604,6 +649,22 @@ void PackedMlpInt8::weights(int l, std::int8_t* wq, float* sw) const {
 
 namespace {
 
+// The dense form's finish of one output row (n columns): the fp32 prefix's products added to y in
+// k order, each a product then a sum (x[k] * w[k][c], no FMA), then the ReLU when `relu` (a NaN
+// becomes 0, as at every ReLU of the op).
+DET6D_MULTIVERSIONED(void, prefix_relu_row,
+                      (float* y, Index n, const float* x, Index k32, const float* w, bool relu),
+                      (y, n, x, k32, w, relu)) {
+  for (Index k = 0; k < k32; ++k) {
+    const float xk = x[k];
+    const float* wk = w + k * n;
+    for (Index c = 0; c < n; ++c) y[c] = y[c] + xk * wk[c];
+  }
+  if (relu) {
+    for (Index c = 0; c < n; ++c) y[c] = y[c] > 0.f ? y[c] : 0.f;
+  }
+}
+
 struct Int8Worker {
   detail::GroupInputs in;
   Index c0, ld0, c_last;
@@ -615,17 +676,25 @@ struct Int8Worker {
   std::vector<std::uint8_t> fits;  // AVX2: the block rows' fits_short for the layer being run
   // the dense form (mlp_dense): one row of `dense_x` per "centre" (a one-row group, quantised part
   // by part against a zero centre), pooled into its zeroed output row — straight into the output
-  // for one output run, else into the block's row of `stage`, copied to the runs after the block
+  // for one output run, else into the block's row of `stage`, copied to the runs after the block.
+  // `linear` (no ReLU on the last layer, or an fp32 prefix): the last layer's y is stored instead,
+  // then the prefix added and the ReLU applied (finish_dense).
   const DenseInput* dense_x = nullptr;
   const DenseOutput* dense_out = nullptr;
   std::vector<Index> dense_row;
   std::vector<float> zero;
   AlignedBuffer<float> stage;
+  Index k32 = 0;               // the fp32 prefix: its weights (k32, c_last), the block rows' values
+  const float* wf = nullptr;
+  std::vector<float> xf;
+  bool linear = false, relu_last = true;
 
-  // relu_last: true, mlp_dense checked it
-  void set_dense(const DenseInput* x, const DenseOutput* out, bool /*relu_last*/) {
+  void set_dense(const DenseInput* x, const DenseOutput* out, bool relu) {
     dense_x = x;
     dense_out = out;
+    relu_last = relu;
+    linear = !relu || k32 > 0;
+    xf.resize(orow.size() * static_cast<size_t>(k32));
     dense_row.resize(orow.size());
     Index widest = 0;
     for (int q = 0; q < x->nparts; ++q) widest = std::max(widest, x->widths[q]);
@@ -651,13 +720,23 @@ struct Int8Worker {
   Index add_dense(Index i, Index rows) {
     float* o = dense_out->nouts == 1 ? dense_out->outs[0] + i * c_last
                                      : stage.data() + rows * c_last;
-    std::fill(o, o + c_last, 0.f);
+    if (!linear) std::fill(o, o + c_last, 0.f);  // the pool's start (a linear row is stored)
     std::uint8_t* x = xbuf.data() + rows * ld0;
+    float* xp = xf.data() + rows * k32;
     const float inv = (*this->inv)[0];
-    Index col = 0;
+    Index ch = 0, col = 0;  // input channel, quantised column
     for (int q = 0; q < dense_x->nparts; ++q) {
-      quantise(dense_x->parts[q], dense_x->widths[q], i, inv, x + col);
-      col += dense_x->widths[q];
+      const Index w = dense_x->widths[q];
+      const float* row = dense_x->parts[q] + i * w;
+      Index c = 0;
+      for (; c < w && ch < k32; ++c, ++ch) *xp++ = row[c];  // the fp32 prefix, as it is
+      if (c == 0) {
+        quantise(dense_x->parts[q], w, i, inv, x + col);
+      } else {  // a part that the prefix ends inside: its other channels one by one
+        for (Index j = c; j < w; ++j) x[col + j - c] = gathered_code(row[j], 0.f, inv);
+      }
+      col += w - c;
+      ch += w - c;
     }
     std::fill(x + col, x + ld0, std::uint8_t{0});
     dense_row[static_cast<size_t>(rows)] = i;
@@ -723,6 +802,7 @@ struct Int8Worker {
         t.ldy = p.ld;
         t.inv = last ? 0.f : (*inv)[l + 1];
         t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
+        t.linear = last && linear;
         // VNNI on 16-column panels: two panels per tile where the next one is full too (the row
         // broadcasts then serve 32 columns), 6 rows; else 3 rows of one panel
         const bool wide = vnni && g == 2;
@@ -759,7 +839,15 @@ struct Int8Worker {
       x = hout;
       ldx = p.ld;
     }
+    if (dense_x != nullptr && linear) finish_dense(rows);
     store_staged(rows);
+  }
+
+  void finish_dense(Index rows) {
+    if (k32 == 0 && !relu_last) return;
+    for (Index r = 0; r < rows; ++r) {
+      prefix_relu_row(orow[static_cast<size_t>(r)], c_last, xf.data() + r * k32, k32, wf, relu_last);
+    }
   }
 };
 
@@ -776,6 +864,8 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
     w.c_last = im.c_last;
     w.layers = &im.layers;
     w.inv = &im.inv;
+    w.k32 = im.k32;
+    w.wf = im.wf.data();
     w.avx2 = use_avx2();
     w.vnni = use_vnni();
     // written before read: the gather pads the rows, the tiles write every padded column
@@ -793,6 +883,8 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
 void mlp_max_hoisted(const float* point_terms, Index n, const float* center_terms,
                      Index m, const Index* indices, const Index* counts,
                      Index k, const PackedMlpInt8& mlp, float* out) {
+  DET6D_CHECK(mlp.impl_->k32 == 0, "mlp: an fp32 prefix (", mlp.impl_->k32,
+              " channels) is for the dense form only; mlp_max_hoisted takes none");
   detail::run_hoisted_form(point_terms, n, center_terms, m, indices, counts, k, kTargetRows, out,
                            [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
                              return make_int8_workers(*mlp.impl_, plan, in);
@@ -801,8 +893,6 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 
 void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,
                const DenseOutput& out) {
-  DET6D_CHECK(relu_last, "mlp_dense: the int8 form ReLUs its last layer (relu_last must be "
-              "true); run a final linear layer in the fp32 form");
   detail::run_dense_form(x, mlp.in_width(), mlp.out_width(), kTargetRows, relu_last, out,
                          [&](const detail::CentreBlocks& plan, const detail::GroupInputs& in) {
                            return make_int8_workers(*mlp.impl_, plan, in);

@@ -198,8 +198,9 @@ def _main(argv: Optional[List[str]] = None) -> int:
                        help="of each layer input's positive values (default 99.99; 100 = max)")
     p_cal.add_argument("--threads", type=int, default=None, help="thread budget")
     p_cal.add_argument("--dense-stages", action="store_true",
-                       help="also calibrate the wide dense layers after the last sampling (the "
-                            "last SA aggregation, the head's shared layers: the int8 mode then "
+                       help="also calibrate the wide dense layers whose outputs reach no "
+                            "sampler (the last SA aggregation, the hoisted terms of the last SA "
+                            "layer and the head, the head's shared layers: the int8 mode then "
                             "runs them quantised too; the shipped model's record has them; "
                             "benchmarks/README.md, 'Reduced precision')")
     sub.add_parser(

@@ -140,8 +140,14 @@ constexpr int kInt8WeightMax = 64;
 class PackedMlpInt8 {
  public:
   // act_scales: num_layers positive finite scales, s_l of the input of layer l (row values
-  // x ≈ s_l * q). Requires num_layers >= 1.
-  PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers, const float* act_scales);
+  // x ≈ s_l * q). Requires num_layers >= 1. fp32_prefix (the dense form of a one-layer MLP only):
+  // the first k input channels and their weights stay float32 — after y = float(acc) * mult +
+  // bias over the quantised channels, y += x_k * w_k for k = 0 .. k-1 in order (a product, then a
+  // sum), then the ReLU if relu_last. For [xyz, features] rows (hoisted terms: the gather later
+  // subtracts a centre's W_x·c from them, which 7 bits of xyz would not survive); s_0 and layer
+  // 0's quantised weights (weights(0)) are those of the other channels.
+  PackedMlpInt8(Index c0, const DenseLayer* layers, int num_layers, const float* act_scales,
+                Index fp32_prefix = 0);
   ~PackedMlpInt8();
   PackedMlpInt8(PackedMlpInt8&&) noexcept;
   PackedMlpInt8& operator=(PackedMlpInt8&&) noexcept;
@@ -151,6 +157,7 @@ class PackedMlpInt8 {
   Index out_width() const;
   int num_layers() const;
   float act_scale(int l) const;
+  Index fp32_prefix() const;
   Index layer_width(int l) const;  // C_l, the output width of layer l
   // The quantised weights of layer l, (cin, cout) row-major, and their column scales sw (cout,).
   void weights(int l, std::int8_t* wq, float* sw) const;
@@ -170,9 +177,11 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 
 // The dense form (above) in the int8 mode, for layers on non-negative rows (pooled features and
 // the ReLU'd layers after them): each row is quantised as the fused op quantises its rows, so a
-// negative input counts as 0 (the fused op's relu(p - c)), and the last layer is ReLU'd — it is
-// the fused op on one-row groups, which pools into zeroed rows; relu_last must be true (a final
-// linear layer, e.g. logits, runs in the fp32 form after it).
+// negative input counts as 0 (the fused op's relu(p - c)) — it is the fused op on one-row groups.
+// The last layer: with relu_last and no fp32 prefix, max(y, 0) (the pool into a zeroed row);
+// else y stored as it is, the prefix's products added (PackedMlpInt8), and the ReLU applied only
+// when relu_last. The prefix is the first k32 channels of the parts side by side (it may end
+// inside a part).
 void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,
                const DenseOutput& out);
 

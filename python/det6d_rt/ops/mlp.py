@@ -104,7 +104,7 @@ def _checked_layers(weights, biases, c0):
     return c0, ws, bs
 
 
-def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None):
+def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None, fp32_prefix: int = 0):
     """Pack dense ReLU layers for the int8 mode of :func:`mlp_max_hoisted`.
 
     Parameters
@@ -115,6 +115,10 @@ def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None):
         rows; layer l: layer l-1's ReLU output), so that a value x is stored as
         ``rint(min(x / s, 127))``; values above ``127 s`` saturate. Calibrate them on scans
         (:func:`det6d_rt.runtime.quantize.calibrate`).
+    fp32_prefix : for the dense form of one layer only (``_ext.mlp_dense``, the int8 dense
+        stages): the first k input channels and their weights stay float32, their products added
+        to the quantised layer's float32 output (``det6d/mlp.h``) — for [xyz, features] rows, whose
+        xyz 7 bits would not hold. ``act_scales[0]`` and ``weights(0)`` are the other channels'.
 
     Returns
     -------
@@ -133,7 +137,8 @@ def pack_mlp_int8(weights, biases, act_scales, c0: Optional[int] = None):
         )
     if not (np.all(np.isfinite(sc)) and np.all(sc > 0)):
         raise ValueError(f"act_scales: expected positive finite scales, got {sc.tolist()}")
-    return _ext.PackedMlpInt8(c0, ws, bs, sc)
+    k = check_int(fp32_prefix, "fp32_prefix", low=0)
+    return _ext.PackedMlpInt8(c0, ws, bs, sc, k)
 
 
 def pack_mlp_bf16(weights, biases, c0: Optional[int] = None):

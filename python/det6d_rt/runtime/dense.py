@@ -21,7 +21,7 @@ call and took the two cores from the C++ ops (62 -> 105 ms).
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -48,9 +48,10 @@ class DenseBlock:
         self.bf16 = bf16
         ws, bs = [w for w, _ in layers], [b for _, b in layers]
         # int8 (int8_scales: the calibrated input scale of each layer): the layers on quantised
-        # rows (the int8 dense form ReLUs every layer: blocks with relu_last only)
+        # rows; the fp32 prefix (hoisted terms' xyz) stays float32 there too
         if int8_scales is not None:
-            self.packed = _ext.PackedMlpInt8(self.in_width, ws, bs, np.asarray(int8_scales, _F32))
+            self.packed = _ext.PackedMlpInt8(self.in_width, ws, bs, np.asarray(int8_scales, _F32),
+                                             fp32_prefix=fp32_prefix)
         elif bf16:
             self.packed = _ext.PackedMlpBf16(self.in_width, ws, bs, fp32_prefix=fp32_prefix)
         else:
@@ -74,24 +75,28 @@ class DenseStage:
 
     SA_BLOCKS = ("agg", "conf", "next", "vote", "head_pt")
     # the blocks the int8 mode may run on quantised rows: the wide layers on pooled features (the
-    # aggregations, the head's shared layers: ~95 % of the dense stages' FLOPs). The hoisted terms
-    # (next, head_pt) carry xyz and stay fp32 / bf16, and so do the narrow confidence, vote, cls
-    # and reg layers: all on non-negative rows too, but little time, and in int8 they moved the
-    # boxes (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
-    INT8_BLOCKS = ("agg", "shared")
+    # aggregations, the head's shared layers) and the hoisted terms (next, head_pt: their features
+    # quantised, their xyz channels an fp32 prefix) — ~97 % of the dense stages' FLOPs. The narrow
+    # confidence, vote, cls and reg layers stay fp32 / bf16: little time, and in int8 they moved
+    # the boxes (3D AP on sim-overpass -3.7 with them, benchmarks/README.md)
+    INT8_BLOCKS = ("agg", "shared", "next", "head_pt")
     HEAD_BLOCKS = ("shared", "cls", "reg")
     PRE_BLOCKS = ("pre",)
     HOISTED = ("next", "head_pt")  # on [xyz, features]
 
     @staticmethod
-    def int8_calibrated(plan) -> Dict[str, str]:
-        """{graph: block} that ``calibrate(dense_stages=True)`` quantises: those of INT8_BLOCKS
-        after the last sampling — the last SA layer's aggregation and the head's shared layers.
-        Their errors reach the boxes only; the earlier aggregations feed the next layers' S-FPS /
-        F-FPS picks, where a small change moves the sampled points (with them in int8, 3D AP
-        moved by up to -2.8 on the shipped model; without them by none beyond -0.33,
-        benchmarks/README.md)."""
-        return {plan.layers[-1].graphs.post: "agg", plan.head.graphs.post: "shared"}
+    def int8_calibrated(plan) -> Dict[str, Tuple[str, ...]]:
+        """{graph: blocks} that ``calibrate(dense_stages=True)`` quantises: those of INT8_BLOCKS
+        whose outputs reach no sampler — the last SA layer's aggregation and head-point terms,
+        the layer before it's next-layer terms (the last SA layer's MLP runs on them, after its
+        sampling) and the head's shared layers. Their errors reach the boxes only; the earlier
+        aggregations feed the next layers' S-FPS / F-FPS picks, where a small change moves the
+        sampled points (with them in int8, 3D AP moved by up to -2.8 on the shipped model;
+        without them by none beyond -0.33, benchmarks/README.md)."""
+        out = {plan.layers[-1].graphs.post: ("agg", "head_pt"), plan.head.graphs.post: ("shared",)}
+        if len(plan.layers) > 1:
+            out[plan.layers[-2].graphs.post] = ("next",)
+        return out
 
     def __init__(self, graph: str, entry: Dict[str, Any], arrays: Dict[str, np.ndarray],
                  n_scales: int, plan, bf16: bool, manifest_path: str,
@@ -135,12 +140,12 @@ class DenseStage:
             # nothing to gain) stay all fp32.
             hoisted = block in self.HOISTED
             sc = (int8 or {}).get(block)
-            if sc is not None and (len(sc) != len(layers) or not spec["relu_last"]):
+            if sc is not None and (len(sc) != len(layers) or (hoisted and len(layers) != 1)):
                 raise ArtifactError(f"{where}: {len(sc)} int8 scales for its {len(layers)} "
-                                    "layers (one per layer, and the last one ReLU'd)")
+                                    "layers (one per layer; hoisted terms: one layer)")
             self.blocks[block] = DenseBlock(
                 layers, bool(spec["relu_last"]), split, bf16 and block != "pre",
-                fp32_prefix=3 if bf16 and hoisted else 0, int8_scales=sc)
+                fp32_prefix=3 if (bf16 or sc is not None) and hoisted else 0, int8_scales=sc)
         need = self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre else (
             ("vote", "head_pt") if "vote" in self.blocks else ("next",))
         missing = [b for b in need if b not in self.blocks]

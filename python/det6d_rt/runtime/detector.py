@@ -232,8 +232,9 @@ class Detector:
         the artifact's ``mlp_weights`` and a CPU with AVX2 or AVX-512 (else onnxruntime runs them).
     precision : ``"fp32"`` (default, exact), ``"int8"`` (the fused MLPs on quantised rows: s7
         weights per output column, u7 activations with the artifact's calibrated scales, exact
-        int32 sums; ``det6d/mlp.h``; the per-centre layers after the last sampling too where the
-        calibration has their scales, as the shipped model's has, and the other per-centre layers
+        int32 sums; ``det6d/mlp.h``; the per-centre layers whose outputs reach no sampler too
+        where the calibration has their scales, as the shipped model's has (the xyz channels of
+        hoisted terms stay fp32: the op's fp32 prefix), and the other per-centre layers
         in bf16 where the bf16 kernel runs, else fp32: ``DENSE_BF16_IN_INT8``), ``"bf16"`` (the
         fused MLPs with bf16 rows and weights and float32 sums on the AMX tile unit, or by
         AVX512-BF16 instructions on CPUs without one (AMD Zen 4 / 5), and so the per-centre

@@ -11,8 +11,9 @@ chosen over per-row ones by measurement: on the shipped model, 20 sim-slopes fra
 and a per-row scale would cost a max-reduction pass over every row block.
 
 With ``dense_stages=True`` (``det6d-rt calibrate --dense-stages``) the record also holds a scale
-per layer of the wide dense layers after the last sampling (``dense[graph][block]``: the last SA
-layer's aggregation and the head's shared layers, on pooled features;
+per layer of the wide dense layers whose outputs reach no sampler (``dense[graph][block]``: the
+last SA layer's aggregation and head-point terms, the layer before it's next-layer terms — of their
+feature channels: the xyz channels stay an fp32 prefix — and the head's shared layers;
 ``DenseStage.int8_calibrated``), from the same scans run through their fp32 dense form; the int8
 mode then runs those on quantised rows too, the other dense layers in bf16 where the bf16 kernel
 runs, else fp32 (``Detector.DENSE_BF16_IN_INT8``; all of them so without the field). The shipped
@@ -57,7 +58,7 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
         (the camera crop of FOV models; the KITTI image size is assumed)
     percentile : of the positive values of each layer input, pooled over the scans (100 = max)
     dense_stages : also calibrate the dense stages' int8 blocks (``DenseStage.int8_calibrated``:
-        the last SA layer's aggregation and the head's shared layers)
+        the blocks whose outputs reach no sampler)
 
     Returns
     -------
@@ -99,16 +100,18 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
     for g, stage in (det._dense.items() if dense_stages else ()):
         for name, block in stage.blocks.items():
             spec = mw["dense"][g][name]
-            if chosen.get(g) != name or not spec["relu_last"]:
+            if name not in chosen.get(g, ()):
                 continue
-            layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32),
+            # hoisted terms: [xyz, features], the xyz channels an fp32 prefix (not quantised)
+            k32 = 3 if name in DenseStage.HOISTED else 0
+            layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32)[k32 if k == 0 else 0:],
                        det._arrays[f"{g}.{name}.l{k}.b"].astype(np.float32))
                       for k in range(int(spec["layers"]))]
             pool = dpools.setdefault((g, name), [[] for _ in layers])
 
-            def watch(*x, _real=block.parts, _layers=layers, _pool=pool):
-                h = np.maximum(np.concatenate([np.asarray(a, np.float32) for a in x], axis=1), 0)
-                _sample_layers(h, _layers, _pool, drng)
+            def watch(*x, _real=block.parts, _layers=layers, _pool=pool, _k32=k32):
+                h = np.concatenate([np.asarray(a, np.float32) for a in x], axis=1)[:, _k32:]
+                _sample_layers(np.maximum(h, 0), _layers, _pool, drng)
                 return _real(*x)
 
             block.parts = watch
@@ -250,9 +253,6 @@ def load_dense_calibration(manifest: Dict[str, Any]) -> Optional[Dict[str, Dict[
             if spec is None or b not in DenseStage.INT8_BLOCKS:
                 raise ArtifactError(f"{path}: field 'dense.{g}.{b}': not an int8 block of that "
                                     f"stage (expected one of {sorted(set(entries[g]) & set(DenseStage.INT8_BLOCKS))})")
-            if not spec["relu_last"]:
-                raise ArtifactError(f"{path}: field 'dense.{g}.{b}': that block's last layer is "
-                                    "not ReLU'd (the int8 dense form ReLUs every layer)")
             n8 = int(spec["layers"])
             ok = (isinstance(vals, list) and len(vals) == n8
                   and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in vals))
