@@ -598,11 +598,12 @@ def test_head_centre_terms_from_the_head_term_weights_equal_the_graph(artifact, 
     np.testing.assert_allclose(got.scores, want.scores, rtol=0, atol=1e-5)
 
 
-def test_frames_hold_the_cpp_pool_and_release_it(artifact, scene, scene_result):
+def test_frames_hold_the_cpp_pool_and_release_it(artifact, scene, scene_result, monkeypatch):
     """hold_pool (the default): the C++ ops of a frame run with the pool held (workers polling),
     every onnxruntime run with it released, and the hold is gone after the frame — also after a
     frame that raised. hold_pool=False holds nothing and gives the same result."""
     from det6d_rt import Detector, ops
+    from det6d_rt.runtime import _kernels
 
     det = Detector(artifact, num_threads=2)
     seen = {"ort": [], "cpp": []}
@@ -615,19 +616,24 @@ def test_frames_hold_the_cpp_pool_and_release_it(artifact, scene, scene_result):
             seen["ort"].append(ops.pool_holds())
             return self.sess.run(outs, feeds)
 
+    real = _kernels.ball_query_multi
+
+    def ball_query_multi(*a, **k):  # a C++ op every frame calls, on every ISA path
+        seen["cpp"].append(ops.pool_holds())
+        return real(*a, **k)
+
+    monkeypatch.setattr(_kernels, "ball_query_multi", ball_query_multi)
     det._sessions = {k: Recording(v) for k, v in det._sessions.items()}
-    det._observer = lambda *a: seen["cpp"].append(ops.pool_holds())
     assert det.hold_pool and ops.pool_holds() == 0
     r = det.run(scene)
     np.testing.assert_array_equal(r.boxes, scene_result.boxes)
     assert ops.pool_holds() == 0
     assert seen["ort"] and set(seen["ort"]) == {0}  # the random artifact runs some graphs in ORT
-    assert seen["cpp"] and set(seen["cpp"]) == {1}  # the observer runs just before each fused op
+    assert seen["cpp"] and set(seen["cpp"]) == {1}
     with pytest.raises(ValueError):
         det.run(np.zeros((5, 3), np.float32))
     assert ops.pool_holds() == 0
     plain = Detector(artifact, num_threads=2, hold_pool=False)
     seen["cpp"] = []
-    plain._observer = lambda *a: seen["cpp"].append(ops.pool_holds())
     np.testing.assert_array_equal(plain.run(scene).boxes, scene_result.boxes)
-    assert set(seen["cpp"]) == {0}
+    assert seen["cpp"] and set(seen["cpp"]) == {0}
