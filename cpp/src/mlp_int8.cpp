@@ -37,10 +37,11 @@ constexpr float kActMax = static_cast<float>(kInt8ActMax);
 // inputs). Each int16 lane of a column sums the products of half the block's inputs (those at
 // k % 4 = 0, 1, or at 2, 3: vpmaddubsw pairs adjacent bytes, and the two quads of an octet add
 // lane by lane), so a lane stays inside int16 when each half's codes sum to <= kShortSum:
-// 64 * 511 = 32 704. Post-ReLU codes are mostly small enough (KITTI 000001: 93-100 % of the
-// head's 3-row tiles; fits_short_avx2 checks every row). Layers of fewer than kShortMinIn inputs
-// keep the long form: there the check and the form's set-up cost more than they save (SA layer
-// 0's 16- and 32-wide layers ran 20-28 % slower in it, SA layer 1's 64-wide ones 5-15 %).
+// 64 * 511 = 32 704. Post-ReLU codes are mostly small enough (KITTI 000001: 99-100 % of the
+// head's 3-row tiles, 69-100 % of SA layer 2's; fits_short_avx2 checks every row). Layers of
+// fewer than kShortMinIn inputs keep the long form: there the check and the form's set-up cost
+// more than they save (SA layer 0's 16- and 32-wide layers ran 20-28 % slower in it, SA layer
+// 1's 64-wide ones 4-18 %).
 constexpr Index kShortOctets = 8;
 constexpr int kShortSum = 32767 / kInt8WeightMax;  // 511
 constexpr Index kShortMinIn = 128;
@@ -237,12 +238,12 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
 }
 
 // The tile's sums. Long form: per octet, two u8 x s8 pair sums per int16 lane added in int16
-// (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions per
-// 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are added in int16
-// for a block of kShortOctets octets, and widened once per block — four instructions and a
-// fraction; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's true
-// block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the exact dot
-// products. The weights are memory operands: held in registers they pushed the 4 x 2
+// (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions
+// per 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are
+// added in int16 for a block of kShortOctets octets and widened once per block — 4.25
+// instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
+// true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
+// exact dot products. The weights are memory operands: held in registers they pushed the 4 x 2
 // accumulators out to the stack.
 template <int RT, int NV, bool Short>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
@@ -304,7 +305,8 @@ void tile8_avx2(const Tile8& t) {
       const int left = t.ncols - v * kGroup;
       if (left <= 0) break;
       const __m256i mk = detail::mask8(left);
-      const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup), bi = _mm256_loadu_ps(t.bias + v * kGroup);
+      const __m256 mu = _mm256_loadu_ps(t.mult + v * kGroup);
+      const __m256 bi = _mm256_loadu_ps(t.bias + v * kGroup);
       for (int r = 0; r < RT; ++r) {
         const __m256 y = _mm256_add_ps(_mm256_mul_ps(_mm256_cvtepi32_ps(acc[r][v]), mu), bi);
         _mm256_maskstore_ps(t.orow[r] + v * kGroup, mk, y);
@@ -361,9 +363,10 @@ void tile8_run_avx2(const Tile8& t, int rows, int groups, bool short_form) {
   }
 }
 
-// fits_short for one row of `octets` octets of codes: per block of kShortOctets octets, the sums
-// of its codes at k % 4 = 0, 1 and at k % 4 = 2, 3 (vpsadbw adds eight bytes into each 64-bit
-// lane: of the row, and of the row with the second kind masked out) against kShortSum.
+// Whether one row of `octets` octets of codes may take the short form: per block of kShortOctets
+// octets, the sums of its codes at k % 4 = 0, 1 and at k % 4 = 2, 3 (vpsadbw adds eight bytes
+// into each 64-bit lane: of the row, and of the row with the second kind masked out) against
+// kShortSum.
 bool fits_short_avx2(const std::uint8_t* x, Index octets) {
   const __m256i zero = _mm256_setzero_si256();
   const __m256i first = _mm256_set1_epi32(0x0000ffff);  // the bytes at k % 4 = 0, 1
@@ -846,7 +849,8 @@ struct Int8Worker {
   void finish_dense(Index rows) {
     if (k32 == 0 && !relu_last) return;
     for (Index r = 0; r < rows; ++r) {
-      prefix_relu_row(orow[static_cast<size_t>(r)], c_last, xf.data() + r * k32, k32, wf, relu_last);
+      prefix_relu_row(orow[static_cast<size_t>(r)], c_last, xf.data() + r * k32, k32, wf,
+                      relu_last);
     }
   }
 };
