@@ -21,7 +21,7 @@ camera-FOV cropped with ``--calib`` when the model was trained so) or KITTI ``--
 Also times: the PyTorch model forward (``det6d_rt.model``) on the same input and thread count when
 that package is available; a raw ~120k-point scan end to end; the per-neighbour MLPs in the fused
 C++ op (default) vs grouping → onnxruntime → segment max (``fused_mlp="none"``), per SA layer; and
-the onnxruntime spinning variant; the default ``hold_pool=True`` against ``hold_pool=False``
+the onnxruntime spinning variant; ``hold_pool=True`` against the default ``hold_pool=False``
 (wall and process CPU time). Machines here are shared: report medians, and compare variants timed
 in the same run.
 """
@@ -260,12 +260,13 @@ def compare_precisions(artifact, points, threads: int, repeats: int, modes, flop
 
 
 def compare_hold(det, artifact, points, threads: int, repeats: int) -> dict:
-    """The default Detector (hold_pool: the C++ pool polls through the frame) against
-    hold_pool=False (workers sleep after ~100 us between calls), interleaved: p50, paired ratio
-    and process CPU time per run of each."""
+    """hold_pool=True (the C++ pool polls through the frame) against the default Detector
+    (hold_pool=False: workers sleep after ~100 us between calls), interleaved: p50, paired ratio
+    and process CPU time per run of each. Run it on an otherwise idle machine: under load the
+    held pool is slower (Detector's docstring)."""
     from det6d_rt import Detector
 
-    dets = {"hold": det, "no_hold": Detector(artifact, num_threads=threads, hold_pool=False)}
+    dets = {"hold": Detector(artifact, num_threads=threads, hold_pool=True), "no_hold": det}
     walls = {k: [] for k in dets}
     cpu = {k: 0.0 for k in dets}
     for d in dets.values():

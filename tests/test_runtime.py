@@ -599,13 +599,13 @@ def test_head_centre_terms_from_the_head_term_weights_equal_the_graph(artifact, 
 
 
 def test_frames_hold_the_cpp_pool_and_release_it(artifact, scene, scene_result, monkeypatch):
-    """hold_pool (the default): the C++ ops of a frame run with the pool held (workers polling),
-    every onnxruntime run with it released, and the hold is gone after the frame — also after a
-    frame that raised. hold_pool=False holds nothing and gives the same result."""
+    """hold_pool=True: the C++ ops of a frame run with the pool held (workers polling), every
+    onnxruntime run with it released, and the hold is gone after the frame — also after a frame
+    that raised. The default (hold_pool=False) holds nothing and gives the same result."""
     from det6d_rt import Detector, ops
     from det6d_rt.runtime import _kernels
 
-    det = Detector(artifact, num_threads=2)
+    det = Detector(artifact, num_threads=2, hold_pool=True)
     seen = {"ort": [], "cpp": []}
 
     class Recording:
@@ -633,7 +633,8 @@ def test_frames_hold_the_cpp_pool_and_release_it(artifact, scene, scene_result, 
     with pytest.raises(ValueError):
         det.run(np.zeros((5, 3), np.float32))
     assert ops.pool_holds() == 0
-    plain = Detector(artifact, num_threads=2, hold_pool=False)
+    plain = Detector(artifact, num_threads=2)
+    assert not plain.hold_pool
     seen["cpp"] = []
     np.testing.assert_array_equal(plain.run(scene).boxes, scene_result.boxes)
     assert seen["cpp"] and set(seen["cpp"]) == {0}

@@ -34,7 +34,9 @@ int hardware_threads();
 // serial work (a Detector frame: ~40 calls, gaps of tens of microseconds to ~1 ms of Python), so
 // that no call waits for a sleeping worker's wake-up. Holds nest (a count; a release without a
 // hold does nothing); DET6D_SPIN_US=0 disables polling, held or not. The polling worker keeps its
-// core busy: hold only while this library's ops have the cores to themselves.
+// core busy: hold only while this library's ops have the cores to themselves (where other
+// processes compete, the poller loses its time slices and calls wait for it to be scheduled again,
+// longer than a sleeping worker takes to wake).
 void pool_hold(bool hold);
 int pool_holds();  // holds taken and not released
 

@@ -67,9 +67,11 @@ def pool_hold(hold: bool) -> None:
     """``True``: keep the C++ ops' idle pool workers polling between calls (not sleeping after
     their ~100 us poll) until the matching ``False``; holds nest, and a release without a hold does
     nothing. For many parallel calls separated by short serial work, such as a
-    :class:`det6d_rt.Detector` frame (which holds the pool itself, ``hold_pool``): no call then waits
-    for a worker to wake. The polling worker keeps a core busy, so release it before other
-    threads need the cores. ``DET6D_SPIN_US=0`` turns polling off, held or not.
+    :class:`det6d_rt.Detector` frame (``Detector(hold_pool=True)`` holds it per frame): no call then
+    waits for a worker to wake. The polling worker keeps a core busy: on cores shared with other
+    processes it loses its time slices and the calls wait longer than for a sleeping worker, so
+    hold only on cores of your own, and release before other threads need them.
+    ``DET6D_SPIN_US=0`` turns polling off, held or not.
     """
     if not isinstance(hold, bool):
         raise TypeError(f"hold: expected a bool, got {type(hold).__name__}")

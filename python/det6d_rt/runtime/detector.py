@@ -215,10 +215,13 @@ class Detector:
     allow_spinning : let onnxruntime's idle workers spin (off by default; see the module docstring)
     hold_pool : keep the C++ ops' idle pool workers polling, not sleeping, for the whole of a
         frame (``det6d_rt.ops.pool_hold``; released around every onnxruntime run, so its threads
-        have the cores there): a frame makes ~40 parallel C++ calls separated by Python, often
-        longer than the pool's ~100 us poll, and waking a sleeping worker costs each call tens
-        of microseconds or more (benchmarks/README.md, "Design measurements"). The second core
-        is busy polling while a frame runs; ``False`` for the plain poll-then-sleep
+        have the cores there). Off by default. A frame makes ~40 parallel C++ calls separated by
+        Python, often longer than the pool's ~100 us poll, and on cores of its own a held pool
+        saves the wake-ups: 1-2.5 % per KITTI frame on the 2-core Zen 5 EPYC. But where other
+        processes compete for the cores a polling worker loses its time slice and each call then
+        waits for it to be scheduled again: 1.3-1.9x slower frames with a test suite running on
+        the same 2 cores (a sleeping worker is woken promptly instead; benchmarks/README.md,
+        "Design measurements"). For dedicated cores only
     shared_arena : let all sessions share one process-wide onnxruntime CPU arena (halves peak RSS)
     retain_malloc : set glibc to keep freed memory for reuse, process-wide
         (:func:`det6d_rt._process.retain_malloc`, as ``det6d-train`` does): a frame's 0.1-4 MB
@@ -270,7 +273,7 @@ class Detector:
         *,
         seed: int = 0,
         allow_spinning: bool = False,
-        hold_pool: bool = True,
+        hold_pool: bool = False,
         shared_arena: bool = True,
         retain_malloc: bool = True,
         verify_checksums: bool = True,
