@@ -243,8 +243,8 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
 // added in int16 for a block of kShortOctets octets and widened once per block — 4.25
 // instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
 // true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
-// exact dot products. The weights are memory operands: held in registers they pushed the 4 x 2
-// accumulators out to the stack.
+// exact dot products. In the long form the weights are memory operands (held in registers they
+// pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers.
 template <int RT, int NV, bool Short>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
   const __m256i ones = _mm256_set1_epi16(1);
@@ -276,11 +276,22 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
       }
 #pragma GCC unroll 8
       for (Index j = 0; j < n; ++j, w += 64 * NV) {
+        __m256i wv[2][NV];
+        for (int v = 0; v < NV; ++v) {
+          wv[0][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32));
+          wv[1][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + (NV + v) * 32));
+          // in registers for the tile's rows: GCC otherwise folds each use back into a memory
+          // operand (three loads of each vector an octet), and the short form, whose int32
+          // accumulators leave the registers between blocks, has room for them (head 0.93-0.985x)
+          __asm__("" : "+x"(wv[0][v]), "+x"(wv[1][v]));
+        }
         for (int r = 0; r < RT; ++r) {
           const std::uint8_t* x = t.x + r * t.ldx + 8 * (o0 + j);
           const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
           for (int v = 0; v < NV; ++v) {
-            a16[r][v] = _mm256_add_epi16(a16[r][v], pair_sums(v, b0, b1, w));
+            a16[r][v] = _mm256_add_epi16(
+                a16[r][v], _mm256_add_epi16(_mm256_maddubs_epi16(b0, wv[0][v]),
+                                            _mm256_maddubs_epi16(b1, wv[1][v])));
           }
         }
       }
