@@ -83,6 +83,7 @@ class DenseStage:
     HEAD_BLOCKS = ("shared", "cls", "reg")
     PRE_BLOCKS = ("pre",)
     HOISTED = ("next", "head_pt")  # on [xyz, features]
+    XYZ_PREFIX = 3  # a hoisted block's xyz channels: the fp32 prefix of its bf16 / int8 forms
 
     @staticmethod
     def int8_calibrated(plan) -> Dict[str, Tuple[str, ...]]:
@@ -145,7 +146,8 @@ class DenseStage:
                                     "layers (one per layer; hoisted terms: one layer)")
             self.blocks[block] = DenseBlock(
                 layers, bool(spec["relu_last"]), split, bf16 and block != "pre",
-                fp32_prefix=3 if (bf16 or sc is not None) and hoisted else 0, int8_scales=sc)
+                fp32_prefix=self.XYZ_PREFIX if (bf16 or sc is not None) and hoisted else 0,
+                int8_scales=sc)
         need = self.HEAD_BLOCKS if self.head else self.PRE_BLOCKS if self.pre else (
             ("vote", "head_pt") if "vote" in self.blocks else ("next",))
         missing = [b for b in need if b not in self.blocks]

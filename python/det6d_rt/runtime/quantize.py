@@ -102,11 +102,13 @@ def calibrate(artifact, scans: Iterable[Tuple[np.ndarray, Any]], *, percentile: 
             spec = mw["dense"][g][name]
             if name not in chosen.get(g, ()):
                 continue
-            # hoisted terms: [xyz, features], the xyz channels an fp32 prefix (not quantised)
-            k32 = 3 if name in DenseStage.HOISTED else 0
-            layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32)[k32 if k == 0 else 0:],
+            # hoisted terms: [xyz, features], the xyz channels an fp32 prefix (not quantised):
+            # layer 0's input scale is its feature channels'
+            k32 = DenseStage.XYZ_PREFIX if name in DenseStage.HOISTED else 0
+            layers = [(det._arrays[f"{g}.{name}.l{k}.wt"].astype(np.float32),
                        det._arrays[f"{g}.{name}.l{k}.b"].astype(np.float32))
                       for k in range(int(spec["layers"]))]
+            layers[0] = (layers[0][0][k32:], layers[0][1])
             pool = dpools.setdefault((g, name), [[] for _ in layers])
 
             def watch(*x, _real=block.parts, _layers=layers, _pool=pool, _k32=k32):
