@@ -191,16 +191,20 @@ def edge_row(total, half, width=136):
     return r
 
 
-def test_short_form_bound_is_exact_at_the_int16_edge():
+@pytest.mark.parametrize("cout", [8, 24])
+def test_short_form_bound_is_exact_at_the_int16_edge(cout):
     """A column whose weights all quantise to +64 (and one to -64): half a 64-input block of codes
     summing to 511 puts +-32 704 in one int16 lane, inside int16 (short form); 512 puts +-32 768
     there, whose +32 768 an int16 sum would wrap to -32 768 — those rows must take the long form.
     With the bound one higher, column 0 of the 512 rows would come out 0 (the wrapped sum is
-    negative) instead of the right 32 768 + 28 * 64 * 2 + ... times mult."""
+    negative) instead of the right 32 768 + 28 * 64 * 2 + ... times mult. 8 output columns: one
+    8-column group (the intrinsic kernels); 24: a 16-column panel first (the AVX2 short form's
+    3-row tile of it is asm) and an 8-column one."""
     rng = np.random.default_rng(22)
     rows = [edge_row(t, h) for t, h in ((511, 0), (512, 0), (511, 1), (512, 1), (300, 0), (511, 0))]
     rows.append(np.full(136, 15))  # every half-block 480: short form throughout
-    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (136, 8))
+    rows += [np.full(136, 15), edge_row(511, 1)]  # a third 3-row tile, all short
+    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (136, cout))
     ws[0][:, 0] = 0.5
     ws[0][:, 1] = -0.25
     bs[0][:] = 0

@@ -244,7 +244,56 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
 // instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
 // true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
 // exact dot products. In the long form the weights are memory operands (held in registers they
-// pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers.
+// pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers
+// (for the 3 x 2 tile in asm: short_octet_3x2).
+// One octet of the short form for a tile of 3 rows x 2 groups (16 columns; the head's and SA layer
+// 2's tiles), written as asm: the six int16 accumulators, the octet's four weight vectors and four
+// temporaries need 14 of the 16 ymm registers, and GCC 12.2 compiled the intrinsic form with
+// register copies and spills to the stack around them (36 moves per 36 vpmaddubsw). In asm: the
+// head 0.85-0.94x, the int8 frame 0.956x on the AVX2 path (benchmarks/README.md). The operations
+// and their order are those of the intrinsic form (sums8_avx2), so the int16 sums are the same.
+// Memory operands are "m" so that GCC writes them in either assembler dialect.
+__attribute__((always_inline)) inline void short_octet_3x2(__m256i (&a)[3][2],
+                                                           const std::int8_t* w,
+                                                           const std::uint8_t* x0,
+                                                           const std::uint8_t* x1,
+                                                           const std::uint8_t* x2) {
+  using V = __m256i;
+  using Q = std::int32_t;  // four codes, broadcast
+  __m256i w0, w1, w2, w3, b0, b1, t0, t1;
+  // a += (b0 * wl) + (b1 * wh): wl pairs with the octet's first quad, wh with its second
+#define DET6D_SHORT_PAIR(WL, WH, A)                                              \
+  "vpmaddubsw {%[" WL "], %[b0], %[t0]|%[t0], %[b0], %[" WL "]}\n\t"           \
+  "vpmaddubsw {%[" WH "], %[b1], %[t1]|%[t1], %[b1], %[" WH "]}\n\t"           \
+  "vpaddw {%[t1], %[t0], %[t0]|%[t0], %[t0], %[t1]}\n\t"                       \
+  "vpaddw {%[t0], %[" A "], %[" A "]|%[" A "], %[" A "], %[t0]}\n\t"
+#define DET6D_SHORT_ROW(X, A0, A1)                                               \
+  "vpbroadcastd {%[" X "l], %[b0]|%[b0], %[" X "l]}\n\t"                       \
+  "vpbroadcastd {%[" X "h], %[b1]|%[b1], %[" X "h]}\n\t"                       \
+  DET6D_SHORT_PAIR("w0", "w2", A0) DET6D_SHORT_PAIR("w1", "w3", A1)
+  __asm__(
+      "vmovdqa {%[m0], %[w0]|%[w0], %[m0]}\n\t"
+      "vmovdqa {%[m1], %[w1]|%[w1], %[m1]}\n\t"
+      "vmovdqa {%[m2], %[w2]|%[w2], %[m2]}\n\t"
+      "vmovdqa {%[m3], %[w3]|%[w3], %[m3]}\n\t"
+      DET6D_SHORT_ROW("x0", "a00", "a01")
+      DET6D_SHORT_ROW("x1", "a10", "a11")
+      DET6D_SHORT_ROW("x2", "a20", "a21")
+      : [a00] "+x"(a[0][0]), [a01] "+x"(a[0][1]), [a10] "+x"(a[1][0]), [a11] "+x"(a[1][1]),
+        [a20] "+x"(a[2][0]), [a21] "+x"(a[2][1]), [w0] "=&x"(w0), [w1] "=&x"(w1),
+        [w2] "=&x"(w2), [w3] "=&x"(w3), [b0] "=&x"(b0), [b1] "=&x"(b1), [t0] "=&x"(t0),
+        [t1] "=&x"(t1)
+      : [m0] "m"(*reinterpret_cast<const V*>(w)), [m1] "m"(*reinterpret_cast<const V*>(w + 32)),
+        [m2] "m"(*reinterpret_cast<const V*>(w + 64)),
+        [m3] "m"(*reinterpret_cast<const V*>(w + 96)),
+        [x0l] "m"(*reinterpret_cast<const Q*>(x0)), [x0h] "m"(*reinterpret_cast<const Q*>(x0 + 4)),
+        [x1l] "m"(*reinterpret_cast<const Q*>(x1)), [x1h] "m"(*reinterpret_cast<const Q*>(x1 + 4)),
+        [x2l] "m"(*reinterpret_cast<const Q*>(x2)),
+        [x2h] "m"(*reinterpret_cast<const Q*>(x2 + 4)));
+#undef DET6D_SHORT_ROW
+#undef DET6D_SHORT_PAIR
+}
+
 template <int RT, int NV, bool Short>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
   const __m256i ones = _mm256_set1_epi16(1);
@@ -264,6 +313,25 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
         for (int v = 0; v < NV; ++v) {
           acc[r][v] = _mm256_add_epi32(acc[r][v],
                                        _mm256_madd_epi16(pair_sums(v, b0, b1, w), ones));
+        }
+      }
+    }
+  } else if constexpr (RT == 3 && NV == 2) {
+    const std::uint8_t* x0 = t.x;
+    const std::uint8_t* x1 = t.x + t.ldx;
+    const std::uint8_t* x2 = t.x + 2 * t.ldx;
+    for (Index o0 = 0; o0 < t.octets; o0 += kShortOctets) {
+      const Index n = std::min<Index>(kShortOctets, t.octets - o0);
+      __m256i a16[3][2];
+      for (int r = 0; r < 3; ++r) {
+        for (int v = 0; v < 2; ++v) a16[r][v] = _mm256_setzero_si256();
+      }
+      for (Index j = 0; j < n; ++j, w += 128, x0 += 8, x1 += 8, x2 += 8) {
+        short_octet_3x2(a16, w, x0, x1, x2);
+      }
+      for (int r = 0; r < 3; ++r) {
+        for (int v = 0; v < 2; ++v) {
+          acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(a16[r][v], ones));
         }
       }
     }
