@@ -135,14 +135,25 @@ __attribute__((target("avx512f,avx512vnni"))) double vpdpbusd_zmm(long iters) {
   return r;
 }
 
-// VEX-encoded AVX-VNNI on ymm (CPUs with AVX-VNNI but possibly no AVX-512)
-__attribute__((target("avx2,avxvnni"))) double vpdpbusd_ymm_vex(long iters) {
+// VEX-encoded AVX-VNNI on ymm (CPUs with AVX-VNNI but possibly no AVX-512), the int8 kernel's
+// avx-vnni step (mlp_int8.cpp, dpbusd_vex). asm as there: GCC 12.2 compiled the intrinsic in this
+// loop with a store of an accumulator per vpdpbusd (it measured 117 GMAC/s on the Zen 5, a store
+// rate, not the instruction's).
+__attribute__((always_inline, target("avx2"))) inline __m256i dpbusd_vex(__m256i acc, __m256i x,
+                                                                 __m256i w) {
+  __asm__("%{vex%} vpdpbusd {%[w], %[x], %[acc]|%[acc], %[x], %[w]}"
+          : [acc] "+x"(acc)
+          : [x] "x"(x), [w] "x"(w));
+  return acc;
+}
+
+__attribute__((target("avx2"))) double vpdpbusd_ymm_vex(long iters) {
   __m256i acc[12];
   for (int i = 0; i < 12; ++i) acc[i] = _mm256_set1_epi32(i);
   __m256i w = _mm256_set1_epi8(3), b = _mm256_set1_epi8(7);
   const auto t0 = Clock::now();
   for (long i = 0; i < iters; ++i) {
-    for (int r = 0; r < 12; ++r) acc[r] = _mm256_dpbusd_avx_epi32(acc[r], b, w);
+    for (int r = 0; r < 12; ++r) acc[r] = dpbusd_vex(acc[r], b, w);
     __asm__ volatile("" : "+x"(w), "+x"(b));
   }
   const double r = gmacs(t0, iters, 12 * 32);

@@ -68,3 +68,15 @@ def random_artifact(folder, seed: int, name: str = "artifact", **export_kw):
     folder.mkdir(parents=True, exist_ok=True)
     ckpt = write_random_checkpoint(folder / "random.pth", seed=seed)
     return export_artifact(ckpt, out=folder / name, log=lambda s: None, **export_kw)
+
+
+def cpu_flags():
+    """The CPU's flags from /proc/cpuinfo (Linux), or None where it cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return None

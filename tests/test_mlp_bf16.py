@@ -12,6 +12,7 @@ import pytest
 
 from det6d_rt import ops
 
+from helpers import cpu_flags
 from test_mlp_int8 import make_case
 
 F = np.float32
@@ -120,25 +121,14 @@ def test_bad_arguments_name_themselves():
         ops.mlp_max_hoisted(pt, ct, bad, cnt, packed)
 
 
-def _cpu_flags():
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return None
-
-
 def test_path_is_reported():
     """The kernel named is the one the CPU's flags and DET6D_ISA allow (on Linux x86; the tile
     unit also needs the kernel's permission, which a flag cannot show)."""
     path = ops.mlp_bf16_path()
     assert path in ("amx-bf16", "avx512-bf16", "portable")
-    flags = _cpu_flags()
-    if flags is None or "avx512f" not in flags or os.environ.get("DET6D_ISA") in ("avx2",
-                                                                                   "portable"):
+    flags = cpu_flags()
+    if flags is None or "avx512f" not in flags or os.environ.get("DET6D_ISA") in (
+            "avx2", "avx2-vnni", "portable"):
         assert path == "portable" or flags is None
         return
     if "avx512_bf16" in flags and "amx_bf16" not in flags:

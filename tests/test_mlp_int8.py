@@ -1,11 +1,21 @@
 """The int8 mode of the fused MLP op (ops.pack_mlp_int8 + ops.mlp_max_hoisted) against a plain
 numpy emulation of the arithmetic written in det6d/mlp.h ("int8 mode"): bit for bit, on every ISA
-path (.ci/run reruns this file with DET6D_ISA=portable)."""
+path (.ci/run reruns the suite with DET6D_ISA=avx2 and portable; the AVX-VNNI kernel, which no
+such pass reaches on an AVX-512 CPU, runs these tests in a child with DET6D_ISA=avx2-vnni)."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from det6d_rt import ops
+
+from helpers import child_env, cpu_flags
+
+REPO = Path(__file__).resolve().parents[1]
 
 F = np.float32
 AMAX, WMAX = 127, 64
@@ -264,5 +274,39 @@ def test_bad_arguments_name_themselves():
         packed.weights(2)
 
 
+def _expected_path(flags, isa_cap):
+    """The int8 kernel that CPU flags and a DET6D_ISA value allow (det6d/cpu.h)."""
+    if isa_cap == "portable" or not {"avx2", "fma", "popcnt"} <= flags:
+        return "portable"
+    wide = "avx512f" in flags and isa_cap not in ("avx2", "avx2-vnni")
+    if wide:
+        return "avx512-vnni" if {"avx512_vnni", "avx512bw", "avx512vl"} <= flags else "avx2"
+    return "avx-vnni" if "avx_vnni" in flags and isa_cap != "avx2" else "avx2"
+
+
 def test_path_is_reported():
-    assert ops.mlp_int8_path() in ("avx512-vnni", "avx2", "portable")
+    """The kernel named is the one the CPU's flags and DET6D_ISA allow (on Linux x86)."""
+    path = ops.mlp_int8_path()
+    assert path in ("avx512-vnni", "avx-vnni", "avx2", "portable")
+    flags = cpu_flags()
+    if flags is not None:
+        assert path == _expected_path(flags, os.environ.get("DET6D_ISA"))
+
+
+AVX_VNNI = (cpu_flags() or set()) >= {"avx_vnni", "avx2", "fma"}
+
+
+@pytest.mark.skipif(not AVX_VNNI or os.environ.get("DET6D_ISA") in ("avx2-vnni", "portable"),
+                    reason="needs AVX-VNNI; the child (DET6D_ISA=avx2-vnni) does not rerun itself")
+def test_avx_vnni_kernel_gives_the_emulated_bits():
+    """This file's and the dense form's int8 tests in a child with DET6D_ISA=avx2-vnni, where the
+    AVX-VNNI kernel runs (no short / long form: vpdpbusd sums four products into int32)."""
+    env = child_env(DET6D_ISA="avx2-vnni")
+    got = subprocess.run([sys.executable, "-c", "from det6d_rt import ops; print(ops.mlp_int8_path())"],
+                         env=env, cwd=REPO, capture_output=True, text=True, check=True)
+    assert got.stdout.strip() == "avx-vnni"
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                          "tests/test_mlp_int8.py", "tests/test_mlp_dense.py", "-k", "int8"],
+                         env=env, cwd=REPO, capture_output=True, text=True)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
+    assert " passed" in run.stdout and " failed" not in run.stdout

@@ -24,13 +24,23 @@ Isa probe() {
 #endif
   if (const char* cap = std::getenv("DET6D_ISA")) {
     if (std::strcmp(cap, "portable") == 0) best = Isa::kPortable;
-    if (std::strcmp(cap, "avx2") == 0 && best == Isa::kAvx512) best = Isa::kAvx2;
+    if ((std::strcmp(cap, "avx2") == 0 || std::strcmp(cap, "avx2-vnni") == 0) &&
+        best == Isa::kAvx512)
+      best = Isa::kAvx2;
   }
   return best;
 }
 
+// DET6D_ISA=avx2 means the plain AVX2 code (an AVX2-only CPU's, e.g. AMD Zen 2 / 3), so it turns
+// AVX-VNNI off too; DET6D_ISA=avx2-vnni keeps it.
+bool avx2_cap_is_plain() {
+  const char* cap = std::getenv("DET6D_ISA");
+  return cap != nullptr && std::strcmp(cap, "avx2") == 0;
+}
+
 struct Extensions {
   bool vnni = false, avx512_bf16 = false, amx_bf16 = false;
+  bool avx_vnni = false;  // the VEX form of vpdpbusd (ymm), without AVX-512
 };
 
 Extensions probe_extensions() {
@@ -44,6 +54,7 @@ Extensions probe_extensions() {
   const bool tile = (d >> 24) & 1u, amx_bf16 = (d >> 22) & 1u;
   __cpuid_count(7, 1, a, b, c, d);
   const bool avx512_bf16 = (a >> 5) & 1u;
+  e.avx_vnni = (a >> 4) & 1u;
   e.vnni = bw_vl && vnni;
   e.avx512_bf16 = bw_vl && avx512_bf16;
   e.amx_bf16 = bw_vl && tile && amx_bf16 && avx512_bf16;
@@ -61,6 +72,10 @@ const Extensions& extensions() {
 bool cpu_has_avx512_vnni() { return cpu_isa() == Isa::kAvx512 && extensions().vnni; }
 bool cpu_has_avx512_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().avx512_bf16; }
 bool cpu_has_amx_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().amx_bf16; }
+bool cpu_has_avx_vnni() {
+  static const bool plain = avx2_cap_is_plain();
+  return cpu_isa() == Isa::kAvx2 && !plain && extensions().avx_vnni;
+}
 
 Isa cpu_isa() {
   static const Isa isa = probe();

@@ -237,15 +237,6 @@ inline void pool_runs8_int(float* const* orow, const __m256i* acc, int stride, i
       });
 }
 
-// The tile's sums. Long form: per octet, two u8 x s8 pair sums per int16 lane added in int16
-// (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions
-// per 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are
-// added in int16 for a block of kShortOctets octets and widened once per block — 4.25
-// instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
-// true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
-// exact dot products. In the long form the weights are memory operands (held in registers they
-// pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers
-// (for the 3 x 2 tile in asm: short_octet_3x2).
 // One octet of the short form for a tile of 3 rows x 2 groups (16 columns; the head's and SA layer
 // 2's tiles), written as asm: the six int16 accumulators, the octet's four weight vectors and four
 // temporaries need 14 of the 16 ymm registers, and GCC 12.2 compiled the intrinsic form with
@@ -294,7 +285,32 @@ __attribute__((always_inline)) inline void short_octet_3x2(__m256i (&a)[3][2],
 #undef DET6D_SHORT_PAIR
 }
 
-template <int RT, int NV, bool Short>
+// acc += vpdpbusd(u8 x, s8 w) on ymm, the VEX (AVX-VNNI) encoding: four products into each int32
+// lane, exact (no saturation), so the sums are those of the two AVX2 forms. asm for the same
+// reason as dpbusd below, and because this translation unit's AVX2 part is compiled without the
+// avxvnni target; "%{vex%}" is the literal {vex} that selects the VEX form, and "x" keeps the
+// operands in ymm0-15, which the VEX form can encode.
+__attribute__((always_inline)) inline __m256i dpbusd_vex(__m256i acc, __m256i x, __m256i w) {
+  __asm__("%{vex%} vpdpbusd {%[w], %[x], %[acc]|%[acc], %[x], %[w]}"
+          : [acc] "+x"(acc)
+          : [x] "x"(x), [w] "x"(w));
+  return acc;
+}
+
+// How a tile's sums are formed: the long and short AVX2 forms, or AVX-VNNI (no bound, no check).
+enum class Form8 { kLong, kShort, kAvxVnni };
+
+// The tile's sums. Long form: per octet, two u8 x s8 pair sums per int16 lane added in int16
+// (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions
+// per 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are
+// added in int16 for a block of kShortOctets octets and widened once per block — 4.25
+// instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
+// true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
+// exact dot products. In the long form the weights are memory operands (held in registers they
+// pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers
+// (for the 3 x 2 tile in asm: short_octet_3x2). AVX-VNNI form (where the CPU has it): two vpdpbusd
+// per 64 products into the int32 accumulators, for every tile.
+template <int RT, int NV, Form8 Form>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
   const __m256i ones = _mm256_set1_epi16(1);
   const std::int8_t* w = t.w;
@@ -304,7 +320,22 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
         _mm256_maddubs_epi16(b1, _mm256_load_si256(
                                      reinterpret_cast<const __m256i*>(wo + (NV + v) * 32))));
   };
-  if constexpr (!Short) {
+  if constexpr (Form == Form8::kAvxVnni) {
+    for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
+      __m256i wv[2][NV];
+      for (int v = 0; v < NV; ++v) {
+        wv[0][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32));
+        wv[1][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + (NV + v) * 32));
+      }
+      for (int r = 0; r < RT; ++r) {
+        const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
+        const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
+        for (int v = 0; v < NV; ++v) {
+          acc[r][v] = dpbusd_vex(dpbusd_vex(acc[r][v], b0, wv[0][v]), b1, wv[1][v]);
+        }
+      }
+    }
+  } else if constexpr (Form == Form8::kLong) {
 #pragma GCC unroll 2
     for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
       for (int r = 0; r < RT; ++r) {
@@ -372,13 +403,13 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
   }
 }
 
-template <int RT, int NV, bool Short>
+template <int RT, int NV, Form8 Form>
 void tile8_avx2(const Tile8& t) {
   __m256i acc[RT][NV];
   for (int r = 0; r < RT; ++r) {
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_setzero_si256();
   }
-  sums8_avx2<RT, NV, Short>(t, acc);
+  sums8_avx2<RT, NV, Form>(t, acc);
   if (t.orow != nullptr && t.linear) {
     for (int v = 0; v < NV; ++v) {
       const int left = t.ncols - v * kGroup;
@@ -425,20 +456,25 @@ void tile8_avx2(const Tile8& t) {
 
 using Tile8Fn = void (*)(const Tile8&);
 
-template <int NV, bool Short>
+template <int NV, Form8 Form>
 Tile8Fn pick_rows(int rows) {
   switch (rows) {
-    case 1: return &tile8_avx2<1, NV, Short>;
-    case 2: return &tile8_avx2<2, NV, Short>;
-    default: return &tile8_avx2<3, NV, Short>;
+    case 1: return &tile8_avx2<1, NV, Form>;
+    case 2: return &tile8_avx2<2, NV, Form>;
+    default: return &tile8_avx2<3, NV, Form>;
   }
 }
 
-void tile8_run_avx2(const Tile8& t, int rows, int groups, bool short_form) {
-  if (short_form) {
-    (groups == 1 ? pick_rows<1, true>(rows) : pick_rows<2, true>(rows))(t);
-  } else {
-    (groups == 1 ? pick_rows<1, false>(rows) : pick_rows<2, false>(rows))(t);
+template <Form8 Form>
+Tile8Fn pick_tile(int rows, int groups) {
+  return groups == 1 ? pick_rows<1, Form>(rows) : pick_rows<2, Form>(rows);
+}
+
+void tile8_run_avx2(const Tile8& t, int rows, int groups, Form8 form) {
+  switch (form) {
+    case Form8::kShort: return pick_tile<Form8::kShort>(rows, groups)(t);
+    case Form8::kAvxVnni: return pick_tile<Form8::kAvxVnni>(rows, groups)(t);
+    default: return pick_tile<Form8::kLong>(rows, groups)(t);
   }
 }
 
@@ -660,10 +696,22 @@ bool use_vnni() {
 #endif
 }
 
+// AVX-VNNI at the AVX2 level (det6d/cpu.h: off under DET6D_ISA=avx2, on under avx2-vnni).
+bool use_avx_vnni() {
+#ifdef DET6D_MLP8_X86
+  return cpu_has_avx_vnni();
+#else
+  return false;
+#endif
+}
+
 }  // namespace
 
 const char* mlp_int8_path() {
-  return use_vnni() ? "avx512-vnni" : use_avx2() ? "avx2" : "portable";
+  return use_vnni()       ? "avx512-vnni"
+         : use_avx_vnni() ? "avx-vnni"
+         : use_avx2()     ? "avx2"
+                          : "portable";
 }
 
 struct PackedMlpInt8::Impl {
@@ -752,7 +800,7 @@ struct Int8Worker {
   Index c0, ld0, c_last;
   const std::vector<PackedLayer8>* layers;
   const std::vector<float>* inv;  // 1 / s_l
-  bool avx2, vnni;
+  bool avx2, vnni, avx_vnni;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
   std::vector<std::uint8_t> fits;  // AVX2: the block rows' fits_short for the layer being run
@@ -866,7 +914,7 @@ struct Int8Worker {
       const bool last = l + 1 == layers.size();
       std::uint8_t* hout = hbuf[l & 1].data();
 #ifdef DET6D_MLP8_X86
-      const bool short_ok = avx2 && !vnni && p.cin8 >= kShortMinIn;
+      const bool short_ok = avx2 && !vnni && !avx_vnni && p.cin8 >= kShortMinIn;
       if (short_ok) {
         for (Index r = 0; r < rows; ++r) {
           fits[static_cast<size_t>(r)] = fits_short_avx2(x + r * ldx, p.cin8 / 8) ? 1 : 0;
@@ -910,7 +958,8 @@ struct Int8Worker {
           if (avx2) {
             bool all = short_ok;
             for (int r = 0; r < rt && all; ++r) all = fits[static_cast<size_t>(r0 + r)] != 0;
-            tile8_run_avx2(t, rt, g, all);
+            tile8_run_avx2(t, rt, g,
+                           avx_vnni ? Form8::kAvxVnni : all ? Form8::kShort : Form8::kLong);
             continue;
           }
 #endif
@@ -951,6 +1000,7 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
     w.wf = im.wf.data();
     w.avx2 = use_avx2();
     w.vnni = use_vnni();
+    w.avx_vnni = use_avx_vnni();
     // written before read: the gather pads the rows, the tiles write every padded column
     w.xbuf.reset(cap * im.ld0);
     w.hbuf[0].reset(cap * im.max_ld);

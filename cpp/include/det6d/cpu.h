@@ -4,7 +4,9 @@
 // AVX2 (with FMA and POPCNT, which every AVX2 CPU has and the ball-query and MLP kernels use), or
 // the portable baseline (SSE2 on x86-64, NEON on aarch64). DET6D_ISA=avx2 or DET6D_ISA=portable caps
 // it — never widens it, that could fault — so one machine runs the kernels of the narrower ones
-// (.ci/run reruns the suite so; every path gives the same bits).
+// (.ci/run reruns the suite so; every path gives the same bits). DET6D_ISA=avx2 is the plain AVX2
+// code of an AVX2-only CPU (no AVX-VNNI either); DET6D_ISA=avx2-vnni caps at AVX2 but keeps
+// AVX-VNNI where the CPU has it (the code of an Intel Alder Lake / N100 / Sierra Forest class CPU).
 //
 // Kernel families map it to their variants: the FPS lane count (16 / 8 / 4), the ball-query and
 // fused-MLP intrinsics kernels, and the loops compiled three times by DET6D_MULTIVERSIONED.
@@ -24,6 +26,10 @@ const char* isa_name(Isa isa);  // "avx512", "avx2", "portable"
 bool cpu_has_avx512_vnni();
 bool cpu_has_avx512_bf16();
 bool cpu_has_amx_bf16();
+// AVX-VNNI (VEX-encoded vpdpbusd on ymm; CPUID.(7,1):EAX bit 4) at the AVX2 level: true when
+// cpu_isa() is kAvx2 (an AVX2 CPU, or DET6D_ISA=avx2-vnni on a wider one) and the CPU has it;
+// DET6D_ISA=avx2 turns it off. Where AVX-512 runs, the AVX512-VNNI kernel is the int8 one.
+bool cpu_has_avx_vnni();
 
 }  // namespace det6d
 

@@ -136,7 +136,10 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 // keeps adding those int16 sums for the whole block and widens once per block — the same exact
 // int32 sums (mlp_int8.cpp, "short form"). Where AVX512-VNNI runs (DET6D_ISA allowing
 // AVX-512), vpdpbusd sums four u8 x s8 products straight into int32 — exact for any 8-bit range —
-// on 16 columns per instruction; same sums, same epilogue, same bits as the AVX2 kernel.
+// on 16 columns per instruction; same sums, same epilogue, same bits as the AVX2 kernel. On AVX2
+// CPUs with AVX-VNNI (Intel Alder Lake / N100 / Sierra Forest class; det6d/cpu.h), the AVX2 kernel
+// forms its sums with the VEX vpdpbusd on 8 columns instead (two instructions per 64 products, no
+// code bound): the same sums again.
 constexpr int kInt8ActMax = 127;
 constexpr int kInt8WeightMax = 64;
 
@@ -188,8 +191,8 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 void mlp_dense(const DenseInput& x, const PackedMlpInt8& mlp, bool relu_last,
                const DenseOutput& out);
 
-// "avx512-vnni", "avx2" or "portable": the int8 kernel this process runs (cpu_isa() and the
-// CPU's AVX512-VNNI / BW / VL, capped by DET6D_ISA).
+// "avx512-vnni", "avx-vnni", "avx2" or "portable": the int8 kernel this process runs (cpu_isa()
+// and the CPU's AVX512-VNNI / BW / VL or AVX-VNNI, capped by DET6D_ISA).
 const char* mlp_int8_path();
 
 // ---- bf16 mode (AMX) ----------------------------------------------------------------------------

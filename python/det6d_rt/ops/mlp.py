@@ -266,8 +266,10 @@ def mlp_bf16_path() -> str:
 
 
 def mlp_int8_path() -> str:
-    """``"avx512-vnni"``, ``"avx2"`` or ``"portable"``: the int8 kernel on this CPU (``DET6D_ISA``
-    caps it; all give the same bits)."""
+    """``"avx512-vnni"``, ``"avx-vnni"`` (AVX2 with the VEX form of vpdpbusd: Intel Alder Lake,
+    N100, Sierra Forest class CPUs), ``"avx2"`` or ``"portable"``: the int8 kernel on this CPU
+    (``DET6D_ISA`` caps it: ``avx2`` is the plain AVX2 kernel, ``avx2-vnni`` keeps AVX-VNNI; all
+    give the same bits)."""
     return str(_ext.mlp_int8_path())
 
 

@@ -516,11 +516,13 @@ class Detector:
             # 0.48-0.60x), and the closest to fp32; needs no calibration
             return self._load_bf16(fused_mlp)
         if precision == "auto":
-            # int8 is measured faster with its AVX2 kernel against 8-lane fp32 (EPYC: 0.58x) and
-            # with its AVX512-VNNI kernel against 16-lane fp32 (Xeon: 0.60x); an AVX-512 CPU
-            # without VNNI would pit the AVX2 int8 kernel against 16-lane fp32: not measured, fp32
+            # int8 is measured faster with its AVX2 and AVX-VNNI kernels against 8-lane fp32
+            # (EPYC: 0.58x; Zen 5's AVX2 code, benchmarks/README.md) and with its AVX512-VNNI
+            # kernel against 16-lane fp32 (Xeon: 0.60x); an AVX-512 CPU without VNNI would pit
+            # the AVX2 int8 kernel against 16-lane fp32: not measured, fp32
             path = ops.mlp_int8_path()
-            measured = path == "avx512-vnni" or (path == "avx2" and K.cpu_isa() == "avx2")
+            measured = path == "avx512-vnni" or (
+                path in ("avx2", "avx-vnni") and K.cpu_isa() == "avx2")
             if cal is None or not measured or not self._fused:
                 return "fp32"
         else:
