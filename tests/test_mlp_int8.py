@@ -83,9 +83,10 @@ def make_case(rng, n=40, m=9, k=6, widths=(13, 20, 37), spread=1.0):
 @pytest.mark.parametrize(
     "widths,k",
     # widths cover every panel walk: pairs of 16-column panels (32, 33, 80), a lone 16-column panel
-    # after pairs (48, 80), 8-column tails (20, 37, 33), narrow layers (5, 7, 8)
+    # after pairs (48, 80), 8-column tails (20, 37, 33), narrow layers (5, 7, 8); inputs of 2, 4
+    # and 8 octets (16, 32, 64 wide: the kernels' compile-time octet counts) and others
     [((13, 20, 37), 6), ((16, 16, 32), 8), ((3, 8), 4), ((24, 5, 7, 17), 5), ((40, 33), 3),
-     ((21, 48, 80), 9)],
+     ((21, 48, 80), 9), ((64, 32, 40), 7)],
 )
 def test_matches_numpy_emulation_bit_for_bit(widths, k):
     rng = np.random.default_rng(sum(widths) + k)

@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <cstring>
 #include <memory>
+#include <type_traits>
 #include <vector>
 
 #include "aligned.h"
@@ -310,8 +311,9 @@ enum class Form8 { kLong, kShort, kAvxVnni };
 // pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers
 // (for the 3 x 2 tile in asm: short_octet_3x2). AVX-VNNI form (where the CPU has it): two vpdpbusd
 // per 64 products into the int32 accumulators, for every tile.
-template <int RT, int NV, Form8 Form>
+template <int RT, int NV, Form8 Form, int OCT = 0>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
+  const Index octets = OCT > 0 ? OCT : t.octets;  // OCT: a narrow layer's octets, known at compile time
   const __m256i ones = _mm256_set1_epi16(1);
   const std::int8_t* w = t.w;
   auto pair_sums = [](int v, __m256i b0, __m256i b1, const std::int8_t* wo) {
@@ -321,7 +323,7 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
                                      reinterpret_cast<const __m256i*>(wo + (NV + v) * 32))));
   };
   if constexpr (Form == Form8::kAvxVnni) {
-    for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
+    for (Index o = 0; o < octets; ++o, w += 64 * NV) {
       __m256i wv[2][NV];
       for (int v = 0; v < NV; ++v) {
         wv[0][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32));
@@ -337,7 +339,7 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
     }
   } else if constexpr (Form == Form8::kLong) {
 #pragma GCC unroll 2
-    for (Index o = 0; o < t.octets; ++o, w += 64 * NV) {
+    for (Index o = 0; o < octets; ++o, w += 64 * NV) {
       for (int r = 0; r < RT; ++r) {
         const std::uint8_t* x = t.x + r * t.ldx + 8 * o;
         const __m256i b0 = bcast4(x), b1 = bcast4(x + 4);
@@ -403,13 +405,13 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
   }
 }
 
-template <int RT, int NV, Form8 Form>
+template <int RT, int NV, Form8 Form, int OCT = 0>
 void tile8_avx2(const Tile8& t) {
   __m256i acc[RT][NV];
   for (int r = 0; r < RT; ++r) {
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm256_setzero_si256();
   }
-  sums8_avx2<RT, NV, Form>(t, acc);
+  sums8_avx2<RT, NV, Form, OCT>(t, acc);
   if (t.orow != nullptr && t.linear) {
     for (int v = 0; v < NV; ++v) {
       const int left = t.ncols - v * kGroup;
@@ -454,28 +456,80 @@ void tile8_avx2(const Tile8& t) {
   }
 }
 
-using Tile8Fn = void (*)(const Tile8&);
-
-template <int NV, Form8 Form>
-Tile8Fn pick_rows(int rows) {
-  switch (rows) {
-    case 1: return &tile8_avx2<1, NV, Form>;
-    case 2: return &tile8_avx2<2, NV, Form>;
-    default: return &tile8_avx2<3, NV, Form>;
+// One panel's tiles, rows [0, rows) of the block: the tile loop here, with direct calls, so that a
+// narrow layer's small tiles (SA layer 0's first: 3 x 16 x 32 products) do not each go through the
+// driver and a switch on the row count. Form kShort: each tile takes the short form where all its rows fit
+// (fits, per block row), else the long one. orow (last layer): the block rows' output rows, the
+// panel at col0 of them.
+template <int NV, Form8 Form, int OCT>
+void panel8_avx2(Tile8 t, Index rows, float* const* orow, Index col0, const std::uint8_t* fits) {
+  const std::uint8_t* x = t.x;
+  std::uint8_t* y = t.y;
+  float* shifted[kTileRows];
+  auto at = [&](Index r0, int rt) {
+    t.x = x + r0 * t.ldx;
+    t.y = y + r0 * t.ldy;
+    if (orow != nullptr) {
+      for (int r = 0; r < rt; ++r) shifted[r] = orow[r0 + r] + col0;
+      t.orow = shifted;
+    }
+  };
+  auto tile = [&](auto rt_tag, Index r0) {
+    constexpr int RT = decltype(rt_tag)::value;
+    at(r0, RT);
+    if constexpr (Form == Form8::kShort) {
+      bool all = true;
+      for (int r = 0; r < RT; ++r) all = all && fits[r0 + r] != 0;
+      if (all) {
+        tile8_avx2<RT, NV, Form8::kShort, OCT>(t);
+      } else {
+        tile8_avx2<RT, NV, Form8::kLong, OCT>(t);
+      }
+    } else {
+      tile8_avx2<RT, NV, Form, OCT>(t);
+    }
+  };
+  Index r0 = 0;
+  for (; r0 + kTileRows <= rows; r0 += kTileRows) tile(std::integral_constant<int, kTileRows>{}, r0);
+  if (rows - r0 == 2) {
+    tile(std::integral_constant<int, 2>{}, r0);
+  } else if (rows - r0 == 1) {
+    tile(std::integral_constant<int, 1>{}, r0);
   }
 }
 
+using Panel8Fn = void (*)(Tile8, Index, float* const*, Index, const std::uint8_t*);
+
+template <Form8 Form, int OCT>
+Panel8Fn pick_panel(int groups) {
+  return groups == 1 ? &panel8_avx2<1, Form, OCT> : &panel8_avx2<2, Form, OCT>;
+}
+
+// The narrow layers' octet counts (16-, 32- and 64-wide inputs: SA layers 0 and 1) as template
+// arguments: their octet loops unroll completely. (The short form is for >= 128 inputs.)
 template <Form8 Form>
-Tile8Fn pick_tile(int rows, int groups) {
-  return groups == 1 ? pick_rows<1, Form>(rows) : pick_rows<2, Form>(rows);
+Panel8Fn pick_panel(int groups, Index octets) {
+  if constexpr (Form != Form8::kShort) {
+    switch (octets) {
+      case 2: return pick_panel<Form, 2>(groups);
+      case 4: return pick_panel<Form, 4>(groups);
+      case 8: return pick_panel<Form, 8>(groups);
+      default: break;
+    }
+  }
+  return pick_panel<Form, 0>(groups);
 }
 
-void tile8_run_avx2(const Tile8& t, int rows, int groups, Form8 form) {
+// A panel of a layer in `form`; fits: the block rows' fits_short_avx2 for Form8::kShort.
+void panel8_run_avx2(const Tile8& t, Index rows, int groups, Form8 form, float* const* orow,
+                     Index col0, const std::uint8_t* fits) {
+  Panel8Fn f = nullptr;
   switch (form) {
-    case Form8::kShort: return pick_tile<Form8::kShort>(rows, groups)(t);
-    case Form8::kAvxVnni: return pick_tile<Form8::kAvxVnni>(rows, groups)(t);
-    default: return pick_tile<Form8::kLong>(rows, groups)(t);
+    case Form8::kAvxVnni: f = pick_panel<Form8::kAvxVnni>(groups, t.octets); break;
+    case Form8::kShort: f = pick_panel<Form8::kShort>(groups, t.octets); break;
+    default: f = pick_panel<Form8::kLong>(groups, t.octets); break;
   }
+  f(t, rows, orow, col0, fits);
 }
 
 // Whether one row of `octets` octets of codes may take the short form: per block of kShortOctets
@@ -585,14 +639,15 @@ void gather8_512(const float* pt, const float* ct, Index c0, Index ld, const Ind
 }
 
 // RT rows against NP consecutive 16-column panels (panel p's weights at t.w + p * pstride).
-template <int RT, int NP>
+template <int RT, int NP, int OCT = 0>
 void tile8_vnni(const Tile8& t, Index pstride) {
+  const Index octets = OCT > 0 ? OCT : t.octets;  // as in sums8_avx2
   __m512i acc[RT][NP];
   for (int r = 0; r < RT; ++r) {
     for (int p = 0; p < NP; ++p) acc[r][p] = _mm512_setzero_si512();
   }
   const std::int8_t* w = t.w;
-  for (Index o = 0; o < t.octets; ++o, w += 128) {
+  for (Index o = 0; o < octets; ++o, w += 128) {
     __m512i w0[NP], w1[NP];
     for (int p = 0; p < NP; ++p) {
       w0[p] = _mm512_loadu_si512(w + p * pstride);
@@ -658,22 +713,53 @@ void tile8_vnni(const Tile8& t, Index pstride) {
   }
 }
 
-using TileVnniFn = void (*)(const Tile8&, Index);
-
-template <int NP>
-TileVnniFn pick_rows_vnni(int rows) {
-  switch (rows) {
-    case 1: return &tile8_vnni<1, NP>;
-    case 2: return &tile8_vnni<2, NP>;
-    case 3: return &tile8_vnni<3, NP>;
-    case 4: return &tile8_vnni<4, NP>;
-    case 5: return &tile8_vnni<5, NP>;
-    default: return &tile8_vnni<6, NP>;
+// panel8_avx2 for the VNNI kernel: one (pair of) panel(s)' tiles of kTileRowsVnni rows, direct
+// calls, the narrow layers' octet counts at compile time.
+template <int NP, int OCT>
+void panel8_vnni(Tile8 t, Index rows, float* const* orow, Index col0, Index pstride) {
+  const std::uint8_t* x = t.x;
+  std::uint8_t* y = t.y;
+  float* shifted[kTileRowsVnni];
+  auto tile = [&](auto rt_tag, Index r0) {
+    constexpr int RT = decltype(rt_tag)::value;
+    t.x = x + r0 * t.ldx;
+    t.y = y + r0 * t.ldy;
+    if (orow != nullptr) {
+      for (int r = 0; r < RT; ++r) shifted[r] = orow[r0 + r] + col0;
+      t.orow = shifted;
+    }
+    tile8_vnni<RT, NP, OCT>(t, pstride);
+  };
+  Index r0 = 0;
+  for (; r0 + kTileRowsVnni <= rows; r0 += kTileRowsVnni) {
+    tile(std::integral_constant<int, kTileRowsVnni>{}, r0);
+  }
+  switch (rows - r0) {
+    case 5: tile(std::integral_constant<int, 5>{}, r0); break;
+    case 4: tile(std::integral_constant<int, 4>{}, r0); break;
+    case 3: tile(std::integral_constant<int, 3>{}, r0); break;
+    case 2: tile(std::integral_constant<int, 2>{}, r0); break;
+    case 1: tile(std::integral_constant<int, 1>{}, r0); break;
+    default: break;
   }
 }
 
-void tile8_run_vnni(const Tile8& t, int rows, int panels, Index pstride) {
-  (panels == 1 ? pick_rows_vnni<1>(rows) : pick_rows_vnni<2>(rows))(t, pstride);
+using PanelVnniFn = void (*)(Tile8, Index, float* const*, Index, Index);
+
+template <int OCT>
+PanelVnniFn pick_panel_vnni(int panels) {
+  return panels == 1 ? &panel8_vnni<1, OCT> : &panel8_vnni<2, OCT>;
+}
+
+void panel8_run_vnni(const Tile8& t, Index rows, int panels, float* const* orow, Index col0) {
+  PanelVnniFn f = nullptr;
+  switch (t.octets) {
+    case 2: f = pick_panel_vnni<2>(panels); break;
+    case 4: f = pick_panel_vnni<4>(panels); break;
+    case 8: f = pick_panel_vnni<8>(panels); break;
+    default: f = pick_panel_vnni<0>(panels); break;
+  }
+  f(t, rows, orow, col0, t.octets * 128);
 }
 
 #pragma GCC pop_options
@@ -937,32 +1023,32 @@ struct Int8Worker {
         // broadcasts then serve 32 columns), 6 rows; else 3 rows of one panel
         const bool wide = vnni && g == 2;
         const int np = wide && q + 1 < p.groups.size() && p.groups[q + 1] == 2 ? 2 : 1;
-        const Index th = wide ? kTileRowsVnni : kTileRows;
         if (wide) t.ncols = static_cast<int>(std::min<Index>(16 * np, p.cout - p.col0[q]));
-        float* shifted[kTileRowsVnni];
-        for (Index r0 = 0; r0 < rows; r0 += th) {
-          const int rt = static_cast<int>(std::min<Index>(th, rows - r0));
+        t.x = x;
+        t.y = hout + p.col0[q];
+#ifdef DET6D_MLP8_X86
+        float* const* out_rows = last ? orow.data() : nullptr;
+        if (wide) {
+          panel8_run_vnni(t, rows, np, out_rows, p.col0[q]);
+          q += static_cast<size_t>(np - 1);
+          continue;
+        }
+        if (avx2) {
+          panel8_run_avx2(t, rows, g,
+                          avx_vnni ? Form8::kAvxVnni : short_ok ? Form8::kShort : Form8::kLong,
+                          out_rows, p.col0[q], fits.data());
+          continue;
+        }
+#endif
+        float* shifted[kTileRows];
+        for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
+          const int rt = static_cast<int>(std::min<Index>(kTileRows, rows - r0));
           t.x = x + r0 * ldx;
           t.y = hout + r0 * p.ld + p.col0[q];
           if (last) {
             for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
             t.orow = shifted;
-          } else {
-            t.orow = nullptr;
           }
-#ifdef DET6D_MLP8_X86
-          if (wide) {
-            tile8_run_vnni(t, rt, np, t.octets * 128);
-            continue;
-          }
-          if (avx2) {
-            bool all = short_ok;
-            for (int r = 0; r < rt && all; ++r) all = fits[static_cast<size_t>(r0 + r)] != 0;
-            tile8_run_avx2(t, rt, g,
-                           avx_vnni ? Form8::kAvxVnni : all ? Form8::kShort : Form8::kLong);
-            continue;
-          }
-#endif
           tile8_scalar(t, rt, g);
         }
         q += static_cast<size_t>(np - 1);
