@@ -303,8 +303,9 @@ def test_avx_vnni_kernel_gives_the_emulated_bits():
     """This file's and the dense form's int8 tests in a child with DET6D_ISA=avx2-vnni, where the
     AVX-VNNI kernel runs (no short / long form: vpdpbusd sums four products into int32)."""
     env = child_env(DET6D_ISA="avx2-vnni")
-    got = subprocess.run([sys.executable, "-c", "from det6d_rt import ops; print(ops.mlp_int8_path())"],
-                         env=env, cwd=REPO, capture_output=True, text=True, check=True)
+    probe = "from det6d_rt import ops; print(ops.mlp_int8_path())"
+    got = subprocess.run([sys.executable, "-c", probe], env=env, cwd=REPO, capture_output=True,
+                         text=True, check=True)
     assert got.stdout.strip() == "avx-vnni"
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
                           "tests/test_mlp_int8.py", "tests/test_mlp_dense.py", "-k", "int8"],

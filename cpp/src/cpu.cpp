@@ -13,6 +13,13 @@ namespace det6d {
 
 namespace {
 
+// Whether DET6D_ISA says `name`. DET6D_ISA=avx2 means the plain AVX2 code (an AVX2-only CPU's,
+// e.g. AMD Zen 2 / 3), so it turns AVX-VNNI off too; DET6D_ISA=avx2-vnni keeps it.
+bool cap_is(const char* name) {
+  const char* cap = std::getenv("DET6D_ISA");
+  return cap != nullptr && std::strcmp(cap, name) == 0;
+}
+
 Isa probe() {
   Isa best = Isa::kPortable;
 #if (defined(__x86_64__) || defined(__i386__)) && (defined(__GNUC__) || defined(__clang__))
@@ -22,20 +29,9 @@ Isa probe() {
     best = Isa::kAvx2;
   if (best == Isa::kAvx2 && __builtin_cpu_supports("avx512f")) best = Isa::kAvx512;
 #endif
-  if (const char* cap = std::getenv("DET6D_ISA")) {
-    if (std::strcmp(cap, "portable") == 0) best = Isa::kPortable;
-    if ((std::strcmp(cap, "avx2") == 0 || std::strcmp(cap, "avx2-vnni") == 0) &&
-        best == Isa::kAvx512)
-      best = Isa::kAvx2;
-  }
+  if (cap_is("portable")) best = Isa::kPortable;
+  if ((cap_is("avx2") || cap_is("avx2-vnni")) && best == Isa::kAvx512) best = Isa::kAvx2;
   return best;
-}
-
-// DET6D_ISA=avx2 means the plain AVX2 code (an AVX2-only CPU's, e.g. AMD Zen 2 / 3), so it turns
-// AVX-VNNI off too; DET6D_ISA=avx2-vnni keeps it.
-bool avx2_cap_is_plain() {
-  const char* cap = std::getenv("DET6D_ISA");
-  return cap != nullptr && std::strcmp(cap, "avx2") == 0;
 }
 
 struct Extensions {
@@ -73,7 +69,7 @@ bool cpu_has_avx512_vnni() { return cpu_isa() == Isa::kAvx512 && extensions().vn
 bool cpu_has_avx512_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().avx512_bf16; }
 bool cpu_has_amx_bf16() { return cpu_isa() == Isa::kAvx512 && extensions().amx_bf16; }
 bool cpu_has_avx_vnni() {
-  static const bool plain = avx2_cap_is_plain();
+  static const bool plain = cap_is("avx2");
   return cpu_isa() == Isa::kAvx2 && !plain && extensions().avx_vnni;
 }
 

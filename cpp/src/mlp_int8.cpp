@@ -313,7 +313,8 @@ enum class Form8 { kLong, kShort, kAvxVnni };
 // per 64 products into the int32 accumulators, for every tile.
 template <int RT, int NV, Form8 Form, int OCT = 0>
 inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
-  const Index octets = OCT > 0 ? OCT : t.octets;  // OCT: a narrow layer's octets, known at compile time
+  // OCT: a narrow layer's octet count, known at compile time (with_octets); 0: read from t
+  const Index octets = OCT > 0 ? OCT : t.octets;
   const __m256i ones = _mm256_set1_epi16(1);
   const std::int8_t* w = t.w;
   auto pair_sums = [](int v, __m256i b0, __m256i b1, const std::int8_t* wo) {
@@ -456,27 +457,61 @@ void tile8_avx2(const Tile8& t) {
   }
 }
 
-// One panel's tiles, rows [0, rows) of the block: the tile loop here, with direct calls, so that a
-// narrow layer's small tiles (SA layer 0's first: 3 x 16 x 32 products) do not each go through the
-// driver and a switch on the row count. Form kShort: each tile takes the short form where all its rows fit
-// (fits, per block row), else the long one. orow (last layer): the block rows' output rows, the
-// panel at col0 of them.
-template <int NV, Form8 Form, int OCT>
-void panel8_avx2(Tile8 t, Index rows, float* const* orow, Index col0, const std::uint8_t* fits) {
+// The walk over a panel's rows shared by the AVX2 and VNNI kernels: tiles of TH rows, then one of
+// the rows left, each placed (its rows of x and y, and for the last layer its output rows, the
+// panel at col0 of them) and handed to f(std::integral_constant<int, RT>{}) — the row count at
+// compile time, for the register tiles. The tile loop lives here, with direct calls, so that a
+// narrow layer's small tiles (SA layer 0's first: 3 x 16 x 32 products) do not each go through
+// the driver and a switch on the row count.
+template <int RT, class F>
+inline void last_tile(Index left, F& one) {
+  if constexpr (RT > 0) {
+    if (left == RT) {
+      one(std::integral_constant<int, RT>{});
+    } else {
+      last_tile<RT - 1>(left, one);
+    }
+  }
+}
+
+template <int TH, class F>
+inline void for_panel_tiles(Tile8& t, Index rows, float* const* orow, Index col0, F&& f) {
   const std::uint8_t* x = t.x;
   std::uint8_t* y = t.y;
-  float* shifted[kTileRows];
-  auto at = [&](Index r0, int rt) {
+  float* shifted[TH];
+  Index r0 = 0;
+  auto one = [&](auto rt) {
     t.x = x + r0 * t.ldx;
     t.y = y + r0 * t.ldy;
     if (orow != nullptr) {
-      for (int r = 0; r < rt; ++r) shifted[r] = orow[r0 + r] + col0;
+      for (int r = 0; r < decltype(rt)::value; ++r) shifted[r] = orow[r0 + r] + col0;
       t.orow = shifted;
     }
+    f(rt, r0);
   };
-  auto tile = [&](auto rt_tag, Index r0) {
-    constexpr int RT = decltype(rt_tag)::value;
-    at(r0, RT);
+  for (; r0 + TH <= rows; r0 += TH) one(std::integral_constant<int, TH>{});
+  last_tile<TH - 1>(rows - r0, one);
+}
+
+// f(std::integral_constant<int, OCT>{}) with the narrow layers' octet counts (2, 4, 8: 16-, 32-
+// and 64-wide inputs) as OCT, so that their octet loops unroll completely; OCT = 0 (the count read
+// at run time) for the others.
+template <class F>
+inline void with_octets(Index octets, F&& f) {
+  switch (octets) {
+    case 2: return f(std::integral_constant<int, 2>{});
+    case 4: return f(std::integral_constant<int, 4>{});
+    case 8: return f(std::integral_constant<int, 8>{});
+    default: return f(std::integral_constant<int, 0>{});
+  }
+}
+
+// One panel's tiles (for_panel_tiles). Form kShort: each tile takes the short form where all its
+// rows fit (fits, per block row), else the long one.
+template <int NV, Form8 Form, int OCT>
+void panel8_avx2(Tile8 t, Index rows, float* const* orow, Index col0, const std::uint8_t* fits) {
+  for_panel_tiles<kTileRows>(t, rows, orow, col0, [&](auto rt, Index r0) {
+    constexpr int RT = decltype(rt)::value;
     if constexpr (Form == Form8::kShort) {
       bool all = true;
       for (int r = 0; r < RT; ++r) all = all && fits[r0 + r] != 0;
@@ -488,36 +523,22 @@ void panel8_avx2(Tile8 t, Index rows, float* const* orow, Index col0, const std:
     } else {
       tile8_avx2<RT, NV, Form, OCT>(t);
     }
-  };
-  Index r0 = 0;
-  for (; r0 + kTileRows <= rows; r0 += kTileRows) tile(std::integral_constant<int, kTileRows>{}, r0);
-  if (rows - r0 == 2) {
-    tile(std::integral_constant<int, 2>{}, r0);
-  } else if (rows - r0 == 1) {
-    tile(std::integral_constant<int, 1>{}, r0);
-  }
+  });
 }
 
 using Panel8Fn = void (*)(Tile8, Index, float* const*, Index, const std::uint8_t*);
 
-template <Form8 Form, int OCT>
-Panel8Fn pick_panel(int groups) {
-  return groups == 1 ? &panel8_avx2<1, Form, OCT> : &panel8_avx2<2, Form, OCT>;
-}
-
-// The narrow layers' octet counts (16-, 32- and 64-wide inputs: SA layers 0 and 1) as template
-// arguments: their octet loops unroll completely. (The short form is for >= 128 inputs.)
+// (The short form is for >= 128 inputs: no compile-time octet counts.)
 template <Form8 Form>
 Panel8Fn pick_panel(int groups, Index octets) {
-  if constexpr (Form != Form8::kShort) {
-    switch (octets) {
-      case 2: return pick_panel<Form, 2>(groups);
-      case 4: return pick_panel<Form, 4>(groups);
-      case 8: return pick_panel<Form, 8>(groups);
-      default: break;
+  Panel8Fn f = nullptr;
+  with_octets(Form == Form8::kShort ? 0 : octets, [&](auto oct) {
+    constexpr int OCT = decltype(oct)::value;
+    if constexpr (Form != Form8::kShort || OCT == 0) {
+      f = groups == 1 ? &panel8_avx2<1, Form, OCT> : &panel8_avx2<2, Form, OCT>;
     }
-  }
-  return pick_panel<Form, 0>(groups);
+  });
+  return f;
 }
 
 // A panel of a layer in `form`; fits: the block rows' fits_short_avx2 for Form8::kShort.
@@ -641,7 +662,7 @@ void gather8_512(const float* pt, const float* ct, Index c0, Index ld, const Ind
 // RT rows against NP consecutive 16-column panels (panel p's weights at t.w + p * pstride).
 template <int RT, int NP, int OCT = 0>
 void tile8_vnni(const Tile8& t, Index pstride) {
-  const Index octets = OCT > 0 ? OCT : t.octets;  // as in sums8_avx2
+  const Index octets = OCT > 0 ? OCT : t.octets;  // OCT as in sums8_avx2
   __m512i acc[RT][NP];
   for (int r = 0; r < RT; ++r) {
     for (int p = 0; p < NP; ++p) acc[r][p] = _mm512_setzero_si512();
@@ -713,52 +734,20 @@ void tile8_vnni(const Tile8& t, Index pstride) {
   }
 }
 
-// panel8_avx2 for the VNNI kernel: one (pair of) panel(s)' tiles of kTileRowsVnni rows, direct
-// calls, the narrow layers' octet counts at compile time.
+// panel8_avx2 for the VNNI kernel: one panel's (or pair of panels') tiles of kTileRowsVnni rows.
 template <int NP, int OCT>
 void panel8_vnni(Tile8 t, Index rows, float* const* orow, Index col0, Index pstride) {
-  const std::uint8_t* x = t.x;
-  std::uint8_t* y = t.y;
-  float* shifted[kTileRowsVnni];
-  auto tile = [&](auto rt_tag, Index r0) {
-    constexpr int RT = decltype(rt_tag)::value;
-    t.x = x + r0 * t.ldx;
-    t.y = y + r0 * t.ldy;
-    if (orow != nullptr) {
-      for (int r = 0; r < RT; ++r) shifted[r] = orow[r0 + r] + col0;
-      t.orow = shifted;
-    }
-    tile8_vnni<RT, NP, OCT>(t, pstride);
-  };
-  Index r0 = 0;
-  for (; r0 + kTileRowsVnni <= rows; r0 += kTileRowsVnni) {
-    tile(std::integral_constant<int, kTileRowsVnni>{}, r0);
-  }
-  switch (rows - r0) {
-    case 5: tile(std::integral_constant<int, 5>{}, r0); break;
-    case 4: tile(std::integral_constant<int, 4>{}, r0); break;
-    case 3: tile(std::integral_constant<int, 3>{}, r0); break;
-    case 2: tile(std::integral_constant<int, 2>{}, r0); break;
-    case 1: tile(std::integral_constant<int, 1>{}, r0); break;
-    default: break;
-  }
-}
-
-using PanelVnniFn = void (*)(Tile8, Index, float* const*, Index, Index);
-
-template <int OCT>
-PanelVnniFn pick_panel_vnni(int panels) {
-  return panels == 1 ? &panel8_vnni<1, OCT> : &panel8_vnni<2, OCT>;
+  for_panel_tiles<kTileRowsVnni>(t, rows, orow, col0, [&](auto rt, Index) {
+    tile8_vnni<decltype(rt)::value, NP, OCT>(t, pstride);
+  });
 }
 
 void panel8_run_vnni(const Tile8& t, Index rows, int panels, float* const* orow, Index col0) {
-  PanelVnniFn f = nullptr;
-  switch (t.octets) {
-    case 2: f = pick_panel_vnni<2>(panels); break;
-    case 4: f = pick_panel_vnni<4>(panels); break;
-    case 8: f = pick_panel_vnni<8>(panels); break;
-    default: f = pick_panel_vnni<0>(panels); break;
-  }
+  void (*f)(Tile8, Index, float* const*, Index, Index) = nullptr;
+  with_octets(t.octets, [&](auto oct) {
+    constexpr int OCT = decltype(oct)::value;
+    f = panels == 1 ? &panel8_vnni<1, OCT> : &panel8_vnni<2, OCT>;
+  });
   f(t, rows, orow, col0, t.octets * 128);
 }
 
