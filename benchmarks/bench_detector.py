@@ -2,6 +2,7 @@
 
     PYTHONPATH=python:export python benchmarks/bench_detector.py [--threads 2] [--repeats 30]
     ... bench_detector.py --model det6d_car_sim [--checkpoint PTH] [--scan SCAN.bin --calib C.txt]
+    ... bench_detector.py --model det6d_car_sim --precision int8[,bf16] --survey [--repeats 10]
 
 Input: the official case A input (KITTI 000000 sampled to 16384 points) with the case A checkpoint
 (default Det6D config, random weights) when the shared reference data is present; otherwise KITTI
@@ -24,6 +25,13 @@ C++ op (default) vs grouping → onnxruntime → segment max (``fused_mlp="none"
 the onnxruntime spinning variant; ``hold_pool=True`` against the default ``hold_pool=False``
 (wall and process CPU time). Machines here are shared: report medians, and compare variants timed
 in the same run.
+
+``--survey`` (with ``--model`` and ``--precision``) times only the precision modes against fp32
+(``compare_precisions``: interleaved, ``--repeats`` rounds) on each KITTI sample frame of the shared
+folder, as the full 360° scan and (for a model trained on the camera field of view) cropped to it,
+and on the built-in demo scene; each input's fp32 detections are checked against the checkpoint
+first, as above. The frames differ in how many distinct neighbours the balls hold, which sets the
+share of MLP work, hence the ratio: one frame is not the figure of a machine.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import SHARED, cpu_name, kitti_frame, print_table, timeit, write_json  # noqa: E402
+from harness import KITTI, SHARED, cpu_name, kitti_frame, print_table, timeit, write_json  # noqa: E402
 
 CASE_A = SHARED / "reference" / "official_de6d" / "case_a"
 
@@ -288,6 +296,76 @@ def compare_hold(det, artifact, points, threads: int, repeats: int) -> dict:
     return out
 
 
+def survey_inputs(plan, fov: bool):
+    """(name, the network's input points) for each KITTI sample frame — the full scan, and when
+    the model was trained on the camera field of view also the crop to it — and the demo scene
+    (cropped like the demo: it has a calibration)."""
+    import det6d_rt
+    from det6d_rt.data.calib import Calibration
+    from det6d_rt.sim.demo import load_demo_scene
+
+    def pre(raw, **kw):
+        return det6d_rt.preprocess.preprocess(raw, point_cloud_range=plan.point_cloud_range,
+                                              num_points=plan.num_points, seed=0, **kw).points
+
+    velodyne = KITTI / "training" / "velodyne"
+    frames = sorted(p.stem for p in velodyne.glob("*.bin"))
+    if not frames:
+        raise SystemExit(f"--survey: no KITTI sample frames in {velodyne}: set DET6D_SHARED")
+    for f in frames:
+        raw = kitti_frame(f)
+        yield f"KITTI {f}", pre(raw)
+        calib = KITTI / "training" / "calib" / f"{f}.txt"
+        if fov and calib.is_file():
+            yield f"KITTI {f} FOV", pre(raw, calib=Calibration.from_file(calib),
+                                        image_shape=(375, 1242))
+    s = load_demo_scene()
+    kw = {"calib": s.calib, "image_shape": s.image_shape} if fov else {}
+    yield "demo scene" + (" FOV" if fov else ""), pre(s.points, **kw)
+
+
+def survey(args, artifact: Path, ckpt: Path, plan, fov: bool) -> int:
+    """--survey: compare_precisions on every input of survey_inputs, then one summary table."""
+    import os
+
+    from det6d_rt import Detector
+
+    modes = ["fp32"] + [m for m in args.precision.split(",") if m and m != "fp32"]
+    print(f"survey: {args.model} ({ckpt.name}); modes {modes}; threads {args.threads}; "
+          f"{args.repeats} interleaved rounds per input; load average {os.getloadavg()[0]:.1f}")
+    det = Detector(artifact, num_threads=args.threads)
+    rows, result = [], {"model": str(args.model), "threads": args.threads, "inputs": {}}
+    for name, points in survey_inputs(plan, fov):
+        out, rec = det.run_with_intermediates(points)
+        checked = check_detections(out, rec, artifact, ckpt, None, points, False)
+        print(f"\n{name}: {points.shape[0]} points; fp32 detections checked against {checked}")
+        flops = executed_flops(artifact, rec, points.shape[0])
+        res = compare_precisions(artifact, points, args.threads, args.repeats, modes, flops)
+        result["inputs"][name] = {"points": int(points.shape[0]), "checked_against": checked,
+                                  "executed_flops": flops, **res}
+        row = {"input": name, "MLP GFLOP": sum(v for k, v in flops.items()
+                                               if k.endswith("_mlp")) / 1e9,
+               "fp32 p50 ms": res["modes"]["fp32"]["p50_ms"]}
+        for m in modes[1:]:
+            r = res["modes"][m]
+            row[f"{m} p50 ms"] = r["p50_ms"]
+            row[f"{m} ratio"] = r["ratio_vs_fp32"]
+            row[f"{m} paired"] = r["paired_ratio_vs_fp32"][1]
+            row[f"{m} kept/matched"] = (f"{r['agreement_vs_fp32']['other']}/"
+                                        f"{r['agreement_vs_fp32']['matched']} of "
+                                        f"{r['agreement_vs_fp32']['ref']}")
+        rows.append(row)
+    cpu = result["inputs"][rows[0]["input"]]["cpu"]
+    print(f"\nsurvey summary on {cpu} (CPU path {result['inputs'][rows[0]['input']]['cpu_isa']}, "
+          f"int8 kernel {result['inputs'][rows[0]['input']]['int8_path']}); ratio: a mode's p50 / "
+          "fp32's p50; paired: the median of the rounds' ratios")
+    print_table(rows, list(rows[0]))
+    result["summary"] = rows
+    out = write_json(f"bench_detector_{Path(str(args.model)).name}_survey", result)
+    print(f"wrote {out}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -315,7 +393,12 @@ def main() -> int:
     ap.add_argument("--precision", default=None,
                     help="comma-separated modes to time against fp32 in the same run, interleaved "
                     "(e.g. int8; the artifact needs its int8 calibration)")
+    ap.add_argument("--survey", action="store_true",
+                    help="with --model and --precision: the modes against fp32 on every KITTI sample "
+                    "frame (full scan and camera FOV) and the demo scene, nothing else")
     args = ap.parse_args()
+    if args.survey and (args.model is None or not args.precision):
+        ap.error("--survey: needs --model and --precision")
 
     import det6d_rt
     from det6d_rt import Detector
@@ -334,6 +417,8 @@ def main() -> int:
 
         man = load_manifest(artifact)
         fov = bool(man["config"].get("DATA_CONFIG", {}).get("FOV_POINTS_ONLY", False))
+        if args.survey:
+            return survey(args, artifact, ckpt, man["_plan"], fov)
         if args.scan is not None:
             from det6d_rt.data.kitti import read_velodyne
 
