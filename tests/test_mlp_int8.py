@@ -205,10 +205,11 @@ def edge_row(total, half, width=136):
 @pytest.mark.parametrize("cout", [8, 24])
 def test_short_form_bound_is_exact_at_the_int16_edge(cout):
     """A column whose weights all quantise to +64 (and one to -64): half a 64-input block of codes
-    summing to 511 puts +-32 704 in one int16 lane, inside int16 (short form); 512 puts +-32 768
-    there, whose +32 768 an int16 sum would wrap to -32 768 — those rows must take the long form.
-    With the bound one higher, column 0 of the 512 rows would come out 0 (the wrapped sum is
-    negative) instead of the right 32 768 + 28 * 64 * 2 + ... times mult. 8 output columns: one
+    summing to 511 puts +-32 704 in one int16 lane, inside int16 (one run over the block); 512
+    puts +-32 768 there, whose +32 768 an int16 sum would wrap to -32 768 — those rows must not
+    run the block at once (they take its half blocks, 256 each). With the bound one higher, column
+    0 of the 512 rows would come out 0 (the wrapped sum is negative) instead of the right
+    32 768 + 28 * 64 * 2 + ... times mult. 8 output columns: one
     8-column group (the intrinsic kernels); 24: a 16-column panel first (the AVX2 short form's
     3-row tile of it is asm) and an 8-column one."""
     rng = np.random.default_rng(22)
@@ -228,6 +229,53 @@ def test_short_form_bound_is_exact_at_the_int16_edge(cout):
     np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
     acc = int(np.sum(rows[1])) * WMAX
     assert got[1, 0] == F(F(acc) * F(sw[0])) and acc > 32768  # the 512 row: no wrap
+
+
+def half_edge_row(total, kind, rest=2, width=176):
+    """Codes summing to `total` at the inputs k % 4 in {0, 1} (kind 0) or {2, 3} (kind 1) of the
+    first half block (inputs 0-31: 16 such inputs), `rest` at those of the second half (so the
+    block's sum passes 511 where `total` is near it), 0 elsewhere."""
+    r = np.zeros(width, np.int64)
+    ks = [k for k in range(64) if (k % 4 >= 2) == bool(kind)]
+    first, second = ks[:16], ks[16:]
+    for j, k in enumerate(first):
+        r[k] = total // 16 + (1 if j < total % 16 else 0)
+    r[second] = rest
+    return r
+
+
+@pytest.mark.parametrize("cout", [8, 24])
+def test_short_runs_follow_each_blocks_codes(cout):
+    """The AVX2 short form's runs per tile and block: the whole block where all the tile's rows
+    fit it, else each half block that they fit, else octet by octet (kShortOctets in
+    mlp_int8.cpp). 176 inputs: two blocks and a partial one of 48 (halves of 32 and 16). Rows: a
+    half of 511 (fits; its block, 543, does not), a half of 512 (must go octet by octet: as a half
+    its +32 768 would wrap), small codes, codes 127 (nothing fits), the same edges at the other
+    lane kind and in the partial block's short second half (in a tile whose other rows fit it),
+    codes 15 (every block fits) and 16 (only the halves) — tiles of three rows mixing them, and a
+    one-row tile. Weights of columns 0
+    and 1 all +64 / -64, so an int16 wrap changes the result."""
+    rng = np.random.default_rng(23)
+    r5 = half_edge_row(512, 1)
+    r5[160:176:4] = r5[161:176:4] = 64  # the partial block's second half: 8 codes 64 = 512
+    rows = [half_edge_row(511, 0), half_edge_row(512, 0), np.full(176, 3),
+            np.full(176, 127), half_edge_row(511, 1), np.full(176, 5),
+            r5, np.full(176, 15), np.full(176, 16),
+            half_edge_row(496, 1, rest=1)]
+    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (176, cout))
+    ws[0][:, 0] = 0.5
+    ws[0][:, 1] = -0.25
+    bs[0][:] = 0
+    bs[0][1] = 3e5  # keeps column 1 above the ReLU
+    scales = np.array([1.0], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    wq, sw = packed.weights(0)
+    assert np.all(wq[:, 0] == WMAX) and np.all(wq[:, 1] == -WMAX)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
+    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    for r in (1, 3, 6):  # the rows whose int16 sums would wrap in a longer run
+        acc = int(np.sum(rows[r])) * WMAX
+        assert got[r, 0] == F(F(acc) * F(sw[0]))
 
 
 @pytest.mark.parametrize("widths", [(9, 12), (40, 24, 16)])

@@ -34,18 +34,24 @@ constexpr int kTileRows = 3;    // rows per register tile (3 x 2 groups: 6 accum
 constexpr int kTileRowsVnni = 6;  // AVX512-VNNI: 6 rows x 2 panels of 16 columns: 12 zmm accumulators
 constexpr Index kTargetRows = 96;
 constexpr float kActMax = static_cast<float>(kInt8ActMax);
-// The AVX2 kernel's short form (sums8_avx2): int16 sums over blocks of kShortOctets octets (64
-// inputs). Each int16 lane of a column sums the products of half the block's inputs (those at
+// The AVX2 kernel's short form (sums8_avx2): int16 sums over runs of octets, widened to int32
+// once per run. Each int16 lane of a column sums the products of half the run's inputs (those at
 // k % 4 = 0, 1, or at 2, 3: vpmaddubsw pairs adjacent bytes, and the two quads of an octet add
 // lane by lane), so a lane stays inside int16 when each half's codes sum to <= kShortSum:
-// 64 * 511 = 32 704. Post-ReLU codes are mostly small enough (KITTI 000001: 99-100 % of the
-// head's 3-row tiles, 69-100 % of SA layer 2's; fits_short_avx2 checks every row). Layers of
-// fewer than kShortMinIn inputs keep the long form: there the check and the form's set-up cost
-// more than they save (SA layer 0's 16- and 32-wide layers ran 20-28 % slower in it, SA layer
-// 1's 64-wide ones 4-18 %).
+// 64 * 511 = 32 704. One octet always fits (4 * 127 <= 511). The runs of a tile follow its rows'
+// codes, block by block of kShortOctets octets (64 inputs): the whole block where every tile row's
+// codes fit it, else each half block (kShortHalf octets) that they fit, else octet by octet — the
+// long form's widening once per octet. short_flags_avx2 records, per row and block, which fit
+// (kFitBlock, kFitHalf0, kFitHalf1). Why per block and half: the codes of dense scenes are larger
+// (the demo scene's head: the whole row of the 512-input layer fits in 49 % of 3-row tiles, the
+// block in 73 %, the half block in 98 %). Layers of fewer than kShortMinIn inputs keep the long
+// form: there the check and the form's set-up cost more than they save (SA layer 0's 16- and
+// 32-wide layers ran 20-28 % slower in it, SA layer 1's 64-wide ones 4-18 %).
 constexpr Index kShortOctets = 8;
+constexpr Index kShortHalf = kShortOctets / 2;
 constexpr int kShortSum = 32767 / kInt8WeightMax;  // 511
 constexpr Index kShortMinIn = 128;
+constexpr std::uint8_t kFitBlock = 1, kFitHalf0 = 2, kFitHalf1 = 4;
 
 using detail::AlignedBuffer;
 using detail::round_up;
@@ -142,6 +148,10 @@ struct Tile8 {
   float* const* orow;    // last layer: output row of each tile row, at the panel's first column
   int ncols;             // last layer: valid columns of this panel
   bool linear = false;   // last layer of a dense form: y stored as it is (no ReLU, no pool)
+  // AVX2 short form: the tile's first row's short_flags_avx2, one byte per block of
+  // kShortOctets octets; row r's at fits + r * ldf
+  const std::uint8_t* fits = nullptr;
+  Index ldf = 0;
 };
 
 // ---- portable path ------------------------------------------------------------------------------
@@ -301,12 +311,37 @@ __attribute__((always_inline)) inline __m256i dpbusd_vex(__m256i acc, __m256i x,
 // How a tile's sums are formed: the long and short AVX2 forms, or AVX-VNNI (no bound, no check).
 enum class Form8 { kLong, kShort, kAvxVnni };
 
+// The short form's runs of a tile (kShortOctets, above): for each block, run(o0, n) over the
+// whole block where all RT rows' flags say it fits, else over each half that fits, else over each
+// octet of the half alone.
+template <int RT, class F>
+inline void short_runs(const Tile8& t, F& run) {
+  for (Index b = 0, o0 = 0; o0 < t.octets; ++b, o0 += kShortOctets) {
+    unsigned f = 0xff;
+    for (int r = 0; r < RT; ++r) f &= t.fits[r * t.ldf + b];
+    const Index n = std::min<Index>(kShortOctets, t.octets - o0);
+    if (f & kFitBlock) {
+      run(o0, n);
+      continue;
+    }
+    for (Index h = 0; h < 2 && h * kShortHalf < n; ++h) {
+      const Index a = o0 + h * kShortHalf, m = std::min<Index>(kShortHalf, n - h * kShortHalf);
+      if (f & (h == 0 ? kFitHalf0 : kFitHalf1)) {
+        run(a, m);
+      } else {
+        for (Index j = 0; j < m; ++j) run(a + j, 1);
+      }
+    }
+  }
+}
+
 // The tile's sums. Long form: per octet, two u8 x s8 pair sums per int16 lane added in int16
 // (<= 4 * 127 * 64: no saturation), widened by vpmaddwd and added in int32 — five instructions
-// per 64 products. Short form (every tile row passes fits_short_avx2): the octets' int16 sums are
-// added in int16 for a block of kShortOctets octets and widened once per block — 4.25
-// instructions; the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's
-// true block sum fits int16, which fits_short_avx2 guarantees. Either way the int32 sums are the
+// per 64 products. Short form (layers of >= kShortMinIn inputs): the octets' int16 sums are
+// added in int16 over a run of octets and widened once per run (short_runs: a block of
+// kShortOctets octets, 4.25 instructions per 64 products; a half block, 4.5; one octet, 6) —
+// the int16 lanes wrap, not saturate, so their sums are exact whenever each lane's true run sum
+// fits int16, which the rows' short_flags_avx2 guarantee. Either way the int32 sums are the
 // exact dot products. In the long form the weights are memory operands (held in registers they
 // pushed the 4 x 2 accumulators out to the stack); the short form holds an octet's in registers
 // (for the 3 x 2 tile in asm: short_octet_3x2). AVX-VNNI form (where the CPU has it): two vpdpbusd
@@ -351,37 +386,39 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
       }
     }
   } else if constexpr (RT == 3 && NV == 2) {
-    const std::uint8_t* x0 = t.x;
-    const std::uint8_t* x1 = t.x + t.ldx;
-    const std::uint8_t* x2 = t.x + 2 * t.ldx;
-    for (Index o0 = 0; o0 < t.octets; o0 += kShortOctets) {
-      const Index n = std::min<Index>(kShortOctets, t.octets - o0);
+    // one run: octets [o0, o0 + n) summed in int16, then widened
+    auto run = [&](Index o0, Index n) {
+      const std::int8_t* wo = w + o0 * 128;
+      const std::uint8_t* x0 = t.x + 8 * o0;
+      const std::uint8_t* x1 = x0 + t.ldx;
+      const std::uint8_t* x2 = x0 + 2 * t.ldx;
       __m256i a16[3][2];
       for (int r = 0; r < 3; ++r) {
         for (int v = 0; v < 2; ++v) a16[r][v] = _mm256_setzero_si256();
       }
-      for (Index j = 0; j < n; ++j, w += 128, x0 += 8, x1 += 8, x2 += 8) {
-        short_octet_3x2(a16, w, x0, x1, x2);
+      for (Index j = 0; j < n; ++j, wo += 128, x0 += 8, x1 += 8, x2 += 8) {
+        short_octet_3x2(a16, wo, x0, x1, x2);
       }
       for (int r = 0; r < 3; ++r) {
         for (int v = 0; v < 2; ++v) {
           acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(a16[r][v], ones));
         }
       }
-    }
+    };
+    short_runs<RT>(t, run);
   } else {
-    for (Index o0 = 0; o0 < t.octets; o0 += kShortOctets) {
-      const Index n = std::min<Index>(kShortOctets, t.octets - o0);
+    auto run = [&](Index o0, Index n) {
+      const std::int8_t* wo = w + o0 * 64 * NV;
       __m256i a16[RT][NV];
       for (int r = 0; r < RT; ++r) {
         for (int v = 0; v < NV; ++v) a16[r][v] = _mm256_setzero_si256();
       }
 #pragma GCC unroll 8
-      for (Index j = 0; j < n; ++j, w += 64 * NV) {
+      for (Index j = 0; j < n; ++j, wo += 64 * NV) {
         __m256i wv[2][NV];
         for (int v = 0; v < NV; ++v) {
-          wv[0][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + v * 32));
-          wv[1][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(w + (NV + v) * 32));
+          wv[0][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(wo + v * 32));
+          wv[1][v] = _mm256_load_si256(reinterpret_cast<const __m256i*>(wo + (NV + v) * 32));
           // in registers for the tile's rows: GCC otherwise folds each use back into a memory
           // operand (three loads of each vector an octet), and the short form, whose int32
           // accumulators leave the registers between blocks, has room for them (head 0.93-0.985x)
@@ -402,7 +439,8 @@ inline void sums8_avx2(const Tile8& t, __m256i (&acc)[RT][NV]) {
           acc[r][v] = _mm256_add_epi32(acc[r][v], _mm256_madd_epi16(a16[r][v], ones));
         }
       }
-    }
+    };
+    short_runs<RT>(t, run);
   }
 }
 
@@ -506,23 +544,14 @@ inline void with_octets(Index octets, F&& f) {
   }
 }
 
-// One panel's tiles (for_panel_tiles). Form kShort: each tile takes the short form where all its
-// rows fit (fits, per block row), else the long one.
+// One panel's tiles (for_panel_tiles). Form kShort: fits holds the block rows' short_flags_avx2
+// (t.ldf bytes a row), from which each tile takes its runs.
 template <int NV, Form8 Form, int OCT>
 void panel8_avx2(Tile8 t, Index rows, float* const* orow, Index col0, const std::uint8_t* fits) {
   for_panel_tiles<kTileRows>(t, rows, orow, col0, [&](auto rt, Index r0) {
     constexpr int RT = decltype(rt)::value;
-    if constexpr (Form == Form8::kShort) {
-      bool all = true;
-      for (int r = 0; r < RT; ++r) all = all && fits[r0 + r] != 0;
-      if (all) {
-        tile8_avx2<RT, NV, Form8::kShort, OCT>(t);
-      } else {
-        tile8_avx2<RT, NV, Form8::kLong, OCT>(t);
-      }
-    } else {
-      tile8_avx2<RT, NV, Form, OCT>(t);
-    }
+    if constexpr (Form == Form8::kShort) t.fits = fits + r0 * t.ldf;
+    tile8_avx2<RT, NV, Form, OCT>(t);
   });
 }
 
@@ -541,7 +570,7 @@ Panel8Fn pick_panel(int groups, Index octets) {
   return f;
 }
 
-// A panel of a layer in `form`; fits: the block rows' fits_short_avx2 for Form8::kShort.
+// A panel of a layer in `form`; fits: the block rows' short_flags_avx2 for Form8::kShort.
 void panel8_run_avx2(const Tile8& t, Index rows, int groups, Form8 form, float* const* orow,
                      Index col0, const std::uint8_t* fits) {
   Panel8Fn f = nullptr;
@@ -553,33 +582,40 @@ void panel8_run_avx2(const Tile8& t, Index rows, int groups, Form8 form, float* 
   f(t, rows, orow, col0, fits);
 }
 
-// Whether one row of `octets` octets of codes may take the short form: per block of kShortOctets
-// octets, the sums of its codes at k % 4 = 0, 1 and at k % 4 = 2, 3 (vpsadbw adds eight bytes
-// into each 64-bit lane: of the row, and of the row with the second kind masked out) against
-// kShortSum.
-bool fits_short_avx2(const std::uint8_t* x, Index octets) {
+// Which runs of one row of `octets` octets of codes may be summed in int16 (short_runs): per
+// block of kShortOctets octets a byte of kFitBlock / kFitHalf0 / kFitHalf1, from the sums of the
+// codes at k % 4 = 0, 1 and at k % 4 = 2, 3 of each half block (vpsadbw adds eight bytes into each
+// 64-bit lane: of the half, and of the half with the second kind masked out) against kShortSum.
+void short_flags_avx2(const std::uint8_t* x, Index octets, std::uint8_t* flags) {
   const __m256i zero = _mm256_setzero_si256();
   const __m256i first = _mm256_set1_epi32(0x0000ffff);  // the bytes at k % 4 = 0, 1
-  auto block_ok = [](__m256i all, __m256i lo) {
-    const __m128i a = _mm_add_epi64(_mm256_castsi256_si128(all), _mm256_extracti128_si256(all, 1));
-    const __m128i l = _mm_add_epi64(_mm256_castsi256_si128(lo), _mm256_extracti128_si256(lo, 1));
-    const long long sa = _mm_cvtsi128_si64(a) + _mm_extract_epi64(a, 1);
-    const long long sl = _mm_cvtsi128_si64(l) + _mm_extract_epi64(l, 1);
-    return sl <= kShortSum && sa - sl <= kShortSum;
+  auto lanes = [](__m256i v) {  // the four 64-bit lanes added
+    const __m128i a = _mm_add_epi64(_mm256_castsi256_si128(v), _mm256_extracti128_si256(v, 1));
+    return static_cast<int>(_mm_cvtsi128_si64(a) + _mm_extract_epi64(a, 1));
   };
-  Index o = 0;
-  for (; o + kShortOctets <= octets; o += kShortOctets) {
-    __m256i all = zero, lo = zero;
-    for (Index j = 0; j < kShortOctets; j += 4) {
-      const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(x + 8 * (o + j)));
-      all = _mm256_add_epi64(all, _mm256_sad_epu8(v, zero));
-      lo = _mm256_add_epi64(lo, _mm256_sad_epu8(_mm256_and_si256(v, first), zero));
+  // half block [o, o + n): (sum at k % 4 = 0, 1; sum at 2, 3)
+  auto half = [&](Index o, Index n, int& lo, int& hi) {
+    if (n == kShortHalf) {
+      const __m256i v = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(x + 8 * o));
+      lo = lanes(_mm256_sad_epu8(_mm256_and_si256(v, first), zero));
+      hi = lanes(_mm256_sad_epu8(v, zero)) - lo;
+      return;
     }
-    if (!block_ok(all, lo)) return false;
+    int sums[2] = {0, 0};
+    for (Index k = 8 * o; k < 8 * (o + n); ++k) sums[(k & 3) >> 1] += x[k];
+    lo = sums[0];
+    hi = sums[1];
+  };
+  for (Index b = 0, o = 0; o < octets; ++b, o += kShortOctets) {
+    const Index n = std::min<Index>(kShortOctets, octets - o);
+    int lo0 = 0, hi0 = 0, lo1 = 0, hi1 = 0;
+    half(o, std::min<Index>(kShortHalf, n), lo0, hi0);
+    if (n > kShortHalf) half(o + kShortHalf, n - kShortHalf, lo1, hi1);
+    flags[b] = static_cast<std::uint8_t>(
+        (lo0 + lo1 <= kShortSum && hi0 + hi1 <= kShortSum ? kFitBlock : 0) |
+        (lo0 <= kShortSum && hi0 <= kShortSum ? kFitHalf0 : 0) |
+        (lo1 <= kShortSum && hi1 <= kShortSum ? kFitHalf1 : 0));
   }
-  int sums[2] = {0, 0};
-  for (Index k = 8 * o; k < 8 * octets; ++k) sums[(k & 3) >> 1] += x[k];
-  return sums[0] <= kShortSum && sums[1] <= kShortSum;
 }
 
 // The codes of relu(p - c) * inv, 16 channels a step where 16 remain (codes8: the relu is the
@@ -878,7 +914,8 @@ struct Int8Worker {
   bool avx2, vnni, avx_vnni;
   AlignedBuffer<std::uint8_t> xbuf, hbuf[2];
   std::vector<float*> orow;
-  std::vector<std::uint8_t> fits;  // AVX2: the block rows' fits_short for the layer being run
+  std::vector<std::uint8_t> fits;  // AVX2: the block rows' short_flags for the layer being run
+  Index ldf = 0;                   // bytes of fits a row: blocks of the widest input
   // the dense form (mlp_dense): one row of `dense_x` per "centre" (a one-row group, quantised part
   // by part against a zero centre), pooled into its zeroed output row — straight into the output
   // for one output run, else into the block's row of `stage`, copied to the runs after the block.
@@ -992,7 +1029,7 @@ struct Int8Worker {
       const bool short_ok = avx2 && !vnni && !avx_vnni && p.cin8 >= kShortMinIn;
       if (short_ok) {
         for (Index r = 0; r < rows; ++r) {
-          fits[static_cast<size_t>(r)] = fits_short_avx2(x + r * ldx, p.cin8 / 8) ? 1 : 0;
+          short_flags_avx2(x + r * ldx, p.cin8 / 8, fits.data() + r * ldf);
         }
       }
 #endif
@@ -1008,6 +1045,7 @@ struct Int8Worker {
         t.inv = last ? 0.f : (*inv)[l + 1];
         t.ncols = static_cast<int>(std::min<Index>(g * kGroup, p.cout - p.col0[q]));
         t.linear = last && linear;
+        t.ldf = ldf;
         // VNNI on 16-column panels: two panels per tile where the next one is full too (the row
         // broadcasts then serve 32 columns), 6 rows; else 3 rows of one panel
         const bool wide = vnni && g == 2;
@@ -1081,7 +1119,10 @@ std::vector<Int8Worker> make_int8_workers(const PackedImpl& im, const detail::Ce
     w.hbuf[0].reset(cap * im.max_ld);
     w.hbuf[1].reset(cap * im.max_ld);
     w.orow.resize(static_cast<size_t>(cap));
-    w.fits.resize(static_cast<size_t>(cap));
+    Index widest = 0;  // octets of the widest layer input
+    for (const PackedLayer8& l : im.layers) widest = std::max(widest, l.cin8 / 8);
+    w.ldf = (widest + kShortOctets - 1) / kShortOctets;
+    w.fits.resize(static_cast<size_t>(cap * w.ldf));
   }
   return workers;
 }

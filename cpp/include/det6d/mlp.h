@@ -131,10 +131,12 @@ void mlp_max_hoisted(const float* point_terms, Index n, const float* center_term
 // 32512 < 32767, so nothing saturates and the int32 sums are the exact dot products whatever the
 // order. That int16 stage is why 7 bits and not 8: it halves the widening instructions against a
 // u8 x s7 scheme (2.0x the FMA rate in a register-only loop on the Zen 3 EPYC, against 1.3x;
-// benchmarks/README.md, "Design measurements"). For rows of small codes (checked per row: each
-// int16 lane's half of a 64-input block sums to <= 511 codes, so |sum| <= 64 * 511) the kernel
-// keeps adding those int16 sums for the whole block and widens once per block — the same exact
-// int32 sums (mlp_int8.cpp, "short form"). Where AVX512-VNNI runs (DET6D_ISA allowing
+// benchmarks/README.md, "Design measurements"). Where codes are small the kernel keeps adding
+// those int16 sums over a run of octets and widens once per run: a 64-input block where each
+// int16 lane's inputs in it (half the block's) sum to <= 511 codes in every row of a register
+// tile (so |sum| <= 64 * 511), else each 32-input half block that passes the same check, else
+// octet by octet (checked per row, block and half) — the same exact int32 sums (mlp_int8.cpp,
+// "short form"). Where AVX512-VNNI runs (DET6D_ISA allowing
 // AVX-512), vpdpbusd sums four u8 x s8 products straight into int32 — exact for any 8-bit range —
 // on 16 columns per instruction; same sums, same epilogue, same bits as the AVX2 kernel. On AVX2
 // CPUs with AVX-VNNI (Intel Alder Lake / N100 / Sierra Forest class; det6d/cpu.h), the AVX2 kernel
