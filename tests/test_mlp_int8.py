@@ -202,6 +202,25 @@ def edge_row(total, half, width=136):
     return r
 
 
+def edge_columns_case(rng, rows, cout, col1_bias):
+    """One layer on the code rows `rows` (one centre each) whose column 0's weights all quantise
+    to +64 and column 1's to -64 (biased by `col1_bias` to stay above the ReLU), the others
+    random: the op's output, checked equal to the emulation, and the column scales."""
+    codes = np.array(rows)
+    pt, ct, idx, cnt, ws, bs = code_case(rng, codes, (codes.shape[1], cout))
+    ws[0][:, 0] = 0.5
+    ws[0][:, 1] = -0.25
+    bs[0][:] = 0
+    bs[0][1] = col1_bias
+    scales = np.array([1.0], F)
+    packed = ops.pack_mlp_int8(ws, bs, scales)
+    wq, sw = packed.weights(0)
+    assert np.all(wq[:, 0] == WMAX) and np.all(wq[:, 1] == -WMAX)
+    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
+    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    return got, sw
+
+
 @pytest.mark.parametrize("cout", [8, 24])
 def test_short_form_bound_is_exact_at_the_int16_edge(cout):
     """A column whose weights all quantise to +64 (and one to -64): half a 64-input block of codes
@@ -216,17 +235,7 @@ def test_short_form_bound_is_exact_at_the_int16_edge(cout):
     rows = [edge_row(t, h) for t, h in ((511, 0), (512, 0), (511, 1), (512, 1), (300, 0), (511, 0))]
     rows.append(np.full(136, 15))  # every half-block 480: short form throughout
     rows += [np.full(136, 15), edge_row(511, 1)]  # a third 3-row tile, all short
-    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (136, cout))
-    ws[0][:, 0] = 0.5
-    ws[0][:, 1] = -0.25
-    bs[0][:] = 0
-    bs[0][1] = 400.0  # keeps column 1 above the ReLU for the -32 768 rows
-    scales = np.array([1.0], F)
-    packed = ops.pack_mlp_int8(ws, bs, scales)
-    wq, sw = packed.weights(0)
-    assert np.all(wq[:, 0] == WMAX) and np.all(wq[:, 1] == -WMAX)
-    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
-    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    got, sw = edge_columns_case(rng, rows, cout, 400.0)
     acc = int(np.sum(rows[1])) * WMAX
     assert got[1, 0] == F(F(acc) * F(sw[0])) and acc > 32768  # the 512 row: no wrap
 
@@ -262,17 +271,7 @@ def test_short_runs_follow_each_blocks_codes(cout):
             np.full(176, 127), half_edge_row(511, 1), np.full(176, 5),
             r5, np.full(176, 15), np.full(176, 16),
             half_edge_row(496, 1, rest=1)]
-    pt, ct, idx, cnt, ws, bs = code_case(rng, np.array(rows), (176, cout))
-    ws[0][:, 0] = 0.5
-    ws[0][:, 1] = -0.25
-    bs[0][:] = 0
-    bs[0][1] = 3e5  # keeps column 1 above the ReLU
-    scales = np.array([1.0], F)
-    packed = ops.pack_mlp_int8(ws, bs, scales)
-    wq, sw = packed.weights(0)
-    assert np.all(wq[:, 0] == WMAX) and np.all(wq[:, 1] == -WMAX)
-    got = ops.mlp_max_hoisted(pt, ct, idx, cnt, packed)
-    np.testing.assert_array_equal(got, ref_mlp_int8(pt, ct, idx, cnt, ws, bs, scales))
+    got, sw = edge_columns_case(rng, rows, cout, 3e5)
     for r in (1, 3, 6):  # the rows whose int16 sums would wrap in a longer run
         acc = int(np.sum(rows[r])) * WMAX
         assert got[r, 0] == F(F(acc) * F(sw[0]))
