@@ -296,17 +296,21 @@ def compare_hold(det, artifact, points, threads: int, repeats: int) -> dict:
     return out
 
 
+def model_input(plan, raw, **kw) -> np.ndarray:
+    """The network's input points of a raw scan for a trained model's plan (seed 0; `kw`: the
+    calibration and image shape of a camera-FOV crop)."""
+    import det6d_rt
+
+    return det6d_rt.preprocess.preprocess(raw, point_cloud_range=plan.point_cloud_range,
+                                          num_points=plan.num_points, seed=0, **kw).points
+
+
 def survey_inputs(plan, fov: bool):
     """(name, the network's input points) for each KITTI sample frame — the full scan, and when
     the model was trained on the camera field of view also the crop to it — and the demo scene
     (cropped like the demo: it has a calibration)."""
-    import det6d_rt
     from det6d_rt.data.calib import Calibration
     from det6d_rt.sim.demo import load_demo_scene
-
-    def pre(raw, **kw):
-        return det6d_rt.preprocess.preprocess(raw, point_cloud_range=plan.point_cloud_range,
-                                              num_points=plan.num_points, seed=0, **kw).points
 
     velodyne = KITTI / "training" / "velodyne"
     frames = sorted(p.stem for p in velodyne.glob("*.bin"))
@@ -314,14 +318,14 @@ def survey_inputs(plan, fov: bool):
         raise SystemExit(f"--survey: no KITTI sample frames in {velodyne}: set DET6D_SHARED")
     for f in frames:
         raw = kitti_frame(f)
-        yield f"KITTI {f}", pre(raw)
+        yield f"KITTI {f}", model_input(plan, raw)
         calib = KITTI / "training" / "calib" / f"{f}.txt"
         if fov and calib.is_file():
-            yield f"KITTI {f} FOV", pre(raw, calib=Calibration.from_file(calib),
-                                        image_shape=(375, 1242))
+            yield f"KITTI {f} FOV", model_input(plan, raw, calib=Calibration.from_file(calib),
+                                                image_shape=(375, 1242))
     s = load_demo_scene()
     kw = {"calib": s.calib, "image_shape": s.image_shape} if fov else {}
-    yield "demo scene" + (" FOV" if fov else ""), pre(s.points, **kw)
+    yield "demo scene" + (" FOV" if fov else ""), model_input(plan, s.points, **kw)
 
 
 def survey(args, artifact: Path, ckpt: Path, plan, fov: bool) -> int:
@@ -432,9 +436,7 @@ def main() -> int:
             calib = Calibration.from_file(args.calib)
         kw = {"calib": calib, "image_shape": (375, 1242)} if (fov and calib is not None) else {}
         plan = man["_plan"]
-        points = det6d_rt.preprocess.preprocess(
-            raw, point_cloud_range=plan.point_cloud_range, num_points=plan.num_points,
-            seed=0, **kw).points
+        points = model_input(plan, raw, **kw)
         source = (f"{name} preprocessed to {points.shape[0]} points"
                   + (" (camera FOV)" if kw else "") + f" + {args.model} ({ckpt.name})")
         args.artifact = artifact

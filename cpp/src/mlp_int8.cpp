@@ -154,6 +154,43 @@ struct Tile8 {
   Index ldf = 0;
 };
 
+// The walk over a panel's rows shared by the kernels of every path: tiles of TH rows, then one of
+// the rows left, each placed (its rows of x and y, and for the last layer its output rows, the
+// panel at col0 of them) and handed to f(std::integral_constant<int, RT>{}) — the row count at
+// compile time, for the register tiles. The tile loop lives here, with direct calls, so that a
+// narrow layer's small tiles (SA layer 0's first: 3 x 16 x 32 products) do not each go through
+// the driver and a switch on the row count. Outside the target regions: generic code, which the
+// AVX2 and AVX-512 kernels inline and the portable path may run.
+template <int RT, class F>
+inline void last_tile(Index left, F& one) {
+  if constexpr (RT > 0) {
+    if (left == RT) {
+      one(std::integral_constant<int, RT>{});
+    } else {
+      last_tile<RT - 1>(left, one);
+    }
+  }
+}
+
+template <int TH, class F>
+inline void for_panel_tiles(Tile8& t, Index rows, float* const* orow, Index col0, F&& f) {
+  const std::uint8_t* x = t.x;
+  std::uint8_t* y = t.y;
+  float* shifted[TH];
+  Index r0 = 0;
+  auto one = [&](auto rt) {
+    t.x = x + r0 * t.ldx;
+    t.y = y + r0 * t.ldy;
+    if (orow != nullptr) {
+      for (int r = 0; r < decltype(rt)::value; ++r) shifted[r] = orow[r0 + r] + col0;
+      t.orow = shifted;
+    }
+    f(rt, r0);
+  };
+  for (; r0 + TH <= rows; r0 += TH) one(std::integral_constant<int, TH>{});
+  last_tile<TH - 1>(rows - r0, one);
+}
+
 // ---- portable path ------------------------------------------------------------------------------
 
 void tile8_scalar(const Tile8& t, int rows, int groups) {
@@ -493,42 +530,6 @@ void tile8_avx2(const Tile8& t) {
       store8_codes(dst, q[r][0]);
     }
   }
-}
-
-// The walk over a panel's rows shared by the AVX2 and VNNI kernels: tiles of TH rows, then one of
-// the rows left, each placed (its rows of x and y, and for the last layer its output rows, the
-// panel at col0 of them) and handed to f(std::integral_constant<int, RT>{}) — the row count at
-// compile time, for the register tiles. The tile loop lives here, with direct calls, so that a
-// narrow layer's small tiles (SA layer 0's first: 3 x 16 x 32 products) do not each go through
-// the driver and a switch on the row count.
-template <int RT, class F>
-inline void last_tile(Index left, F& one) {
-  if constexpr (RT > 0) {
-    if (left == RT) {
-      one(std::integral_constant<int, RT>{});
-    } else {
-      last_tile<RT - 1>(left, one);
-    }
-  }
-}
-
-template <int TH, class F>
-inline void for_panel_tiles(Tile8& t, Index rows, float* const* orow, Index col0, F&& f) {
-  const std::uint8_t* x = t.x;
-  std::uint8_t* y = t.y;
-  float* shifted[TH];
-  Index r0 = 0;
-  auto one = [&](auto rt) {
-    t.x = x + r0 * t.ldx;
-    t.y = y + r0 * t.ldy;
-    if (orow != nullptr) {
-      for (int r = 0; r < decltype(rt)::value; ++r) shifted[r] = orow[r0 + r] + col0;
-      t.orow = shifted;
-    }
-    f(rt, r0);
-  };
-  for (; r0 + TH <= rows; r0 += TH) one(std::integral_constant<int, TH>{});
-  last_tile<TH - 1>(rows - r0, one);
 }
 
 // f(std::integral_constant<int, OCT>{}) with the narrow layers' octet counts (2, 4, 8: 16-, 32-
@@ -1067,17 +1068,8 @@ struct Int8Worker {
           continue;
         }
 #endif
-        float* shifted[kTileRows];
-        for (Index r0 = 0; r0 < rows; r0 += kTileRows) {
-          const int rt = static_cast<int>(std::min<Index>(kTileRows, rows - r0));
-          t.x = x + r0 * ldx;
-          t.y = hout + r0 * p.ld + p.col0[q];
-          if (last) {
-            for (int r = 0; r < rt; ++r) shifted[r] = orow[static_cast<size_t>(r0 + r)] + p.col0[q];
-            t.orow = shifted;
-          }
-          tile8_scalar(t, rt, g);
-        }
+        for_panel_tiles<kTileRows>(t, rows, last ? orow.data() : nullptr, p.col0[q],
+                                   [&](auto rt, Index) { tile8_scalar(t, decltype(rt)::value, g); });
         q += static_cast<size_t>(np - 1);
       }
       x = hout;
