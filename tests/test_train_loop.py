@@ -237,6 +237,17 @@ if tr.rank == 0 and len(sys.argv) > 3:
 tr.fit()
 if tr.rank == 0:
     torch.save({k: v.detach().clone() for k, v in tr.model.state_dict().items()}, sys.argv[2])
+import torch.distributed as dist
+# WORLD_SIZE=2 and no group yet: the Trainer started it (and none in the 1-process run)
+assert tr.owns_group == (tr.world > 1) == dist.is_initialized()
+if tr.world > 1:
+    import gc, weakref
+    group = weakref.ref(dist.group.WORLD)
+tr.close()  # what train() does after fit: the group it started ends before the interpreter does
+assert not dist.is_initialized()
+if tr.world > 1:
+    gc.collect()
+    assert group() is None, "the default ProcessGroup outlived Trainer.close()"
 """
 
 
@@ -286,9 +297,10 @@ def test_ddp_two_processes_equal_one_with_the_global_batch(small_yaml, sim_data,
 
 
 _SBN_CHILD = r"""
-import os, sys, torch, torch.distributed as dist
+import gc, os, sys, weakref, torch, torch.distributed as dist
 from det6d_rt.train.distributed import RowSyncBatchNorm
 dist.init_process_group("gloo")
+group = weakref.ref(dist.group.WORLD)
 r = dist.get_rank()
 torch.manual_seed(0)
 x = (torch.randn(13, 5, dtype=torch.float32) * 3 + 7)  # same draw on both ranks
@@ -304,12 +316,17 @@ dist.all_reduce(bn.weight.grad)
 torch.save({"y": y.detach(), "gx": mine.grad, "gw": bn.weight.grad, "rm": bn.running_mean,
             "rv": bn.running_var}, sys.argv[1] + f".{r}")
 dist.destroy_process_group()
+# nothing may keep the group (and rank 0's store server) alive until the interpreter's exit
+gc.collect()
+assert group() is None, "the default ProcessGroup outlived destroy_process_group()"
 """
 
 
 def test_row_sync_batchnorm_equals_one_process(tmp_path):
     """2 gloo processes holding 6 and 7 rows = one BatchNorm over the 13 rows: output, input and
-    weight gradients, running statistics."""
+    weight gradients, running statistics; and no reference to the process group survives its
+    destruction (torch's deprecated autograd all_reduce kept one, and a rank 0 ended once in
+    'terminate called without an active exception' at exit)."""
     import socket
 
     script = tmp_path / "sbn.py"

@@ -2,9 +2,9 @@
 
 torch's :class:`~torch.nn.SyncBatchNorm` has CUDA kernels only. :class:`RowSyncBatchNorm` computes the
 batch statistics of every process's rows together — per channel, the sums of x and x² and the row count
-are summed over the processes with the autograd-aware ``torch.distributed.nn.functional.all_reduce``,
-so the backward pass carries each process's share of the gradient through the shared statistics, as
-SyncBatchNorm's does — then normalises locally. Sums are taken in float64 so E[x²] − E[x]² does not
+are summed over the processes by :class:`SumOverProcesses`, an all-reduce whose backward pass
+all-reduces the gradient, so each process's share of the gradient flows through the shared statistics
+as in SyncBatchNorm — then normalises locally. Sums are taken in float64 so E[x²] − E[x]² does not
 lose the variance of features with a large mean. With the loss normalisers summed too
 (:func:`det6d_rt.train.losses.compute_losses` ``reduce_count``), N processes with batch B compute the
 gradient of one process with batch N·B (test: 2 gloo processes against one).
@@ -21,7 +21,33 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["RowSyncBatchNorm", "convert_sync_batchnorm"]
+__all__ = ["RowSyncBatchNorm", "SumOverProcesses", "convert_sync_batchnorm"]
+
+
+class SumOverProcesses(torch.autograd.Function):
+    """``y = Σ_processes x`` over the default group, differentiable: every process's ``y`` feeds its
+    own loss, so ``dL/dx`` is the sum of all processes' ``dL/dy`` — another all-reduce.
+
+    Ours rather than ``torch.distributed.nn.functional.all_reduce`` (deprecated): that one binds the
+    default ProcessGroup as a default argument when first imported, so a group created before the
+    import stays referenced after ``destroy_process_group()`` — with its store, whose server lives in
+    rank 0 — until the interpreter tears it down at exit (test_train_loop checks none survives)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        y = x.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        g = grad.clone(memory_format=torch.contiguous_format)
+        dist.all_reduce(g)
+        return g
 
 
 class RowSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
@@ -46,13 +72,11 @@ class RowSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
             return F.batch_norm(
                 x, self.running_mean, self.running_var, self.weight, self.bias,
                 self.training or not self.track_running_stats, self.momentum or 0.0, self.eps)
-        from torch.distributed.nn.functional import all_reduce
-
         rows = x if x.dim() == 2 else x.movedim(1, -1).reshape(-1, c)
         r64 = rows.double()
         packed = torch.cat([r64.sum(0), (r64 * r64).sum(0),
                             r64.new_tensor([float(rows.shape[0])])])
-        packed = all_reduce(packed)
+        packed = SumOverProcesses.apply(packed)
         n = packed[2 * c]
         mean = packed[:c] / n
         var = (packed[c:2 * c] / n - mean * mean).clamp_min(0.0)

@@ -143,6 +143,10 @@ class Trainer:
         self.args = args
         self.cfg = resolve_config(args.config)
         self.optim_cfg = OptimizationConfig.from_config(self.cfg)
+        import torch.distributed as dist
+
+        # the group is ours to end (close) only when this Trainer started it
+        self.owns_group = int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized()
         self.rank, self.world = _init_distributed(args.device)
         self.is_main = self.rank == 0
         if args.threads:
@@ -364,6 +368,21 @@ class Trainer:
         return history
 
 
+    def close(self) -> None:
+        """End the process group this Trainer started (a no-op otherwise, or called twice): a barrier
+        first, so no process closes its connections while another is still in a collective, then
+        ``destroy_process_group`` — before the interpreter's exit tears the group down in any order.
+        Called by :func:`train` after a successful :meth:`fit`; not after an error, where a barrier
+        could wait for a process that is gone. The Trainer cannot train after it."""
+        import torch.distributed as dist
+
+        if self.owns_group and dist.is_initialized():
+            dist.barrier()
+            dist.destroy_process_group()
+            self.net = self.model  # DDP's reducer holds the group too; it cannot train on anyway
+        self.owns_group = False
+
+
 def _terminate_as_interrupt():
     """SIGTERM (``kill``, a batch scheduler's notice) and SIGINT — which a shell leaves ignored for
     background jobs — end the run like Ctrl-C: a checkpoint first. Main thread only; returns the
@@ -418,6 +437,12 @@ def _init_distributed(device: str):
     import torch.distributed as dist
 
     if not dist.is_initialized():
+        # torch.distributed.nn.functional binds `group.WORLD` as a default argument when first
+        # imported, and DistributedDataParallel imports it (through torch._dynamo) after the group
+        # exists: the group would then outlive destroy_process_group() (Trainer.close) and end only
+        # in the interpreter's teardown. Imported first, it binds None (= the default group per call).
+        import torch.distributed.nn.functional  # noqa: F401
+
         dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
     return dist.get_rank(), dist.get_world_size()
 
@@ -436,5 +461,9 @@ def _device(name: str, rank: int) -> torch.device:
 
 
 def train(args: TrainArgs) -> List[Dict[str, float]]:
-    """Run a training (see :class:`TrainArgs`); returns the per-iteration log of this process."""
-    return Trainer(args).fit()
+    """Run a training (see :class:`TrainArgs`); returns the per-iteration log of this process.
+    Under torchrun the process group it started is ended on success (:meth:`Trainer.close`)."""
+    trainer = Trainer(args)
+    history = trainer.fit()
+    trainer.close()
+    return history
