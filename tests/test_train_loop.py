@@ -298,7 +298,7 @@ def test_ddp_two_processes_equal_one_with_the_global_batch(small_yaml, sim_data,
 
 _SBN_CHILD = r"""
 import gc, os, sys, weakref, torch, torch.distributed as dist
-from det6d_rt.train.distributed import RowSyncBatchNorm
+from det6d_rt.train.distributed import RowSyncBatchNorm, end_process_group
 dist.init_process_group("gloo")
 group = weakref.ref(dist.group.WORLD)
 r = dist.get_rank()
@@ -315,10 +315,10 @@ y = bn.train()(mine)
 dist.all_reduce(bn.weight.grad)
 torch.save({"y": y.detach(), "gx": mine.grad, "gw": bn.weight.grad, "rm": bn.running_mean,
             "rv": bn.running_var}, sys.argv[1] + f".{r}")
-dist.destroy_process_group()
+end_process_group()
 # nothing may keep the group (and rank 0's store server) alive until the interpreter's exit
 gc.collect()
-assert group() is None, "the default ProcessGroup outlived destroy_process_group()"
+assert group() is None, "the default ProcessGroup outlived end_process_group()"
 """
 
 

@@ -21,7 +21,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["RowSyncBatchNorm", "SumOverProcesses", "convert_sync_batchnorm"]
+__all__ = ["RowSyncBatchNorm", "SumOverProcesses", "convert_sync_batchnorm", "end_process_group"]
+
+
+def end_process_group() -> None:
+    """End the default process group, if any: a barrier first, so no process closes its
+    connections while another is still in a collective, then ``destroy_process_group`` — before
+    the interpreter's exit tears the group (and rank 0's store server) down in whatever order.
+    Call it on success only: after an error a barrier could wait for a process that is gone."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()
+        dist.destroy_process_group()
 
 
 class SumOverProcesses(torch.autograd.Function):

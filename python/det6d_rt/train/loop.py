@@ -369,17 +369,14 @@ class Trainer:
 
 
     def close(self) -> None:
-        """End the process group this Trainer started (a no-op otherwise, or called twice): a barrier
-        first, so no process closes its connections while another is still in a collective, then
-        ``destroy_process_group`` — before the interpreter's exit tears the group down in any order.
-        Called by :func:`train` after a successful :meth:`fit`; not after an error, where a barrier
-        could wait for a process that is gone. The Trainer cannot train after it."""
-        import torch.distributed as dist
+        """End the process group this Trainer started (:func:`~.distributed.end_process_group`; a
+        no-op otherwise, or called twice). Called by :func:`train` after a successful :meth:`fit`,
+        not after an error. The Trainer cannot train after it."""
+        from .distributed import end_process_group
 
-        if self.owns_group and dist.is_initialized():
-            dist.barrier()
-            dist.destroy_process_group()
-            self.net = self.model  # DDP's reducer holds the group too; it cannot train on anyway
+        if self.owns_group:
+            end_process_group()
+            self.net = self.model  # DDP's reducer holds the group too
         self.owns_group = False
 
 
