@@ -21,7 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["RowSyncBatchNorm", "SumOverProcesses", "convert_sync_batchnorm", "end_process_group"]
+__all__ = ["RowSyncBatchNorm", "SumOverProcesses", "convert_sync_batchnorm", "end_process_group",
+           "summed_over_processes"]
 
 
 def end_process_group() -> None:
@@ -36,6 +37,15 @@ def end_process_group() -> None:
         dist.destroy_process_group()
 
 
+def summed_over_processes(t: torch.Tensor) -> torch.Tensor:
+    """A copy of `t` summed over the processes of the default group (no autograd)."""
+    import torch.distributed as dist
+
+    y = t.clone(memory_format=torch.contiguous_format)
+    dist.all_reduce(y)
+    return y
+
+
 class SumOverProcesses(torch.autograd.Function):
     """``y = Σ_processes x`` over the default group, differentiable: every process's ``y`` feeds its
     own loss, so ``dL/dx`` is the sum of all processes' ``dL/dy`` — another all-reduce.
@@ -47,19 +57,11 @@ class SumOverProcesses(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        y = x.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(y)
-        return y
+        return summed_over_processes(x)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        import torch.distributed as dist
-
-        g = grad.clone(memory_format=torch.contiguous_format)
-        dist.all_reduce(g)
-        return g
+        return summed_over_processes(grad)
 
 
 class RowSyncBatchNorm(nn.modules.batchnorm._BatchNorm):

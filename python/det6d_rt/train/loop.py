@@ -143,11 +143,8 @@ class Trainer:
         self.args = args
         self.cfg = resolve_config(args.config)
         self.optim_cfg = OptimizationConfig.from_config(self.cfg)
-        import torch.distributed as dist
-
         # the group is ours to end (close) only when this Trainer started it
-        self.owns_group = int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized()
-        self.rank, self.world = _init_distributed(args.device)
+        self.rank, self.world, self.owns_group = _init_distributed(args.device)
         self.is_main = self.rank == 0
         if args.threads:
             torch.set_num_threads(int(args.threads))
@@ -367,7 +364,6 @@ class Trainer:
             log.close()
         return history
 
-
     def close(self) -> None:
         """End the process group this Trainer started (:func:`~.distributed.end_process_group`; a
         no-op otherwise, or called twice). Called by :func:`train` after a successful :meth:`fit`,
@@ -421,19 +417,21 @@ def _fmt_terms(terms: Dict[str, Any]) -> str:
 def _mean_over_processes(t: torch.Tensor) -> torch.Tensor:
     import torch.distributed as dist
 
-    t = t.clone()
-    dist.all_reduce(t)
-    return t / dist.get_world_size()
+    from .distributed import summed_over_processes
+
+    return summed_over_processes(t) / dist.get_world_size()
 
 
 def _init_distributed(device: str):
-    """(rank, world size); initialises the process group when torchrun started several."""
+    """(rank, world size, whether it started the group): initialises the process group when
+    torchrun started several processes and nobody has yet."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return 0, 1
+        return 0, 1, False
     import torch.distributed as dist
 
-    if not dist.is_initialized():
+    started = not dist.is_initialized()
+    if started:
         # torch.distributed.nn.functional binds `group.WORLD` as a default argument when first
         # imported, and DistributedDataParallel imports it (through torch._dynamo) after the group
         # exists: the group would then outlive destroy_process_group() (Trainer.close) and end only
@@ -441,7 +439,7 @@ def _init_distributed(device: str):
         import torch.distributed.nn.functional  # noqa: F401
 
         dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
-    return dist.get_rank(), dist.get_world_size()
+    return dist.get_rank(), dist.get_world_size(), started
 
 
 def _device(name: str, rank: int) -> torch.device:
